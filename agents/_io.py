@@ -1,0 +1,76 @@
+"""One file format for everything we write: an ``.npz`` of arrays plus JSON metadata.
+
+The metadata travels inside the archive as a 0-d unicode array under the key
+``__metadata__`` (unicode arrays load with ``allow_pickle=False``), and always carries
+``kind`` and ``format_version``. Nothing is ever pickled, and loading never unpickles.
+Writes go to a temporary file first and are moved into place, so an interrupted save
+never leaves a half-written file under the final name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METADATA_KEY = "__metadata__"
+
+
+def npz_path(path: str | os.PathLike) -> Path:
+    """The path a save will actually write (``.npz`` is appended when missing)."""
+    path = Path(path)
+    return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+
+
+def save_npz(
+    path: str | os.PathLike, arrays: dict[str, np.ndarray], metadata: dict[str, Any], *, kind: str, version: int
+) -> Path:
+    """Write ``arrays`` and ``metadata`` to ``path`` (``.npz``) and return the path written."""
+    if METADATA_KEY in arrays:
+        raise ValueError(f"{METADATA_KEY!r} is reserved")
+    for name, arr in arrays.items():
+        if np.asarray(arr).dtype == object:
+            raise TypeError(f"array {name!r} has dtype object, which would need pickle")
+    meta = {"kind": kind, "format_version": version, **metadata}
+    path = npz_path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays, **{METADATA_KEY: np.array(json.dumps(meta))})
+    os.replace(tmp, path)
+    return path
+
+
+def load_npz(path: str | os.PathLike, *, kind: str, version: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read a file written by :func:`save_npz`, checking its kind and format version.
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: if the file is corrupt, is not of this ``kind``, or has another
+            format version.
+    """
+    path = Path(path)
+    if not path.exists() and npz_path(path).exists():
+        path = npz_path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no such file: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as err:
+        raise ValueError(f"{path} is corrupt or not an npz archive: {err}") from err
+    if METADATA_KEY not in arrays:
+        raise ValueError(f"{path} is corrupt: it has no {METADATA_KEY} entry")
+    try:
+        meta = json.loads(str(arrays.pop(METADATA_KEY)))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is corrupt: its metadata is not valid JSON ({err})") from err
+    if not isinstance(meta, dict) or meta.get("kind") != kind:
+        raise ValueError(f"{path} holds {meta.get('kind') if isinstance(meta, dict) else meta!r}, not a {kind}")
+    if meta.get("format_version") != version:
+        raise ValueError(f"{path} has format version {meta.get('format_version')!r}; this sltd reads version {version}")
+    return arrays, meta

@@ -1,0 +1,468 @@
+"""Batch data: the :class:`EpisodeDataset` container and :func:`collect`.
+
+An :class:`EpisodeDataset` stores whole episodes in the Minari layout, concatenated:
+episode ``i`` with ``L_i`` steps owns ``L_i + 1`` observations (the last is the final
+observation) and ``L_i`` actions, rewards, step indices, terminations and truncations.
+Flat arrays plus ``episode_lengths`` keep ragged episodes (early termination) cheap and
+make the per-step counts that model-based agents need a single vectorized pass.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from agents._io import load_npz, save_npz
+
+#: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
+DATASET_FORMAT_VERSION = 1
+_KIND = "sltd.EpisodeDataset"
+
+
+def space_to_json(space: spaces.Space) -> dict[str, Any]:
+    """Describe a Discrete or Box space as JSON-ready data."""
+    if isinstance(space, spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}
+    if isinstance(space, spaces.Box):
+        return {
+            "type": "Box",
+            "shape": list(space.shape),
+            "low": np.asarray(space.low, dtype=np.float64).ravel().tolist(),
+            "high": np.asarray(space.high, dtype=np.float64).ravel().tolist(),
+            "dtype": str(space.dtype),
+        }
+    raise TypeError(f"only Discrete and Box spaces are supported, got {type(space).__name__}")
+
+
+def space_from_json(desc: dict[str, Any]) -> spaces.Space:
+    """Inverse of :func:`space_to_json`."""
+    try:
+        if desc["type"] == "Discrete":
+            return spaces.Discrete(int(desc["n"]), start=int(desc.get("start", 0)))
+        if desc["type"] == "Box":
+            shape = tuple(desc["shape"])
+            low = np.array(desc["low"], dtype=np.float64).reshape(shape)
+            high = np.array(desc["high"], dtype=np.float64).reshape(shape)
+            return spaces.Box(low, high, shape=shape, dtype=np.dtype(desc["dtype"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"malformed space description {desc!r}: {err}") from err
+    raise ValueError(f"unknown space type {desc.get('type')!r}")
+
+
+@dataclass(frozen=True)
+class Episode:
+    """Read-only views of one episode of an :class:`EpisodeDataset`."""
+
+    observations: np.ndarray  #: (L + 1, *obs_shape)
+    actions: np.ndarray  #: (L,)
+    rewards: np.ndarray  #: (L,)
+    timesteps: np.ndarray  #: (L,) step index t of each action
+    terminations: np.ndarray  #: (L,)
+    truncations: np.ndarray  #: (L,)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class EpisodeDataset:
+    """Episodes of batch data ``D*`` in the Minari layout, stored flat.
+
+    Attributes:
+        observations: (sum_i (L_i + 1), *obs_shape); int64 for Discrete spaces.
+        actions: (sum_i L_i,) int64.
+        rewards: (sum_i L_i,) float64.
+        timesteps: (sum_i L_i,) int64, the step index ``t`` at which each action was taken.
+        terminations, truncations: (sum_i L_i,) bool.
+        episode_lengths: (N,) int64, the ``L_i``.
+        observation_space, action_space: the env's spaces (Discrete or Box; Discrete actions).
+        horizon: the env's horizon T (step indices lie in ``[0, T)``).
+        metadata: free-form JSON-ready information (env id, policy, seed, ...).
+
+    Raises:
+        ValueError: on construction, if arrays are ragged (their lengths disagree with
+            ``episode_lengths``), contain NaN or inf, or hold states, actions or step
+            indices out of range.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    timesteps: np.ndarray
+    terminations: np.ndarray
+    truncations: np.ndarray
+    episode_lengths: np.ndarray
+    observation_space: spaces.Space
+    action_space: spaces.Discrete
+    horizon: int
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.action_space, spaces.Discrete):
+            raise TypeError(f"actions must come from a Discrete space, got {type(self.action_space).__name__}")
+        space_to_json(self.observation_space)  # raises TypeError for unsupported spaces
+        self.horizon = int(self.horizon)
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        self.episode_lengths = _as_int("episode_lengths", self.episode_lengths)
+        if self.episode_lengths.ndim != 1 or np.any(self.episode_lengths < 1):
+            raise ValueError("episode_lengths must be a 1-d array of positive lengths")
+        n_steps = int(self.episode_lengths.sum())
+        n_obs = n_steps + len(self.episode_lengths)
+        self.actions = _as_int("actions", self.actions)
+        self.timesteps = _as_int("timesteps", self.timesteps)
+        self.rewards = _as_float("rewards", self.rewards)
+        self.terminations = np.asarray(self.terminations, dtype=bool)
+        self.truncations = np.asarray(self.truncations, dtype=bool)
+        for name in ("actions", "rewards", "timesteps", "terminations", "truncations"):
+            arr = getattr(self, name)
+            if arr.shape != (n_steps,):
+                raise ValueError(
+                    f"ragged episodes: {name} has shape {arr.shape}, but episode_lengths sum to {n_steps} steps"
+                )
+        if isinstance(self.observation_space, spaces.Discrete):
+            self.observations = _as_int("observations", self.observations)
+            obs_shape: tuple[int, ...] = ()
+        else:
+            self.observations = _as_float("observations", self.observations)
+            obs_shape = tuple(self.observation_space.shape)
+        if self.observations.shape != (n_obs, *obs_shape):
+            raise ValueError(
+                f"ragged episodes: observations has shape {self.observations.shape}, expected "
+                f"{(n_obs, *obs_shape)} (L_i + 1 rows per episode)"
+            )
+        self._check_ranges()
+
+    def _check_ranges(self) -> None:
+        a_lo = self.action_space.start
+        a_hi = a_lo + self.action_space.n
+        if self.actions.size and (self.actions.min() < a_lo or self.actions.max() >= a_hi):
+            raise ValueError(f"actions out of range: expected values in [{a_lo}, {a_hi})")
+        if self.timesteps.size and (self.timesteps.min() < 0 or self.timesteps.max() >= self.horizon):
+            raise ValueError(f"timesteps out of range: expected values in [0, {self.horizon})")
+        space = self.observation_space
+        if isinstance(space, spaces.Discrete):
+            lo, hi = space.start, space.start + space.n
+            if self.observations.min() < lo or self.observations.max() >= hi:
+                raise ValueError(f"states out of range: expected observations in [{lo}, {hi})")
+        else:
+            low = np.broadcast_to(space.low, space.shape)
+            high = np.broadcast_to(space.high, space.shape)
+            if np.any(self.observations < low) or np.any(self.observations > high):
+                raise ValueError("states out of range: observations lie outside the Box bounds")
+
+    # --- sizes and views -----------------------------------------------------
+    @property
+    def n_episodes(self) -> int:
+        """Number of episodes N."""
+        return len(self.episode_lengths)
+
+    @property
+    def n_transitions(self) -> int:
+        """Total number of steps, ``sum_i L_i``."""
+        return len(self.actions)
+
+    @property
+    def n_states(self) -> int:
+        """Number of discrete states (Discrete observation spaces only)."""
+        if not isinstance(self.observation_space, spaces.Discrete):
+            raise TypeError("n_states is defined for Discrete observation spaces only")
+        return int(self.observation_space.n)
+
+    @property
+    def n_actions(self) -> int:
+        """Number of discrete actions."""
+        return int(self.action_space.n)
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    def _offsets(self) -> tuple[np.ndarray, np.ndarray]:
+        step_start = np.concatenate([[0], np.cumsum(self.episode_lengths)[:-1]])
+        obs_start = step_start + np.arange(self.n_episodes)
+        return step_start, obs_start
+
+    def episode(self, i: int) -> Episode:
+        """Read-only views of episode ``i``."""
+        if not -self.n_episodes <= i < self.n_episodes:
+            raise IndexError(f"episode {i} out of range for {self.n_episodes} episodes")
+        i %= self.n_episodes
+        step_start, obs_start = self._offsets()
+        s0, o0, L = step_start[i], obs_start[i], self.episode_lengths[i]
+        views = [
+            self.observations[o0 : o0 + L + 1],
+            *(
+                getattr(self, n)[s0 : s0 + L]
+                for n in ("actions", "rewards", "timesteps", "terminations", "truncations")
+            ),
+        ]
+        for v in views:
+            v.flags.writeable = False
+        return Episode(*views)
+
+    def __iter__(self) -> Iterator[Episode]:
+        return (self.episode(i) for i in range(self.n_episodes))
+
+    def transitions(self) -> dict[str, np.ndarray]:
+        """Flat ``(t, s, a, r, s')`` arrays over all steps, for counting.
+
+        Returns:
+            Dict with keys ``t``, ``obs``, ``action``, ``reward``, ``next_obs``,
+            ``terminated``, each with one row per step.
+        """
+        # Observation row of step j in episode i is j + i (one extra final row per episode).
+        episode_of_step = np.repeat(np.arange(self.n_episodes), self.episode_lengths)
+        obs_idx = np.arange(self.n_transitions) + episode_of_step
+        return {
+            "t": self.timesteps,
+            "obs": self.observations[obs_idx],
+            "action": self.actions,
+            "reward": self.rewards,
+            "next_obs": self.observations[obs_idx + 1],
+            "terminated": self.terminations,
+        }
+
+    def select(self, indices: np.ndarray) -> EpisodeDataset:
+        """A new dataset made of the given episodes (repeats allowed, as in a bootstrap)."""
+        indices = np.asarray(indices, dtype=np.int64)
+        if indices.ndim != 1 or indices.size == 0:
+            raise ValueError("indices must be a non-empty 1-d array of episode numbers")
+        if indices.min() < -self.n_episodes or indices.max() >= self.n_episodes:
+            raise IndexError("episode index out of range")
+        indices %= self.n_episodes
+        step_start, obs_start = self._offsets()
+        L = self.episode_lengths[indices]
+        step_idx = _ranges(step_start[indices], L)
+        obs_idx = _ranges(obs_start[indices], L + 1)
+        return EpisodeDataset(
+            observations=self.observations[obs_idx],
+            actions=self.actions[step_idx],
+            rewards=self.rewards[step_idx],
+            timesteps=self.timesteps[step_idx],
+            terminations=self.terminations[step_idx],
+            truncations=self.truncations[step_idx],
+            episode_lengths=L,
+            observation_space=self.observation_space,
+            action_space=self.action_space,
+            horizon=self.horizon,
+            metadata=dict(self.metadata),
+        )
+
+    def bootstrap(self, rng: np.random.Generator) -> EpisodeDataset:
+        """Resample whole episodes with replacement (same number of episodes)."""
+        return self.select(rng.integers(0, self.n_episodes, size=self.n_episodes))
+
+    # --- files -----------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the dataset as ``.npz`` with JSON metadata (no pickle); return the path."""
+        arrays = {
+            name: getattr(self, name)
+            for name in (
+                "observations",
+                "actions",
+                "rewards",
+                "timesteps",
+                "terminations",
+                "truncations",
+                "episode_lengths",
+            )
+        }
+        meta = {
+            "observation_space": space_to_json(self.observation_space),
+            "action_space": space_to_json(self.action_space),
+            "horizon": self.horizon,
+            "metadata": self.metadata,
+        }
+        return save_npz(path, arrays, meta, kind=_KIND, version=DATASET_FORMAT_VERSION)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> EpisodeDataset:
+        """Read a dataset written by :meth:`save`, validating everything.
+
+        Raises:
+            ValueError: for a corrupt file, a wrong format version, missing arrays,
+                NaN values, out-of-range states or actions, or ragged episodes.
+        """
+        arrays, meta = load_npz(path, kind=_KIND, version=DATASET_FORMAT_VERSION)
+        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
+        missing = [n for n in names if n not in arrays]
+        if missing:
+            raise ValueError(f"{path} is corrupt: missing arrays {missing}")
+        try:
+            obs_space = space_from_json(meta["observation_space"])
+            act_space = space_from_json(meta["action_space"])
+            horizon = int(meta["horizon"])
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"{path} is corrupt: bad metadata ({err})") from err
+        return cls(
+            **{n: arrays[n] for n in names},
+            observation_space=obs_space,
+            action_space=act_space,
+            horizon=horizon,
+            metadata=meta.get("metadata", {}),
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, EpisodeDataset):
+            return NotImplemented
+        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
+        return (
+            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in names)
+            and space_to_json(self.observation_space) == space_to_json(other.observation_space)
+            and space_to_json(self.action_space) == space_to_json(other.action_space)
+            and self.horizon == other.horizon
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"EpisodeDataset(n_episodes={self.n_episodes}, n_transitions={self.n_transitions}, "
+            f"horizon={self.horizon}, observation_space={self.observation_space}, "
+            f"action_space={self.action_space})"
+        )
+
+
+def _as_int(name: str, arr: Any) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or inf")
+        if not np.all(arr == np.round(arr)):
+            raise ValueError(f"{name} must hold integers")
+    elif arr.dtype.kind not in "iub":
+        raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+    return arr.astype(np.int64)
+
+
+def _as_float(name: str, arr: Any) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "iubf":
+        raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Concatenate ``arange(s, s + l)`` for each pair, vectorized."""
+    total = int(lengths.sum())
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    return np.arange(total) + offsets
+
+
+def _env_horizon(env: gym.Env) -> int | None:
+    horizon = getattr(env.unwrapped, "horizon", None)
+    if horizon is None and env.spec is not None:
+        horizon = env.spec.max_episode_steps
+    return None if horizon is None else int(horizon)
+
+
+def _sample_action(policy: Any, obs: Any, t: int, rng: np.random.Generator, n_actions: int) -> int:
+    if callable(getattr(policy, "action_probs", None)):
+        p = np.asarray(policy.action_probs(obs, t), dtype=np.float64)
+        if p.shape != (n_actions,):
+            raise ValueError(f"policy.action_probs must return shape ({n_actions},), got {p.shape}")
+        return int(min(np.searchsorted(np.cumsum(p), rng.random(), side="right"), n_actions - 1))
+    if callable(getattr(policy, "predict", None)):  # SB3 models and other PolicyPredictors
+        action, _ = policy.predict(obs, deterministic=False)
+        return int(np.asarray(action).reshape(-1)[0])
+    raise TypeError("policy must have action_probs(obs, t) or an SB3-style predict(obs)")
+
+
+def collect(
+    env: gym.Env | str,
+    policy: Any,
+    n_episodes: int,
+    seed: int | None = 0,
+    *,
+    max_steps: int | None = None,
+) -> EpisodeDataset:
+    """Roll a behaviour policy out in an env and return the episodes.
+
+    The first ``reset`` is seeded and later episodes continue the env's generator, as
+    Gymnasium intends; actions are drawn from a separate generator derived from the same
+    ``seed``, so one seed fixes the whole dataset.
+
+    Args:
+        env: An env (Discrete actions) or a registered env id.
+        policy: The behaviour policy ``pi_0``: an object with ``action_probs(obs, t)``
+            (preferred; sampled with our generator) or an SB3-style ``predict``.
+        n_episodes: Number of episodes, >= 1.
+        seed: Seed for the env and the action draws.
+        max_steps: Safety cap on an episode's length; defaults to the env's horizon.
+
+    Returns:
+        An :class:`EpisodeDataset`.
+
+    Raises:
+        ValueError: if ``n_episodes < 1`` or the env has no known horizon and no
+            ``max_steps`` is given.
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> from agents import collect
+        >>> env = gym.make("sltd/Synthetic-v0")
+        >>> data = collect(env, env.unwrapped.expert_policy, n_episodes=5, seed=0)
+        >>> data.n_episodes, data.n_transitions
+        (5, 75)
+    """
+    if isinstance(env, str):
+        env = gym.make(env)
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
+    if not isinstance(env.action_space, spaces.Discrete):
+        raise TypeError(f"collect needs a Discrete action space, got {type(env.action_space).__name__}")
+    horizon = _env_horizon(env)
+    cap = max_steps if max_steps is not None else horizon
+    if cap is None:
+        raise ValueError("the env has no horizon or max_episode_steps; pass max_steps=")
+    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
+    rng = np.random.default_rng(act_seq)
+    n_actions, start = int(env.action_space.n), int(env.action_space.start)
+    obs_rows, acts, rews, ts, terms, truncs, lengths = [], [], [], [], [], [], []
+    for ep in range(n_episodes):
+        obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
+        t = int(info.get("t", 0))
+        obs_rows.append(obs)
+        length = 0
+        while True:
+            a = start + _sample_action(policy, obs, t, rng, n_actions)
+            obs, r, terminated, truncated, info = env.step(a)
+            acts.append(a)
+            rews.append(float(r))
+            ts.append(t)
+            length += 1
+            t = int(info["t"]) if "t" in info else t + 1
+            truncated = bool(truncated) or (length >= cap and not terminated)
+            terms.append(bool(terminated))
+            truncs.append(truncated)
+            obs_rows.append(obs)
+            if terminated or truncated:
+                break
+        lengths.append(length)
+    spec_id = env.spec.id if env.spec is not None else None
+    return EpisodeDataset(
+        observations=np.asarray(obs_rows),
+        actions=np.asarray(acts),
+        rewards=np.asarray(rews),
+        timesteps=np.asarray(ts),
+        terminations=np.asarray(terms),
+        truncations=np.asarray(truncs),
+        episode_lengths=np.asarray(lengths),
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        horizon=horizon if horizon is not None else cap,
+        metadata={
+            "env_id": spec_id,
+            "policy": getattr(policy, "name", type(policy).__name__),
+            "seed": None if seed is None else int(seed),
+            "n_episodes": int(n_episodes),
+        },
+    )

@@ -1,0 +1,38 @@
+"""Registered Gymnasium environments whose dynamics drift within an episode.
+
+Importing this package registers every env under the ``sltd/`` namespace::
+
+    import gymnasium as gym
+    import sltd_envs
+
+    env = gym.make("sltd/Synthetic-v0")
+"""
+
+from __future__ import annotations
+
+from gymnasium.envs.registration import register, registry
+
+from sltd_envs.core import Policy, TabularPolicy
+
+__version__ = "0.1.0"
+
+#: Every env id this package registers, in registration order.
+ENV_IDS: list[str] = []
+
+
+def _register(env_id: str, **kwargs) -> None:
+    # Re-importing (importlib.reload, "pkg:ns/Name" lookups) must not warn or replace.
+    if env_id not in registry:
+        register(id=env_id, **kwargs)
+    if env_id not in ENV_IDS:
+        ENV_IDS.append(env_id)
+
+
+# --- tabular ---------------------------------------------------------------
+_register(
+    "sltd/Synthetic-v0",
+    entry_point="sltd_envs.synthetic.env:SyntheticEnv",
+    max_episode_steps=15,
+)
+
+__all__ = ["ENV_IDS", "Policy", "TabularPolicy", "__version__"]

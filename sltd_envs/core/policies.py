@@ -1,0 +1,126 @@
+"""Policy objects shared by every env: the protocol and the tabular implementation.
+
+Every env ships a *target* (ML) and an *expert* (clinician) policy. A policy is any
+object with ``action_probs(obs, t) -> ndarray (A,)``; tabular policies also carry
+``.table`` of shape (T, S, A). They additionally speak stable-baselines3's
+``predict(observation, state, episode_start, deterministic)`` protocol, using the
+recurrent ``state`` slot to carry the step index, so SB3's ``evaluate_policy`` can run
+them and SB3 models can stand where our policies stand.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from sltd_envs.core.tabular import validate_policy_table
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What agents, wrappers and evaluation need from a policy."""
+
+    n_actions: int
+
+    def action_probs(self, obs: Any, t: int) -> np.ndarray:
+        """Action probabilities, shape (A,), for observation ``obs`` at step ``t``."""
+        ...
+
+
+class TabularPolicy:
+    """A time-indexed stochastic policy over a discrete state space.
+
+    Args:
+        table: Probabilities ``pi[t, s, a]`` of shape (T, S, A); rows sum to one.
+        name: Short name used in reprs and saved metadata.
+
+    Example:
+        >>> import numpy as np
+        >>> pi = TabularPolicy(np.full((3, 2, 2), 0.5), name="uniform")
+        >>> pi.action_probs(1, t=0)
+        array([0.5, 0.5])
+    """
+
+    def __init__(self, table: np.ndarray, name: str = "policy") -> None:
+        table = validate_policy_table(table, name)
+        table.setflags(write=False)  # shared by envs and agents; nobody may mutate it
+        self.table = table
+        self.name = name
+
+    @property
+    def horizon(self) -> int:
+        """Number of decision steps T."""
+        return self.table.shape[0]
+
+    @property
+    def n_states(self) -> int:
+        """Number of discrete states S."""
+        return self.table.shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return self.table.shape[2]
+
+    def _index(self, obs: Any, t: int) -> tuple[int, int]:
+        s, t = int(obs), int(t)
+        if not 0 <= t < self.horizon:
+            raise ValueError(f"step t={t} is outside the policy horizon [0, {self.horizon})")
+        if not 0 <= s < self.n_states:
+            raise ValueError(f"state {s} is outside [0, {self.n_states})")
+        return s, t
+
+    def action_probs(self, obs: Any, t: int) -> np.ndarray:
+        """Return ``pi[t, obs, :]`` (a read-only view)."""
+        s, t = self._index(obs, t)
+        return self.table[t, s]
+
+    def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
+        """Draw one action for ``obs`` at step ``t`` with the caller's generator."""
+        p = self.action_probs(obs, t)
+        return int(min(np.searchsorted(np.cumsum(p), rng.random(), side="right"), len(p) - 1))
+
+    def greedy(self, obs: Any, t: int) -> int:
+        """The most probable action (ties go to the lowest index)."""
+        return int(np.argmax(self.action_probs(obs, t)))
+
+    def predict(
+        self,
+        observation: Any,
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's ``PolicyPredictor`` protocol for a batch of observations.
+
+        The step index travels in ``state``: pass back the returned state on the next
+        call, as SB3 does for recurrent policies; ``episode_start`` resets it to 0.
+
+        Args:
+            observation: Batch of discrete observations, shape (n,), or a scalar.
+            state: Step indices from the previous call, or ``None`` at the start.
+            episode_start: Boolean mask of sub-envs that just started an episode.
+            deterministic: Take the most probable action instead of sampling.
+            rng: Generator for sampling; a fresh unseeded one is *not* created
+                silently, so a stochastic call without ``rng`` raises.
+
+        Returns:
+            ``(actions, next_state)``.
+        """
+        obs = np.atleast_1d(np.asarray(observation)).astype(np.int64)
+        t = np.zeros(obs.shape[0], dtype=np.int64) if state is None else np.asarray(state).copy()
+        if episode_start is not None:
+            t[np.asarray(episode_start, dtype=bool)] = 0
+        if deterministic:
+            actions = np.array([self.greedy(o, k) for o, k in zip(obs, t, strict=True)])
+        else:
+            if rng is None:
+                raise ValueError("stochastic predict needs a seeded rng (or deterministic=True)")
+            actions = np.array([self.sample(o, k, rng) for o, k in zip(obs, t, strict=True)])
+        return actions, np.minimum(t + 1, self.horizon - 1)
+
+    def __repr__(self) -> str:
+        T, S, A = self.table.shape
+        return f"TabularPolicy(name={self.name!r}, T={T}, S={S}, A={A})"

@@ -1,0 +1,5 @@
+"""Wrappers for sequential learning-to-defer, grouped by kind."""
+
+from sltd_wrappers.deferral import DeferralWrapper
+
+__all__ = ["DeferralWrapper"]

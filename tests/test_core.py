@@ -1,0 +1,110 @@
+"""Shared tabular helpers and policies against plain-loop oracles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sltd_envs.core.policies import Policy, TabularPolicy
+from sltd_envs.core.tabular import (
+    mixture_table,
+    policy_q_values,
+    state_occupancy,
+    validate_model,
+    validate_policy_table,
+)
+
+
+def random_model(rng, T=4, S=5, A=3):
+    P = rng.dirichlet(np.ones(S), size=(T, S, A))
+    R = rng.normal(size=(T, S, A))
+    pi = rng.dirichlet(np.ones(A), size=(T, S))
+    return P, R, pi
+
+
+def loop_value(P, R, pi):
+    """V_t(s) written exactly as the Bellman equations read, with explicit loops."""
+    T, S, A, _ = P.shape
+    V = np.zeros((T + 1, S))
+    for t in reversed(range(T)):
+        for s in range(S):
+            for a in range(A):
+                q = R[t, s, a] + sum(P[t, s, a, x] * V[t + 1, x] for x in range(S))
+                V[t, s] += pi[t, s, a] * q
+    return V
+
+
+def test_policy_values_match_loop_and_occupancy():
+    rng = np.random.default_rng(0)
+    P, R, pi = random_model(rng)
+    Q, V = policy_q_values(P, R, pi)
+    np.testing.assert_allclose(V, loop_value(P, R, pi), atol=1e-12)
+    # Value = sum over t of the expected reward under the forward occupancy.
+    d = state_occupancy(P, pi, np.eye(5)[2])
+    assert V[0, 2] == pytest.approx(np.einsum("ts,tsa,tsa->", d[:-1], pi, R))
+    np.testing.assert_allclose(d.sum(axis=1), 1.0)
+
+
+def test_mixture_table():
+    rng = np.random.default_rng(1)
+    _, _, a = random_model(rng)
+    _, _, b = random_model(rng)
+    g = rng.random((4, 5)) > 0.5
+    mix = mixture_table(a, b, g)
+    np.testing.assert_array_equal(mix[g], b[g])
+    np.testing.assert_array_equal(mix[~g], a[~g])
+    with pytest.raises(ValueError, match="defer must have shape"):
+        mixture_table(a, b, g[:, :2])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        mixture_table(a, b, np.full((4, 5), 2.0))
+
+
+def test_validation_errors():
+    rng = np.random.default_rng(2)
+    P, R, pi = random_model(rng)
+    validate_model(P, R)
+    with pytest.raises(ValueError, match="shape"):
+        validate_model(P[..., :2], R)
+    bad = P.copy()
+    bad[0, 0, 0, 0] += 0.5
+    with pytest.raises(ValueError, match="sum to 1"):
+        validate_model(bad, R)
+    bad = P.copy()
+    bad[0, 0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        validate_model(bad, R)
+    with pytest.raises(ValueError, match="sum to 1"):
+        validate_policy_table(pi * 2)
+    with pytest.raises(ValueError, match="shape"):
+        validate_policy_table(pi[0])
+
+
+def test_tabular_policy():
+    rng = np.random.default_rng(3)
+    table = rng.dirichlet(np.ones(3), size=(4, 5))
+    pol = TabularPolicy(table, name="p")
+    assert isinstance(pol, Policy)
+    assert (pol.horizon, pol.n_states, pol.n_actions) == (4, 5, 3)
+    np.testing.assert_array_equal(pol.action_probs(2, 1), table[1, 2])
+    with pytest.raises(ValueError, match="read-only"):
+        pol.table[0, 0, 0] = 1.0
+    with pytest.raises(ValueError, match="outside the policy horizon"):
+        pol.action_probs(0, 4)
+    with pytest.raises(ValueError, match="state 5"):
+        pol.action_probs(5, 0)
+    draws = np.array([pol.sample(1, 0, rng) for _ in range(6000)])
+    np.testing.assert_allclose(np.bincount(draws, minlength=3) / 6000, table[0, 1], atol=0.03)
+
+
+def test_predict_protocol_tracks_step():
+    table = np.zeros((3, 2, 2))
+    table[0, :, 0] = table[1, :, 1] = table[2, :, 0] = 1.0
+    pol = TabularPolicy(table)
+    acts, state = pol.predict(np.array([0, 1]), deterministic=True)
+    assert acts.tolist() == [0, 0] and state.tolist() == [1, 1]
+    acts, state = pol.predict(np.array([0, 1]), state=state, episode_start=np.array([False, True]), deterministic=True)
+    assert acts.tolist() == [1, 0] and state.tolist() == [2, 1]
+    with pytest.raises(ValueError, match="rng"):
+        pol.predict(np.array([0]))
+    acts, _ = pol.predict(np.array([0]), rng=np.random.default_rng(0))
+    assert acts.tolist() == [0]

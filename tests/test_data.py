@@ -1,0 +1,225 @@
+"""EpisodeDataset and collect: layout, determinism, files and every bad input."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from agents import DATASET_FORMAT_VERSION, EpisodeDataset, collect
+from agents._io import METADATA_KEY
+from tests.conftest import ENV_IDS
+
+
+class ContinuousToy(gym.Env):
+    """A 2-d continuous-observation env with early termination, for layout tests."""
+
+    def __init__(self):
+        self.observation_space = spaces.Box(-10.0, 10.0, shape=(2,), dtype=np.float64)
+        self.action_space = spaces.Discrete(3)
+        self.horizon = 6
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._t = 0
+        self._x = self.np_random.normal(size=2)
+        return self._x.copy(), {"t": 0}
+
+    def step(self, action):
+        self._x = np.clip(self._x + (action - 1) + self.np_random.normal(size=2), -10, 10)
+        self._t += 1
+        terminated = bool(self._x[0] > 2.0)
+        return self._x.copy(), float(-abs(self._x[0])), terminated, False, {"t": self._t}
+
+
+class Uniform:
+    name = "uniform"
+
+    def __init__(self, n):
+        self.n_actions = n
+
+    def action_probs(self, obs, t):
+        return np.full(self.n_actions, 1.0 / self.n_actions)
+
+
+@pytest.fixture
+def synthetic_data():
+    env = gym.make("sltd/Synthetic-v0")
+    return collect(env, env.unwrapped.expert_policy, n_episodes=20, seed=0)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_collect_layout(env_id):
+    env = gym.make(env_id)
+    data = collect(env, env.unwrapped.expert_policy, n_episodes=4, seed=1)
+    assert data.n_episodes == 4
+    assert data.observations.shape[0] == data.n_transitions + 4  # T + 1 rows per episode
+    for ep in data:
+        assert len(ep.observations) == len(ep) + 1
+        np.testing.assert_array_equal(ep.timesteps, np.arange(len(ep)))
+        assert ep.terminations[-1] or ep.truncations[-1]
+    assert data.metadata["env_id"] == env_id and data.metadata["seed"] == 1
+
+
+def test_collect_is_deterministic_and_seed_sensitive():
+    env = gym.make("sltd/Synthetic-v0")
+    pol = env.unwrapped.expert_policy
+    a = collect(env, pol, 10, seed=5)
+    b = collect(gym.make("sltd/Synthetic-v0"), pol, 10, seed=5)
+    c = collect(env, pol, 10, seed=6)
+    assert a == b
+    assert a != c
+
+
+def test_collect_continuous_and_ragged_episodes():
+    data = collect(ContinuousToy(), Uniform(3), n_episodes=30, seed=0)
+    assert data.observations.dtype == np.float64 and data.observations.shape[1:] == (2,)
+    assert len(set(data.episode_lengths.tolist())) > 1, "early termination gives ragged lengths"
+    assert np.all(data.episode_lengths <= 6)
+    tr = data.transitions()
+    assert tr["obs"].shape == (data.n_transitions, 2)
+    # next_obs of one step is obs of the next step within an episode.
+    ep0 = data.episode(0)
+    np.testing.assert_array_equal(tr["next_obs"][: len(ep0)], ep0.observations[1:])
+
+
+def test_transitions_match_episodes(synthetic_data):
+    tr = synthetic_data.transitions()
+    rows = [
+        (t, s, a, s2)
+        for ep in synthetic_data
+        for t, s, a, s2 in zip(ep.timesteps, ep.observations[:-1], ep.actions, ep.observations[1:], strict=True)
+    ]
+    flat = list(zip(tr["t"], tr["obs"], tr["action"], tr["next_obs"], strict=True))
+    assert rows == flat
+
+
+def test_select_and_bootstrap(synthetic_data):
+    sub = synthetic_data.select(np.array([3, 3, 0]))
+    assert sub.n_episodes == 3
+    np.testing.assert_array_equal(sub.episode(0).observations, synthetic_data.episode(3).observations)
+    np.testing.assert_array_equal(sub.episode(2).actions, synthetic_data.episode(0).actions)
+    boot = synthetic_data.bootstrap(np.random.default_rng(0))
+    assert boot.n_episodes == synthetic_data.n_episodes
+    assert boot == synthetic_data.bootstrap(np.random.default_rng(0))
+
+
+def test_episode_views_are_read_only(synthetic_data):
+    ep = synthetic_data.episode(0)
+    with pytest.raises(ValueError, match="read-only"):
+        ep.actions[0] = 1
+
+
+@pytest.mark.parametrize("make", ["synthetic", "continuous"])
+def test_save_load_round_trip(tmp_path, make, synthetic_data):
+    data = synthetic_data if make == "synthetic" else collect(ContinuousToy(), Uniform(3), 5, seed=2)
+    path = data.save(tmp_path / "d")
+    assert path.suffix == ".npz"
+    loaded = EpisodeDataset.load(path)
+    assert loaded == data
+    assert loaded.metadata == data.metadata
+    assert EpisodeDataset.load(tmp_path / "d") == data  # the suffix may be omitted
+    with zipfile.ZipFile(path) as zf:  # no pickled members
+        assert all(not name.endswith(".pkl") for name in zf.namelist())
+    with np.load(path, allow_pickle=False) as npz:
+        meta = json.loads(str(npz[METADATA_KEY]))
+    assert meta["format_version"] == DATASET_FORMAT_VERSION
+
+
+def _rewrite(path, **changes):
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    meta = json.loads(str(arrays[METADATA_KEY]))
+    for key, value in changes.items():
+        if key == "meta":
+            meta.update(value)
+        elif value is None:
+            arrays.pop(key)
+        else:
+            arrays[key] = value
+    arrays[METADATA_KEY] = np.array(json.dumps(meta))
+    np.savez(path, **arrays)
+
+
+def test_load_rejects_corrupt_files(tmp_path, synthetic_data):
+    path = synthetic_data.save(tmp_path / "d.npz")
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="corrupt"):
+        EpisodeDataset.load(path)
+    path.write_bytes(b"not a zip at all")
+    with pytest.raises(ValueError, match="corrupt"):
+        EpisodeDataset.load(path)
+    with pytest.raises(FileNotFoundError):
+        EpisodeDataset.load(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"meta": {"format_version": 999}}, "format version"),
+        ({"meta": {"kind": "something else"}}, "not a sltd.EpisodeDataset"),
+        ({"actions": None}, "missing arrays"),
+        ({"rewards": "nan"}, "NaN"),
+        ({"observations": "out"}, "states out of range"),
+        ({"actions": "out"}, "actions out of range"),
+        ({"timesteps": "out"}, "timesteps out of range"),
+        ({"observations": "ragged"}, "ragged"),
+        ({"rewards": "ragged"}, "ragged"),
+    ],
+)
+def test_load_rejects_bad_content(tmp_path, synthetic_data, change, match):
+    path = synthetic_data.save(tmp_path / "d.npz")
+    key, value = next(iter(change.items()))
+    if isinstance(value, str):
+        arr = getattr(synthetic_data, key).copy()
+        if value == "nan":
+            arr[3] = np.nan
+        elif value == "out":
+            arr[2] = 99
+        elif value == "ragged":
+            arr = arr[:-1]
+        value = arr
+    _rewrite(path, **{key: value})
+    with pytest.raises(ValueError, match=match):
+        EpisodeDataset.load(path)
+
+
+def test_constructor_rejects_bad_input(synthetic_data):
+    fields = {
+        n: getattr(synthetic_data, n)
+        for n in ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
+    }
+    common = {"observation_space": spaces.Discrete(8), "action_space": spaces.Discrete(2), "horizon": 15}
+    obs = fields["observations"].astype(float)
+    obs[0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        EpisodeDataset(**{**fields, "observations": obs}, **common)
+    with pytest.raises(ValueError, match="episode_lengths"):
+        EpisodeDataset(**{**fields, "episode_lengths": np.array([0, 300])}, **common)
+    with pytest.raises(TypeError, match="Discrete"):
+        EpisodeDataset(**fields, **{**common, "action_space": spaces.Box(0, 1, shape=(1,))})
+    with pytest.raises(ValueError, match="horizon"):
+        EpisodeDataset(**fields, **{**common, "horizon": 0})
+
+
+def test_collect_rejects_bad_input():
+    env = gym.make("sltd/Synthetic-v0")
+    with pytest.raises(ValueError, match="n_episodes"):
+        collect(env, env.unwrapped.expert_policy, 0, seed=0)
+    with pytest.raises(TypeError, match="action_probs"):
+        collect(env, object(), 1, seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        collect(env, Uniform(3), 1, seed=0)
+    with pytest.raises(TypeError, match="Discrete action space"):
+        collect(gym.make("Pendulum-v1"), Uniform(1), 1, seed=0)
+
+
+def test_collect_accepts_env_id():
+    env = gym.make("sltd/Synthetic-v0")
+    data = collect("sltd/Synthetic-v0", env.unwrapped.target_policy, 3, seed=0)
+    assert data.metadata["policy"] == "target"

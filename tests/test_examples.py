@@ -1,0 +1,39 @@
+"""Every example runs, with a tiny budget, as a user would run it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
+TINY_ARGS = {"synthetic_quickstart.py": ["--episodes", "3"]}
+
+
+@pytest.mark.parametrize("script", EXAMPLES, ids=lambda p: p.name)
+def test_example_runs(script, tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(script), *TINY_ARGS.get(script.name, [])],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip()
+
+
+def test_quickstart_prints_exact_values():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import synthetic_quickstart
+    finally:
+        sys.path.pop(0)
+    values = synthetic_quickstart.main(["--episodes", "2"])
+    assert values["target"] == pytest.approx(-1.796, abs=1e-3)
+    assert values["expert"] == pytest.approx(5.524, abs=1e-3)
+    assert values["defer in 2,3,4"] > values["expert"] > values["target"]
