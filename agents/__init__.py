@@ -1,5 +1,23 @@
 """Offline deferral agents, batch data and evaluation for sequential learning-to-defer."""
 
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
+from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
+from agents.evaluation import EvalResult, evaluate, exact_value
+from agents.sltd import SLTD
 
-__all__ = ["DATASET_FORMAT_VERSION", "Episode", "EpisodeDataset", "collect"]
+__all__ = [
+    "DATASET_FORMAT_VERSION",
+    "POLICY_FORMAT_VERSION",
+    "SLTD",
+    "DeferralPolicy",
+    "Episode",
+    "EpisodeDataset",
+    "EvalResult",
+    "collect",
+    "evaluate",
+    "exact_value",
+]
+
+from agents.uncertainty import UncertaintyDecomposition, decompose_uncertainty  # noqa: E402
+
+__all__ += ["UncertaintyDecomposition", "decompose_uncertainty"]

@@ -34,6 +34,6 @@ def test_quickstart_prints_exact_values():
     finally:
         sys.path.pop(0)
     values = synthetic_quickstart.main(["--episodes", "2"])
-    assert values["target"] == pytest.approx(-1.796, abs=1e-3)
-    assert values["expert"] == pytest.approx(5.524, abs=1e-3)
+    assert values["target"] == pytest.approx(-1.793, abs=1e-3)
+    assert values["expert"] == pytest.approx(5.495, abs=1e-3)
     assert values["defer in 2,3,4"] > values["expert"] > values["target"]

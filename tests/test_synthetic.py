@@ -77,9 +77,9 @@ def test_target_and_expert_tables():
 
 def test_exact_values_match_docstring_and_paper():
     v = model.exact_values()
-    assert v["target"] == pytest.approx(-1.796, abs=5e-4)
-    assert v["expert"] == pytest.approx(5.524, abs=5e-4)
-    assert v["defer_in_risky"] == pytest.approx(9.128, abs=5e-4)
+    assert v["target"] == pytest.approx(-1.793, abs=5e-4)
+    assert v["expert"] == pytest.approx(5.495, abs=5e-4)
+    assert v["defer_in_risky"] == pytest.approx(9.003, abs=5e-4)
     # Near the paper's Table value_results (target -1.80 ± 0.071, expert 5.485 ± 0.035).
     assert abs(v["target"] - -1.80) < 0.1 and abs(v["expert"] - 5.485) < 0.1
     # Neither dominates; deferring in the risky states beats both.
@@ -122,8 +122,8 @@ def test_sampled_transitions_match_true_model(env, true_model):
     stat, dof, p_value = pooled_chi_square(counts, P)
     assert dof > 100
     assert p_value > 1e-3, f"chi2={stat:.1f} on {dof} dof"
-    # Power check: the same counts reject a model whose risky-state falls are off by 0.12.
-    P_wrong = model.transition_model(replace(SyntheticParams(), risky_unsafe_fall=0.24))[0]
+    # Power check: the same counts reject a model whose risky-state falls are off by 0.12 (0.40 instead of 0.517).
+    P_wrong = model.transition_model(replace(SyntheticParams(), risky_unsafe_fall=0.40))[0]
     assert pooled_chi_square(counts, P_wrong)[2] < 1e-6
 
 

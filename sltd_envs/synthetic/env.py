@@ -63,17 +63,18 @@ class SyntheticEnv(gym.Env):
 
     Inside the window `5 <= t <= 12` the safe action in 2, 3, 4 flips from a0 to a1, and
     the chance of falling into 6 grows linearly over the window for both actions (from
-    0.10 to 0.30 under the safe action and from 0.35 to 0.60 under the unsafe one;
-    outside the window it is 0.05 and 0.36). The true model is
+    0.05 to 0.15 under the safe action and from 0.08 to 0.60 under the unsafe one, so
+    the choice matters little at the flip and more and more later; outside the window
+    it is 0.05 and 0.517). The true model is
     `env.unwrapped.transition_model()`.
 
     ## Exact values (true dynamics, from state 0)
 
     | policy | value |
     |---|---|
-    | target | -1.796 (paper: -1.80) |
-    | expert | 5.524 (paper: 5.485) |
-    | defer in 2, 3, 4 at every step | 9.128 |
+    | target | -1.793 (paper: -1.80) |
+    | expert | 5.495 (paper: 5.485) |
+    | defer in 2, 3, 4 at every step | 9.003 (the optimal deferral rule at c = 0) |
 
     `sltd_envs.synthetic.model.exact_values()` recomputes them.
 

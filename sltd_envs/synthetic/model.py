@@ -72,16 +72,16 @@ class SyntheticParams:
 
     window: tuple[int, int] = (5, 12)
     risky_safe_fall: float = 0.05
-    risky_unsafe_fall: float = 0.36
-    window_safe_fall: tuple[float, float] = (0.10, 0.30)
-    window_unsafe_fall: tuple[float, float] = (0.35, 0.60)
+    risky_unsafe_fall: float = 0.517
+    window_safe_fall: tuple[float, float] = (0.05, 0.15)
+    window_unsafe_fall: tuple[float, float] = (0.08, 0.60)
     corridor_fall: float = 0.30
     stall: float = 0.10
     trap_escape: tuple[float, float] = (0.50, 0.20)
     target_window_a0: float = 0.85
     target_sensible: float = 1.0
-    expert_risky_safe: float = 0.70
-    expert_careless: float = 0.175
+    expert_risky_safe: float = 0.684
+    expert_careless: float = 0.189
 
     def in_window(self, t: np.ndarray | int) -> np.ndarray:
         """Boolean mask of the steps inside the flipped regime."""

@@ -1,0 +1,167 @@
+"""Evaluate a composed policy: Monte-Carlo in the env, or exactly on a tabular model.
+
+The composed policy acts with the target unless ``g(s, t)`` says defer, in which case
+the expert acts. Values are the env's own returns, never cost-penalized (as in the
+paper); the deferral frequency is the fraction of all steps that were deferred.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from agents.deferral import DeferralPolicy
+from sltd_envs.core.tabular import mixture_table, policy_q_values, state_occupancy, validate_model
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Value and deferral statistics of a composed policy.
+
+    Attributes:
+        value_mean: Mean (or exact) return from the start state.
+        value_se2: Two standard errors of ``value_mean`` (0 for exact figures).
+        defer_frequency: Fraction of steps deferred.
+        n_episodes: Episodes rolled out (0 for exact figures).
+        first_deferral: Mean step of the first deferral over episodes that defer at all
+            (``None`` when none does); a measure of how pre-emptive a rule is.
+        returns: Per-episode returns (empty for exact figures).
+    """
+
+    value_mean: float
+    value_se2: float
+    defer_frequency: float
+    n_episodes: int = 0
+    first_deferral: float | None = None
+    returns: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+
+    def __str__(self) -> str:
+        return f"{self.value_mean:.3f} ± {self.value_se2:.3f} (defer {self.defer_frequency:.3f})"
+
+
+def _probs(policy: Any, obs: Any, t: int) -> np.ndarray:
+    p = np.asarray(policy.action_probs(obs, t), dtype=np.float64)
+    return p
+
+
+def evaluate(
+    env: gym.Env | str,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policy: DeferralPolicy,
+    n_episodes: int = 1000,
+    seed: int | None = 0,
+) -> EvalResult:
+    """Roll the composed policy out in the env.
+
+    Args:
+        env: An env or a registered env id.
+        target_policy, expert_policy: Objects with ``action_probs(obs, t)``.
+        deferral_policy: Object with ``defer(obs, t) -> bool``.
+        n_episodes: Episodes to roll out, >= 2 (for a standard error).
+        seed: Seed of the env and of the action draws.
+
+    Returns:
+        An :class:`EvalResult` with the mean return, two standard errors and the
+        fraction of steps deferred.
+    """
+    if isinstance(env, str):
+        env = gym.make(env)
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 2:
+        raise ValueError(f"n_episodes must be an integer >= 2, got {n_episodes!r}")
+    if not callable(getattr(deferral_policy, "defer", None)):
+        raise TypeError("deferral_policy must have a defer(obs, t) method")
+    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
+    rng = np.random.default_rng(act_seq)
+    start = int(env.action_space.start)
+    returns = np.zeros(n_episodes)
+    deferred_steps = total_steps = 0
+    firsts = []
+    for ep in range(n_episodes):
+        obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
+        t = int(info.get("t", 0))
+        first = None
+        done = False
+        while not done:
+            defer = bool(deferral_policy.defer(obs, t))
+            p = _probs(expert_policy if defer else target_policy, obs, t)
+            a = start + min(int(np.searchsorted(np.cumsum(p), rng.random(), side="right")), len(p) - 1)
+            if defer:
+                deferred_steps += 1
+                if first is None:
+                    first = t
+            obs, r, terminated, truncated, info = env.step(a)
+            returns[ep] += float(r)
+            total_steps += 1
+            t = int(info["t"]) if "t" in info else t + 1
+            done = terminated or truncated
+        if first is not None:
+            firsts.append(first)
+    se2 = 2.0 * returns.std(ddof=1) / np.sqrt(n_episodes)
+    return EvalResult(
+        value_mean=float(returns.mean()),
+        value_se2=float(se2),
+        defer_frequency=deferred_steps / total_steps,
+        n_episodes=n_episodes,
+        first_deferral=float(np.mean(firsts)) if firsts else None,
+        returns=returns,
+    )
+
+
+def exact_value(
+    P: np.ndarray,
+    R: np.ndarray,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policy: DeferralPolicy | np.ndarray,
+    initial_state: int | np.ndarray = 0,
+) -> EvalResult:
+    """Exact value and expected deferral frequency of the composed policy (no sampling).
+
+    Args:
+        P: True transitions (T, S, A, S).
+        R: True expected rewards (T, S, A).
+        target_policy, expert_policy: Tabular policies (``.table``) or (T, S, A) arrays.
+        deferral_policy: A :class:`DeferralPolicy` or a (T, S) array of decisions (or
+            deferral probabilities, for a stochastic rule).
+        initial_state: A start state index, or an initial distribution of shape (S,).
+
+    Returns:
+        An :class:`EvalResult` with ``value_se2 = 0``; ``first_deferral`` is the
+        expected first-deferral step among episodes that defer.
+    """
+    from agents.sltd.agent import policy_table  # local: agents.sltd imports this module's package
+
+    P, R = validate_model(P, R)
+    T, S, _ = R.shape
+    tar = policy_table(target_policy, "target_policy")
+    exp = policy_table(expert_policy, "expert_policy")
+    if tar.shape != R.shape or exp.shape != R.shape:
+        raise ValueError(f"policy tables must have shape {R.shape}, got {tar.shape} and {exp.shape}")
+    g = deferral_policy.decisions if isinstance(deferral_policy, DeferralPolicy) else np.asarray(deferral_policy)
+    g = g.astype(np.float64)
+    if g.shape != (T, S):
+        raise ValueError(f"deferral decisions must have shape {(T, S)}, got {g.shape}")
+    if np.ndim(initial_state) == 0:
+        if not 0 <= int(initial_state) < S:
+            raise ValueError(f"initial_state {initial_state} is outside [0, {S})")
+        d0 = np.eye(S)[int(initial_state)]
+    else:
+        d0 = np.asarray(initial_state, dtype=np.float64)
+        if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
+            raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
+    mix = mixture_table(tar, exp, g)
+    _, V = policy_q_values(P, R, mix)
+    occ = state_occupancy(P, mix, d0)[:T]
+    freq = float((occ * g).sum() / T)
+    # First deferral: propagate the mass that has not deferred yet.
+    alive = d0.copy()
+    p_first = np.zeros(T)
+    for t in range(T):
+        p_first[t] = alive @ g[t]
+        alive = np.einsum("s,sa,sax->x", alive * (1 - g[t]), tar[t], P[t])
+    first = float(np.arange(T) @ p_first / p_first.sum()) if p_first.sum() > 0 else None
+    return EvalResult(value_mean=float(d0 @ V[0]), value_se2=0.0, defer_frequency=freq, first_deferral=first)

@@ -1,0 +1,235 @@
+"""Optional numba kernels: fused, multi-threaded, exact posterior sampling.
+
+A diabetes-sized SLTD fit needs about 4e8 gamma variates, which is where the time goes
+(numpy's sampler costs about 25 ns a draw here). These kernels make it fast in three
+ways, none of which changes the distribution sampled:
+
+* **Ziggurat exponentials.** Under the default prior every pseudo-count is an integer,
+  and ``Gamma(m) = E_1 + ... + E_m`` for i.i.d. unit exponentials. Exponentials come from
+  Marsaglia & Tsang's 256-level ziggurat (a table look-up and a compare 99% of the time).
+  Other shapes use Marsaglia & Tsang's gamma method (boosted by ``U^(1/a)`` below 1).
+* **Fusion.** The planner only needs ``E_theta[V(s')] = sum_s' theta(s') V(s')`` for each
+  sampled transition row ``theta ~ Dir(alpha)``, so rows are drawn, normalized and
+  contracted with the next-step values on the fly; ``P`` is never materialized and the
+  memory is O(G·K·S·A) for G value vectors per draw (the whole (c, tau) grid shares one
+  draw).
+* **Threads and counter-based streams.** Sample ``k`` of a step draws from its own
+  splitmix64 stream whose seed is a hash of (fit seed, bootstrap, step, k), so results do
+  not depend on the number of threads or on scheduling, and re-running a step (as the
+  stationary variant does at every step) re-draws the same model exactly.
+
+``tests/test_sltd_sampling.py`` checks these kernels against the exact marginals and
+against the numpy path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is an optional extra ("sltd[fast]"); the numpy path is the fallback.
+    import numba
+    from numba import njit, prange
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only without numba
+    HAVE_NUMBA = False
+
+
+def _exp_ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tables of Marsaglia & Tsang (2000) for the unit exponential, 256 levels, 53-bit."""
+    m = 2.0**53
+    de = 7.697117470131487
+    te = de
+    ve = 3.949659822581572e-3
+    ke = np.zeros(256, np.uint64)
+    we = np.zeros(256)
+    fe = np.zeros(256)
+    q = ve / math.exp(-de)
+    ke[0] = np.uint64((de / q) * m)
+    we[0] = q / m
+    we[255] = de / m
+    fe[0] = 1.0
+    fe[255] = math.exp(-de)
+    for i in range(254, 0, -1):
+        de = -math.log(ve / de + math.exp(-de))
+        ke[i + 1] = np.uint64((de / te) * m)
+        te = de
+        fe[i] = math.exp(-de)
+        we[i] = de / m
+    return ke, we, fe
+
+
+KE, WE, FE = _exp_ziggurat_tables()
+_ZIG_R = 7.697117470131487  #: start of the exponential ziggurat's tail
+
+if HAVE_NUMBA:
+    _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+    _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+    _MIX2 = np.uint64(0x94D049BB133111EB)
+    _TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+
+    @njit(inline="always", cache=True)
+    def _next(state):
+        state = state + _GOLDEN
+        z = state
+        z = (z ^ (z >> np.uint64(30))) * _MIX1
+        z = (z ^ (z >> np.uint64(27))) * _MIX2
+        return state, z ^ (z >> np.uint64(31))
+
+    @njit(inline="always", cache=True)
+    def _uniform(state):
+        state, z = _next(state)
+        return state, (z >> np.uint64(11)) * _TO_UNIT  # in [0, 1)
+
+    @njit(inline="always", cache=True)
+    def _exponential(state, ke, we, fe):
+        while True:
+            state, z = _next(state)
+            iz = z & np.uint64(255)  # low bits pick the layer, high bits the abscissa
+            jz = z >> np.uint64(11)
+            if jz < ke[iz]:
+                return state, jz * we[iz]
+            if iz == 0:
+                state, u = _uniform(state)
+                return state, _ZIG_R - math.log(1.0 - u)
+            x = jz * we[iz]
+            state, u = _uniform(state)
+            if fe[iz] + u * (fe[iz - 1] - fe[iz]) < math.exp(-x):
+                return state, x
+
+    @njit(inline="always", cache=True)
+    def _normal(state):
+        # Box-Muller; only the gamma fallback (non-integer or large shapes) needs normals.
+        state, u1 = _uniform(state)
+        state, u2 = _uniform(state)
+        return state, math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2)
+
+    @njit(cache=True)
+    def _gamma_mt(state, a):
+        # Marsaglia & Tsang (2000), valid for a >= 1.
+        d = a - 1.0 / 3.0
+        c = 1.0 / math.sqrt(9.0 * d)
+        while True:
+            state, x = _normal(state)
+            v = 1.0 + c * x
+            if v <= 0.0:
+                continue
+            v = v * v * v
+            state, u = _uniform(state)
+            if u < 1.0 - 0.0331 * x * x * x * x:
+                return state, d * v
+            if math.log(u) < 0.5 * x * x + d * (1.0 - v + math.log(v)):
+                return state, d * v
+
+    @njit(inline="always", cache=True)
+    def _gamma(state, a, ke, we, fe):
+        m = int(a)
+        if m == a and m <= 16:  # integer shape: a sum of m exponentials
+            g = 0.0
+            for _ in range(m):
+                state, e = _exponential(state, ke, we, fe)
+                g += e
+            return state, g
+        if a >= 1.0:
+            return _gamma_mt(state, a)
+        state, g = _gamma_mt(state, a + 1.0)
+        state, u = _uniform(state)
+        return state, g * (1.0 - u) ** (1.0 / a)
+
+    @njit(cache=True)
+    def stream_seeds(base, b, t, n):
+        """Seeds of ``n`` independent streams for (bootstrap ``b``, step tag ``t``)."""
+        out = np.empty(n, np.uint64)
+        st = np.uint64(base) ^ (np.uint64(b + 1) * np.uint64(0xD1B54A32D192ED03))
+        st, z = _next(st)
+        st = z ^ (np.uint64(t + 7) * np.uint64(0xABC98388FB8FAC03))
+        st, z = _next(st)
+        for k in range(n):
+            s2, z2 = _next(z ^ (np.uint64(k + 1) * _MIX2))
+            out[k] = z2
+        return out
+
+    @njit(parallel=True, cache=True)
+    def dirichlet_expectations(alpha, values, seeds, out, ke, we, fe):
+        """``out[g, k, s, a] = sum_j theta_k(j | s, a) * values[g, k, j]``, ``theta ~ Dir(alpha[s, a])``."""
+        n_grid, n_k, n_next = values.shape
+        n_s, n_a = alpha.shape[0], alpha.shape[1]
+        for k in prange(n_k):
+            st = seeds[k]
+            acc = np.empty(n_grid)
+            for s in range(n_s):
+                for a in range(n_a):
+                    tot = 0.0
+                    while tot == 0.0:  # all-underflow is possible only for tiny shapes
+                        tot = 0.0
+                        acc[:] = 0.0
+                        for j in range(n_next):
+                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                            tot += g
+                            for q in range(n_grid):
+                                acc[q] += g * values[q, k, j]
+                    for q in range(n_grid):
+                        out[q, k, s, a] = acc[q] / tot
+
+    @njit(parallel=True, cache=True)
+    def dirichlet_rows(alpha, seeds, out, ke, we, fe):
+        """Materialized rows ``out[k, s, a, :] ~ Dir(alpha[s, a])`` from the same streams."""
+        n_k = out.shape[0]
+        n_s, n_a, n_next = alpha.shape
+        for k in prange(n_k):
+            st = seeds[k]
+            for s in range(n_s):
+                for a in range(n_a):
+                    tot = 0.0
+                    while tot == 0.0:
+                        tot = 0.0
+                        for j in range(n_next):
+                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                            out[k, s, a, j] = g
+                            tot += g
+                    for j in range(n_next):
+                        out[k, s, a, j] /= tot
+
+    @njit(parallel=True, cache=True)
+    def normal_gamma_means(mu, kappa, shape, rate, seeds, out):
+        """``out[k, s, a] = mu_k`` with ``tau ~ Gamma(shape, rate)``, ``mu_k ~ N(mu, 1 / (kappa tau))``."""
+        n_k = out.shape[0]
+        n_s, n_a = mu.shape
+        for k in prange(n_k):
+            st = seeds[k]
+            for s in range(n_s):
+                for a in range(n_a):
+                    a_ = shape[s, a]
+                    if a_ >= 1.0:
+                        st, g = _gamma_mt(st, a_)
+                    else:
+                        st, g = _gamma_mt(st, a_ + 1.0)
+                        st, u = _uniform(st)
+                        g = g * (1.0 - u) ** (1.0 / a_)
+                    tau = max(g / rate[s, a], 1e-300)
+                    st, z = _normal(st)
+                    out[k, s, a] = mu[s, a] + z / math.sqrt(kappa[s, a] * tau)
+
+    @njit(cache=True)
+    def exponentials(n, seed, ke, we, fe):
+        """``n`` unit exponentials from one stream (for distribution tests)."""
+        out = np.empty(n)
+        st = np.uint64(seed)
+        for i in range(n):
+            st, out[i] = _exponential(st, ke, we, fe)
+        return out
+
+    @njit(cache=True)
+    def gammas(n, a, seed, ke, we, fe):
+        """``n`` draws of Gamma(a, 1) from one stream (for distribution tests)."""
+        out = np.empty(n)
+        st = np.uint64(seed)
+        for i in range(n):
+            st, out[i] = _gamma(st, a, ke, we, fe)
+        return out
+
+    def set_threads(n: int | None) -> None:
+        """Use ``n`` threads (all cores when ``None``)."""
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None else n)

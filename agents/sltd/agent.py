@@ -1,0 +1,270 @@
+"""The public SLTD agent (the "agent" layer): posterior ▸ planner ▸ DeferralPolicy."""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from agents.data import EpisodeDataset
+from agents.deferral import DeferralPolicy
+from agents.sltd import _kernels
+from agents.sltd.planner import VARIANTS, PlanResult, plan
+from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
+from sltd_envs.core.tabular import validate_policy_table
+
+SAMPLERS = ("auto", "numba", "numpy")
+
+
+def policy_table(policy: Any, name: str) -> np.ndarray:
+    """The (T, S, A) table of a tabular policy object (or of an array), validated."""
+    table = getattr(policy, "table", policy)
+    if not isinstance(table, np.ndarray):
+        raise TypeError(f"{name} must be a tabular policy with a .table of shape (T, S, A) or an array")
+    return validate_policy_table(table, name)
+
+
+def _real(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return float(value)
+
+
+def _count(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    if value < 1:
+        raise ValueError(f"{name} must be >= 1, got {value}")
+    return int(value)
+
+
+class SLTD:
+    """Sequential Learning-to-Defer (Algorithm 1 of the paper), for discrete states.
+
+    SLTD keeps a posterior over the per-step MDPs of the batch data, draws K joint
+    samples of the whole non-stationary MDP sequence for each bootstrap resample of the
+    episodes, and runs a backward DP (see :mod:`agents.sltd.planner`) that compares
+    "target now, mixture later" with "expert now, mixture later - c" in every sample.
+    It defers where the fraction of samples in which the target is worse, ``g~(s, t)``,
+    exceeds the threshold ``tau``.
+
+    Choices the paper leaves open, and what we do:
+
+    * **How bootstraps combine: pooled.** The B·K samples of all bootstraps form one
+      ensemble (a bagged posterior), and ``g~`` is the fraction over all of them. The
+      backward pass needs one deferral policy for ``t+1..T`` to define the mixture at
+      ``t``; pooling makes that policy the very one returned, so the DP is internally
+      consistent. Averaging per-bootstrap ``g~`` instead would evaluate each bootstrap's
+      continuation under its own decisions, which are not the decisions returned.
+    * **Future deferral costs: charged** (``charge_future_costs=True``). The continuation
+      ``V_mix`` subtracts ``c`` at every future deferral, so the backward pass evaluates
+      the cost-penalized objective of the policy it returns, and the comparison at ``t``
+      is a policy-improvement step on that objective; otherwise paths that lead to costly
+      future hand-overs would look free. With ``c = 0`` both choices coincide. Reported
+      values (``agents.evaluate``) are never cost-penalized, as in the paper.
+    * **Ties** (``V_tar == V_0 - c`` up to a relative 1e-9) do not defer.
+
+    Args:
+        cost: Deferral cost c >= 0.
+        threshold: tau in [0, 1]; defer where ``g~ > tau``.
+        n_samples: K posterior samples per bootstrap. ``n_samples=1`` is the paper's K=1
+            ablation: it plans on the posterior-mean model and ignores modeling
+            uncertainty.
+        n_bootstraps: B episode resamples. With ``B = 1`` the data itself is used.
+        variant: ``"full"`` (per-step posteriors), ``"stationary"`` (one posterior pooled
+            over all steps, still a finite-horizon DP with a time-indexed deferral policy)
+            or ``"one_step"`` (myopic: it draws the same models and runs the same backward
+            pass, so its value estimates include the dynamics and future deferrals, but
+            it defers on the immediate expected reward only).
+        prior: Dirichlet pseudo-count per next state. The default 1 is the uniform
+            (Laplace) prior: every row of an unvisited (s, a, t) is uniform on the simplex.
+            Integer pseudo-counts also keep the fast sampler on its fastest path.
+        reward_prior: Dirichlet pseudo-count per observed reward value.
+        reward_model: ``"auto"`` (categorical for at most 16 distinct reward values, else
+            Normal-Gamma), ``"categorical"`` or ``"normal_gamma"``.
+        charge_future_costs: See above.
+        sampler: ``"numba"`` (fused multi-threaded kernels), ``"numpy"`` or ``"auto"``
+            (numba when installed). Both draw from the same posterior.
+        seed: Seed of every random draw (bootstraps and posterior samples); ``None``
+            draws fresh entropy.
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> from agents import SLTD, collect
+        >>> env = gym.make("sltd/Synthetic-v0")
+        >>> tar, exp = env.unwrapped.target_policy, env.unwrapped.expert_policy
+        >>> data = collect(env, exp, n_episodes=200, seed=0)
+        >>> g = SLTD(cost=0.01, threshold=0.2, n_samples=50, n_bootstraps=2, seed=0).fit(data, tar, exp)
+        >>> g.probabilities.shape
+        (15, 8)
+    """
+
+    def __init__(
+        self,
+        cost: float = 0.0,
+        threshold: float = 0.5,
+        n_samples: int = 200,
+        n_bootstraps: int = 5,
+        variant: str = "full",
+        *,
+        prior: float = 1.0,
+        reward_prior: float = 1.0,
+        reward_model: str = "auto",
+        charge_future_costs: bool = True,
+        sampler: str = "auto",
+        seed: int | None = None,
+    ) -> None:
+        self.cost = _real(cost, "cost")
+        if self.cost < 0:
+            raise ValueError(f"cost must be >= 0, got {cost}")
+        self.threshold = _real(threshold, "threshold")
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold (tau) must lie in [0, 1], got {threshold}")
+        self.n_samples = _count(n_samples, "n_samples (K)")
+        self.n_bootstraps = _count(n_bootstraps, "n_bootstraps")
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        self.variant = variant
+        self.prior = _real(prior, "prior")
+        self.reward_prior = _real(reward_prior, "reward_prior")
+        if self.prior <= 0 or self.reward_prior <= 0:
+            raise ValueError("prior and reward_prior must be > 0")
+        if reward_model not in ("auto", "categorical", "normal_gamma"):
+            raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
+        self.reward_model = reward_model
+        self.charge_future_costs = bool(charge_future_costs)
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        if sampler == "numba" and not _kernels.HAVE_NUMBA:
+            raise ImportError("sampler='numba' needs numba: pip install 'sltd[fast]'")
+        self.sampler = sampler
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+        self.seed = seed
+
+    # --- public API -------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        """Display name, e.g. ``"SLTD-stationary (K=1)"``."""
+        base = {"full": "SLTD", "stationary": "SLTD-stationary", "one_step": "SLTD-one_step"}[self.variant]
+        return base + (" (K=1)" if self.n_samples == 1 else "")
+
+    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
+        """Learn the deferral policy from batch data.
+
+        Args:
+            dataset: Episodes with Discrete observations (e.g. from :func:`agents.collect`).
+            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
+
+        Returns:
+            The :class:`~agents.DeferralPolicy` for ``(self.cost, self.threshold)``.
+
+        Raises:
+            ValueError: if the dataset's horizon, state count or action count disagrees
+                with the policies, or a policy's rows do not sum to one.
+        """
+        grid = self.fit_grid(dataset, target_policy, expert_policy, [self.cost], [self.threshold])
+        return grid[(self.cost, self.threshold)]
+
+    def fit_grid(
+        self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, costs: Any, thresholds: Any
+    ) -> dict[tuple[float, float], DeferralPolicy]:
+        """Fit every (c, tau) of a grid from one set of posterior draws.
+
+        All grid points share the same draws (common random numbers), and the sampling,
+        which dominates the cost, is paid once.
+
+        Returns:
+            ``{(c, tau): DeferralPolicy}`` over the Cartesian product of the grid.
+        """
+        target, expert, posteriors, seeds = self._prepare(dataset, target_policy, expert_policy)
+        pairs = list(itertools.product([_real(c, "cost") for c in costs], [_real(x, "threshold") for x in thresholds]))
+        if any(c < 0 for c, _ in pairs) or any(not 0 <= x <= 1 for _, x in pairs):
+            raise ValueError("costs must be >= 0 and thresholds must lie in [0, 1]")
+        samplers = [self._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
+        res = plan(
+            samplers,
+            target,
+            expert,
+            np.array([c for c, _ in pairs]),
+            np.array([x for _, x in pairs]),
+            variant=self.variant,
+            charge_future_costs=self.charge_future_costs,
+        )
+        return {pair: self._policy(res, i, pair) for i, pair in enumerate(pairs)}
+
+    # --- internals ----------------------------------------------------------------------
+    def _prepare(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
+        if not isinstance(dataset, EpisodeDataset):
+            raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
+        if not isinstance(dataset.observation_space, spaces.Discrete):
+            raise ValueError("SLTD needs Discrete observations; discretize continuous states first")
+        target = policy_table(target_policy, "target_policy")
+        expert = policy_table(expert_policy, "expert_policy")
+        if target.shape != expert.shape:
+            raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
+        expected = (dataset.horizon, dataset.n_states, dataset.n_actions)
+        for what, got, want in zip(("horizon", "state count", "action count"), target.shape, expected, strict=True):
+            if got != want:
+                raise ValueError(f"the dataset's {what} is {want} but the policies' is {got}")
+        root = np.random.SeedSequence(self.seed)
+        boot_seq, sample_seq = root.spawn(2)
+        boot_rng = np.random.default_rng(boot_seq)
+        datasets = (
+            [dataset] if self.n_bootstraps == 1 else [dataset.bootstrap(boot_rng) for _ in range(self.n_bootstraps)]
+        )
+        posteriors = [
+            TabularPosterior.from_dataset(
+                d,
+                prior=self.prior,
+                reward_prior=self.reward_prior,
+                reward_model=self.reward_model,
+                stationary=self.variant == "stationary",
+            )
+            for d in datasets
+        ]
+        return target, expert, posteriors, sample_seq
+
+    def _use_numba(self) -> bool:
+        return self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA)
+
+    def _sampler(self, posterior: TabularPosterior, b: int, seeds: np.random.SeedSequence):
+        if self.n_samples == 1:
+            return MeanSampler(posterior)
+        child = np.random.SeedSequence(seeds.entropy, spawn_key=(*seeds.spawn_key, b))
+        if self._use_numba():
+            return NumbaSampler(posterior, self.n_samples, int(child.generate_state(1, np.uint64)[0]), b)
+        return NumpySampler(posterior, self.n_samples, child)
+
+    def _policy(self, res: PlanResult, i: int, pair: tuple[float, float]) -> DeferralPolicy:
+        cost, threshold = pair
+        params = {
+            "cost": cost,
+            "threshold": threshold,
+            "n_samples": self.n_samples,
+            "n_bootstraps": self.n_bootstraps,
+            "variant": self.variant,
+            "prior": self.prior,
+            "reward_prior": self.reward_prior,
+            "reward_model": self.reward_model,
+            "charge_future_costs": self.charge_future_costs,
+            "seed": self.seed,
+        }
+        return DeferralPolicy(
+            res.probabilities[i],
+            res.decisions[i],
+            threshold=threshold,
+            method=self.name,
+            params=params,
+            arrays={"value_mean": res.value_mean[i], "value_std": res.value_std[i]},
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"SLTD(cost={self.cost}, threshold={self.threshold}, n_samples={self.n_samples}, "
+            f"n_bootstraps={self.n_bootstraps}, variant={self.variant!r}, seed={self.seed})"
+        )

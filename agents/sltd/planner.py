@@ -1,0 +1,174 @@
+"""The deferral DP of SLTD (the "planner" layer): Algorithm 1's backward pass.
+
+Given sampled MDPs, for ``t = T-1, ..., 0`` and every sample ``k``:
+
+    Q_k(t, s, a)   = R_k(t, s, a) + sum_s' P_k(t, s' | s, a) V_mix,k(t+1, s')
+    V_tar,k(t, s)  = sum_a pi_tar(a | s, t) Q_k(t, s, a)      (target now, mixture later)
+    V_0,k(t, s)    = sum_a pi_0(a | s, t)   Q_k(t, s, a)      (expert now, mixture later)
+    g~(s, t)       = (1 / N) sum_k 1[V_tar,k(t, s) < V_0,k(t, s) - c]
+    g(s, t)        = 1[g~(s, t) > tau]
+    V_mix,k(t, s)  = V_0,k(t, s) - c  if g(s, t) else V_tar,k(t, s)
+
+so the mixture used at ``t`` is the one induced by the decisions already made for
+``t+1..T`` (``V_mix(T) = 0``). :func:`plan` is vectorized over samples, states, actions
+and a whole grid of (c, tau) pairs; :func:`plan_loop` is the plain reference written as
+Algorithm 1 reads, kept as the correctness oracle and the speed baseline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+VARIANTS = ("full", "stationary", "one_step")
+#: Relative tolerance under which V_tar and V_0 - c count as tied (no deferral).
+TIE_TOL = 1e-9
+
+
+@dataclass
+class PlanResult:
+    """Output of the backward pass for a grid of G (cost, threshold) pairs."""
+
+    probabilities: np.ndarray  #: (G, T, S) g~
+    decisions: np.ndarray  #: (G, T, S) bool g
+    value_mean: np.ndarray  #: (G, T + 1, S) posterior-mean V_mix (cost-penalized if charged)
+    value_std: np.ndarray  #: (G, T + 1, S) posterior sd of V_mix
+    n_samples: int  #: N = total pooled samples
+
+
+def _check_grid(costs: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    costs = np.atleast_1d(np.asarray(costs, dtype=np.float64))
+    thresholds = np.atleast_1d(np.asarray(thresholds, dtype=np.float64))
+    if costs.shape != thresholds.shape or costs.ndim != 1:
+        raise ValueError("costs and thresholds must be 1-d arrays of equal length")
+    return costs, thresholds
+
+
+def plan(
+    samplers: list,
+    target: np.ndarray,
+    expert: np.ndarray,
+    costs: np.ndarray,
+    thresholds: np.ndarray,
+    *,
+    variant: str = "full",
+    charge_future_costs: bool = True,
+) -> PlanResult:
+    """Vectorized backward pass, pooling the samples of every bootstrap.
+
+    Args:
+        samplers: One sampler per bootstrap (see :mod:`agents.sltd.posterior`); each
+            supplies ``rewards(t) -> (K, S, A)`` and ``expected_next(t, V) -> (G, K, S, A)``.
+        target, expert: Policy tables (T, S, A).
+        costs, thresholds: The (c, tau) grid, each of shape (G,).
+        variant: ``"full"``/``"stationary"`` compare long-term values (the stationarity is
+            in the samplers' posterior); ``"one_step"`` compares immediate rewards only.
+        charge_future_costs: Subtract ``c`` inside the continuation for every future
+            deferral (see :class:`agents.SLTD`).
+
+    Returns:
+        A :class:`PlanResult`.
+    """
+    costs, thresholds = _check_grid(costs, thresholds)
+    T, S, A = target.shape
+    G = len(costs)
+    n_next = samplers[0].posterior.n_next
+    n_total = sum(sp.n_samples for sp in samplers)
+    charge = costs if charge_future_costs else np.zeros_like(costs)
+    v_next = [np.zeros((G, sp.n_samples, n_next)) for sp in samplers]  # terminal column stays 0
+    probs = np.zeros((G, T, S))
+    decisions = np.zeros((G, T, S), dtype=bool)
+    v_mean = np.zeros((G, T + 1, S))
+    v_std = np.zeros((G, T + 1, S))
+    for t in range(T - 1, -1, -1):
+        q_tar, q_exp, defer_counts = [], [], np.zeros((G, S))
+        for b, sp in enumerate(samplers):
+            R = sp.rewards(t)  # (K, S, A)
+            Q = R[None] + sp.expected_next(t, v_next[b])  # (G, K, S, A)
+            vt = np.einsum("gksa,sa->gks", Q, target[t])
+            v0 = np.einsum("gksa,sa->gks", Q, expert[t])
+            if variant == "one_step":  # decide on the immediate outcome only
+                dt = np.einsum("ksa,sa->ks", R, target[t])[None]
+                d0 = np.einsum("ksa,sa->ks", R, expert[t])[None]
+            else:
+                dt, d0 = vt, v0
+            rhs = d0 - costs[:, None, None]
+            defer_counts += np.sum(dt < rhs - TIE_TOL * (1.0 + np.abs(rhs)), axis=1)
+            q_tar.append(vt)
+            q_exp.append(v0)
+        probs[:, t] = defer_counts / n_total
+        decisions[:, t] = probs[:, t] > thresholds[:, None]
+        all_v = []
+        for b in range(len(samplers)):
+            v = np.where(decisions[:, t, None, :], q_exp[b] - charge[:, None, None], q_tar[b])
+            v_next[b][:, :, :S] = v
+            all_v.append(v)
+        stacked = np.concatenate(all_v, axis=1)
+        v_mean[:, t] = stacked.mean(axis=1)
+        v_std[:, t] = stacked.std(axis=1)
+    return PlanResult(probs, decisions, v_mean, v_std, n_total)
+
+
+def plan_loop(
+    transitions: list[list[np.ndarray]],
+    rewards: list[list[np.ndarray]],
+    target: np.ndarray,
+    expert: np.ndarray,
+    cost: float,
+    threshold: float,
+    *,
+    variant: str = "full",
+    charge_future_costs: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reference implementation: Algorithm 1 with explicit loops over b, t, s, k and a.
+
+    Args:
+        transitions: ``transitions[b][t]`` of shape (K, S, A, S_next), the drawn models.
+        rewards: ``rewards[b][t]`` of shape (K, S, A).
+        target, expert: Policy tables (T, S, A).
+        cost, threshold: c and tau.
+        variant: As in :func:`plan`.
+        charge_future_costs: As in :func:`plan`.
+
+    Returns:
+        ``(g_tilde, decisions)``, each (T, S).
+    """
+    T, S, A = target.shape
+    n_boot = len(transitions)
+    n_next = transitions[0][0].shape[-1]
+    n_total = sum(transitions[b][0].shape[0] for b in range(n_boot))
+    g_tilde = np.zeros((T, S))
+    decisions = np.zeros((T, S), dtype=bool)
+    V = [[np.zeros(n_next) for _ in range(transitions[b][0].shape[0])] for b in range(n_boot)]
+    for t in reversed(range(T)):
+        v_tar = [[np.zeros(S) for _ in V[b]] for b in range(n_boot)]
+        v_exp = [[np.zeros(S) for _ in V[b]] for b in range(n_boot)]
+        for s in range(S):
+            count = 0
+            for b in range(n_boot):
+                for k in range(len(V[b])):
+                    d_tar = d_exp = 0.0
+                    for a in range(A):
+                        r = rewards[b][t][k, s, a]
+                        q = r + sum(transitions[b][t][k, s, a, j] * V[b][k][j] for j in range(n_next))
+                        v_tar[b][k][s] += target[t, s, a] * q
+                        v_exp[b][k][s] += expert[t, s, a] * q
+                        immediate = r if variant == "one_step" else q
+                        d_tar += target[t, s, a] * immediate
+                        d_exp += expert[t, s, a] * immediate
+                    rhs = d_exp - cost
+                    if d_tar < rhs - TIE_TOL * (1.0 + abs(rhs)):
+                        count += 1
+            g_tilde[t, s] = count / n_total
+            decisions[t, s] = g_tilde[t, s] > threshold
+        for b in range(n_boot):
+            for k in range(len(V[b])):
+                new = np.zeros(n_next)
+                for s in range(S):
+                    if decisions[t, s]:
+                        new[s] = v_exp[b][k][s] - (cost if charge_future_costs else 0.0)
+                    else:
+                        new[s] = v_tar[b][k][s]
+                V[b][k] = new
+    return g_tilde, decisions

@@ -1,0 +1,317 @@
+"""Posterior over per-step tabular MDPs (the "posterior" layer of SLTD).
+
+For every step ``t`` (or once, pooled over steps, for the stationary variant):
+
+* transitions: ``P_t(. | s, a) ~ Dir(prior + N_t(s, a, .))`` from the transition counts
+  at ``t`` (Appendix "Bayesian RL for Dynamics and Rewards Estimation");
+* rewards: for discrete rewards, a Dirichlet over the observed reward *values*,
+  ``w_t(s, a) ~ Dir(reward_prior + C_t(s, a, .))`` with expected reward ``w . values``;
+  otherwise a Normal-Gamma posterior over the mean and precision of the reward.
+
+Episodes that *terminate* (rather than truncate) move into an extra absorbing state
+with zero reward, appended as index ``S``; every row's prior includes it, so an
+unvisited (s, a, t) keeps some chance of ending the episode.
+
+Samplers turn a posterior into what the planner consumes, per bootstrap and step:
+expected rewards ``R_k(s, a)`` and expected next values ``sum_s' P_k(s' | s, a) V(s')``
+for K sampled models. Three samplers share one interface:
+
+* :class:`MeanSampler`: the posterior-mean model (the paper's K=1 ablation);
+* :class:`NumpySampler`: exact draws with numpy's gamma sampler (always available,
+  and the one the loop oracle reads samples from);
+* :class:`NumbaSampler`: the same distribution from fused multi-threaded kernels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.data import EpisodeDataset
+from agents.sltd import _kernels
+
+#: Up to this many distinct reward values, rewards are treated as discrete.
+MAX_DISCRETE_REWARD_VALUES = 16
+
+
+@dataclass(frozen=True)
+class CategoricalRewards:
+    """Dirichlet posterior over observed reward values per (t, s, a)."""
+
+    values: np.ndarray  #: (V,) the distinct observed rewards
+    alpha: np.ndarray  #: (Tm, S, A, V) posterior pseudo-counts
+
+    def mean(self, m: int) -> np.ndarray:
+        """Posterior-mean expected reward for model step ``m``, shape (S, A)."""
+        a = self.alpha[m]
+        return (a @ self.values) / a.sum(axis=-1)
+
+
+@dataclass(frozen=True)
+class NormalGammaRewards:
+    """Normal-Gamma posterior over the reward mean per (t, s, a)."""
+
+    mu: np.ndarray  #: (Tm, S, A)
+    kappa: np.ndarray  #: (Tm, S, A)
+    shape: np.ndarray  #: (Tm, S, A)
+    rate: np.ndarray  #: (Tm, S, A)
+
+    def mean(self, m: int) -> np.ndarray:
+        """Posterior-mean expected reward for model step ``m``, shape (S, A)."""
+        return self.mu[m]
+
+
+@dataclass(frozen=True)
+class TabularPosterior:
+    """Conjugate posterior over a (possibly stationary) sequence of tabular MDPs.
+
+    Attributes:
+        alpha: Dirichlet pseudo-counts, shape (Tm, S, A, S_next); ``Tm = T`` per step or
+            ``1`` pooled; ``S_next = S + 1`` when an absorbing terminal state is modeled.
+        rewards: The reward posterior.
+        horizon: T.
+        stationary: Whether one model serves every step.
+    """
+
+    alpha: np.ndarray
+    rewards: CategoricalRewards | NormalGammaRewards
+    horizon: int
+    stationary: bool
+
+    @property
+    def n_states(self) -> int:
+        """Number of (non-terminal) states S."""
+        return self.alpha.shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return self.alpha.shape[2]
+
+    @property
+    def n_next(self) -> int:
+        """S, or S + 1 with the absorbing terminal state."""
+        return self.alpha.shape[3]
+
+    @property
+    def has_terminal(self) -> bool:
+        """Whether an absorbing terminal state is appended."""
+        return self.n_next == self.n_states + 1
+
+    def model_step(self, t: int) -> int:
+        """Index of the model that governs step ``t``."""
+        return 0 if self.stationary else t
+
+    def mean_transitions(self, t: int) -> np.ndarray:
+        """Posterior-mean ``P_t``, shape (S, A, S_next)."""
+        a = self.alpha[self.model_step(t)]
+        return a / a.sum(axis=-1, keepdims=True)
+
+    def mean_rewards(self, t: int) -> np.ndarray:
+        """Posterior-mean ``R_t``, shape (S, A)."""
+        return self.rewards.mean(self.model_step(t))
+
+    @classmethod
+    def from_dataset(
+        cls,
+        data: EpisodeDataset,
+        *,
+        prior: float = 1.0,
+        reward_prior: float = 1.0,
+        reward_model: str = "auto",
+        stationary: bool = False,
+    ) -> TabularPosterior:
+        """Count the batch data and form the conjugate posterior.
+
+        Args:
+            data: Episodes with Discrete observations.
+            prior: Dirichlet pseudo-count added to every next-state entry.
+            reward_prior: Dirichlet pseudo-count per reward value (categorical rewards).
+            reward_model: ``"categorical"``, ``"normal_gamma"`` or ``"auto"`` (categorical
+                when at most 16 distinct reward values occur).
+            stationary: Pool all steps into one model.
+        """
+        T, S, A = data.horizon, data.n_states, data.n_actions
+        tr = data.transitions()
+        t = tr["t"]
+        s = tr["obs"] - data.observation_space.start
+        a = tr["action"] - data.action_space.start
+        s2 = tr["next_obs"] - data.observation_space.start
+        has_terminal = bool(np.any(tr["terminated"]))
+        n_next = S + 1 if has_terminal else S
+        s2 = np.where(tr["terminated"], S, s2) if has_terminal else s2
+        Tm = 1 if stationary else T
+        m = np.zeros_like(t) if stationary else t
+        counts = np.zeros((Tm, S, A, n_next))
+        np.add.at(counts, (m, s, a, s2), 1.0)
+        alpha = counts + prior
+
+        r = tr["reward"]
+        values = np.unique(r)
+        if reward_model == "auto":
+            reward_model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
+        if reward_model == "categorical":
+            if len(values) == 0:
+                values = np.zeros(1)
+            rc = np.zeros((Tm, S, A, len(values)))
+            np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
+            rewards: CategoricalRewards | NormalGammaRewards = CategoricalRewards(values, rc + reward_prior)
+        elif reward_model == "normal_gamma":
+            rewards = _normal_gamma(r, m, s, a, (Tm, S, A))
+        else:
+            raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
+        return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary)
+
+
+def _normal_gamma(r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple) -> NormalGammaRewards:
+    """Normal-Gamma update per cell, with an empirical-Bayes prior from the pooled rewards.
+
+    Prior: ``mu0`` = pooled mean, ``kappa0 = 1`` (worth one observation), ``alpha0 = 1``
+    and ``beta0`` = pooled variance, so the prior's scale matches the data's and an
+    unvisited cell's expected reward is as uncertain as one observation.
+    """
+    mu0 = float(r.mean()) if r.size else 0.0
+    var0 = float(r.var()) if r.size > 1 else 1.0
+    beta0 = max(var0, 1e-12)
+    n = np.zeros(shape)
+    tot = np.zeros(shape)
+    sq = np.zeros(shape)
+    np.add.at(n, (m, s, a), 1.0)
+    np.add.at(tot, (m, s, a), r)
+    np.add.at(sq, (m, s, a), r * r)
+    mean = np.divide(tot, n, out=np.full(shape, mu0), where=n > 0)
+    m2 = np.maximum(sq - n * mean * mean, 0.0)  # sum of squared deviations
+    kappa = 1.0 + n
+    mu = (mu0 + n * mean) / kappa
+    shape_ = 1.0 + n / 2
+    rate = beta0 + 0.5 * m2 + n * (mean - mu0) ** 2 / (2 * kappa)
+    return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
+
+
+# --- samplers -----------------------------------------------------------------------
+class MeanSampler:
+    """The posterior-mean model as a single "sample" (K = 1)."""
+
+    n_samples = 1
+
+    def __init__(self, posterior: TabularPosterior) -> None:
+        self.posterior = posterior
+
+    def rewards(self, t: int) -> np.ndarray:
+        """(1, S, A) expected rewards."""
+        return self.posterior.mean_rewards(t)[None]
+
+    def transitions(self, t: int) -> np.ndarray:
+        """(1, S, A, S_next) transition rows."""
+        return self.posterior.mean_transitions(t)[None]
+
+    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
+        """``(G, 1, S, A)`` from ``values`` of shape (G, 1, S_next)."""
+        return np.einsum("saj,gkj->gksa", self.posterior.mean_transitions(t), values)
+
+
+class NumpySampler:
+    """Exact posterior draws with numpy; the draws for (bootstrap, step) are reproducible.
+
+    Each (step, kind) pair gets its own generator spawned from ``seed``, so asking twice
+    for step ``t`` gives the same draws, and the stationary variant (one model for all
+    steps) simply asks for step 0 every time.
+    """
+
+    def __init__(self, posterior: TabularPosterior, n_samples: int, seed: np.random.SeedSequence) -> None:
+        self.posterior = posterior
+        self.n_samples = n_samples
+        self._seed = seed
+        self._cache: dict[tuple[str, int], np.ndarray] = {}
+
+    def _rng(self, kind: int, m: int) -> np.random.Generator:
+        return np.random.default_rng(
+            np.random.SeedSequence(self._seed.entropy, spawn_key=(*self._seed.spawn_key, kind, m))
+        )
+
+    def transitions(self, t: int) -> np.ndarray:
+        """(K, S, A, S_next) Dirichlet draws for step ``t``."""
+        m = self.posterior.model_step(t)
+        key = ("P", m)
+        if key in self._cache:  # stationary models are reused at every step
+            return self._cache[key]
+        alpha = self.posterior.alpha[m]
+        g = self._rng(0, m).standard_gamma(np.broadcast_to(alpha, (self.n_samples, *alpha.shape)))
+        tot = g.sum(axis=-1, keepdims=True)
+        bad = tot[..., 0] == 0  # every gamma underflowed: only for tiny pseudo-counts
+        while np.any(bad):
+            g[bad] = self._rng(2, m).standard_gamma(np.broadcast_to(alpha, g.shape)[bad])
+            tot = g.sum(axis=-1, keepdims=True)
+            bad = tot[..., 0] == 0
+        p = g / tot
+        if self.posterior.stationary:
+            self._cache[key] = p
+        return p
+
+    def rewards(self, t: int) -> np.ndarray:
+        """(K, S, A) expected-reward draws for step ``t``."""
+        m = self.posterior.model_step(t)
+        rng = self._rng(1, m)
+        rw = self.posterior.rewards
+        K = self.n_samples
+        if isinstance(rw, CategoricalRewards):
+            w = rng.standard_gamma(np.broadcast_to(rw.alpha[m], (K, *rw.alpha[m].shape)))
+            w /= np.maximum(w.sum(axis=-1, keepdims=True), np.finfo(float).tiny)
+            return w @ rw.values
+        tau = rng.standard_gamma(np.broadcast_to(rw.shape[m], (K, *rw.shape[m].shape))) / rw.rate[m]
+        return rw.mu[m] + rng.standard_normal(tau.shape) / np.sqrt(rw.kappa[m] * np.maximum(tau, 1e-300))
+
+    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
+        """``(G, K, S, A)`` expected next values from ``values`` of shape (G, K, S_next)."""
+        return np.einsum("ksaj,gkj->gksa", self.transitions(t), values)
+
+
+class NumbaSampler:
+    """The same posterior draws as :class:`NumpySampler` in distribution, from fused kernels.
+
+    Streams are keyed by (seed, bootstrap, model step, sample), so the stationary model is
+    re-drawn identically at every step without being stored.
+    """
+
+    def __init__(self, posterior: TabularPosterior, n_samples: int, base_seed: int, bootstrap: int) -> None:
+        if not _kernels.HAVE_NUMBA:
+            raise ImportError("the numba sampler needs numba: pip install 'sltd[fast]'")
+        self.posterior = posterior
+        self.n_samples = n_samples
+        self._base = np.uint64(base_seed)
+        self._b = bootstrap
+
+    def _seeds(self, kind: int, m: int) -> np.ndarray:
+        return _kernels.stream_seeds(self._base, self._b, 2 * m + kind, self.n_samples)
+
+    def transitions(self, t: int) -> np.ndarray:
+        """(K, S, A, S_next) materialized draws from the same streams (tests, diagnostics)."""
+        m = self.posterior.model_step(t)
+        alpha = self.posterior.alpha[m]
+        out = np.empty((self.n_samples, *alpha.shape))
+        _kernels.dirichlet_rows(alpha, self._seeds(0, m), out, _kernels.KE, _kernels.WE, _kernels.FE)
+        return out
+
+    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
+        """``(G, K, S, A)`` without materializing the transition draws."""
+        m = self.posterior.model_step(t)
+        alpha = self.posterior.alpha[m]
+        out = np.empty((values.shape[0], self.n_samples, alpha.shape[0], alpha.shape[1]))
+        vals = np.ascontiguousarray(values, dtype=np.float64)
+        _kernels.dirichlet_expectations(alpha, vals, self._seeds(0, m), out, _kernels.KE, _kernels.WE, _kernels.FE)
+        return out
+
+    def rewards(self, t: int) -> np.ndarray:
+        """(K, S, A) expected-reward draws for step ``t``."""
+        m = self.posterior.model_step(t)
+        rw = self.posterior.rewards
+        seeds = self._seeds(1, m)
+        if isinstance(rw, CategoricalRewards):
+            out = np.empty((1, self.n_samples, *rw.alpha[m].shape[:2]))
+            vals = np.ascontiguousarray(np.broadcast_to(rw.values, (1, self.n_samples, len(rw.values))))
+            _kernels.dirichlet_expectations(rw.alpha[m], vals, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE)
+            return out[0]
+        out = np.empty((self.n_samples, *rw.mu[m].shape))
+        _kernels.normal_gamma_means(rw.mu[m], rw.kappa[m], rw.shape[m], rw.rate[m], seeds, out)
+        return out
