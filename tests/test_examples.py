@@ -10,7 +10,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
-TINY_ARGS = {"synthetic_quickstart.py": ["--episodes", "3"]}
+TINY_ARGS = {
+    "synthetic_quickstart.py": ["--episodes", "3"],
+    "synthetic_sltd.py": ["--episodes", "100", "--samples", "8", "--bootstraps", "2", "--eval-episodes", "20"],
+}
 
 
 @pytest.mark.parametrize("script", EXAMPLES, ids=lambda p: p.name)

@@ -100,19 +100,23 @@ if HAVE_NUMBA:
                 return state, x
 
     @njit(inline="always", cache=True)
-    def _normal(state):
-        # Box-Muller; only the gamma fallback (non-integer or large shapes) needs normals.
-        state, u1 = _uniform(state)
-        state, u2 = _uniform(state)
-        return state, math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2)
+    def _normal(state, ke, we, fe):
+        # Half-normal by exponential rejection (accept E1 when E2 >= (E1 - 1)^2 / 2, rate
+        # 0.76), then a random sign: exact, and built on the fast ziggurat exponentials.
+        while True:
+            state, e1 = _exponential(state, ke, we, fe)
+            state, e2 = _exponential(state, ke, we, fe)
+            if e2 >= 0.5 * (e1 - 1.0) * (e1 - 1.0):
+                state, z = _next(state)
+                return state, e1 if (z >> np.uint64(63)) == np.uint64(0) else -e1
 
     @njit(cache=True)
-    def _gamma_mt(state, a):
+    def _gamma_mt(state, a, ke, we, fe):
         # Marsaglia & Tsang (2000), valid for a >= 1.
         d = a - 1.0 / 3.0
         c = 1.0 / math.sqrt(9.0 * d)
         while True:
-            state, x = _normal(state)
+            state, x = _normal(state, ke, we, fe)
             v = 1.0 + c * x
             if v <= 0.0:
                 continue
@@ -125,6 +129,8 @@ if HAVE_NUMBA:
 
     @njit(inline="always", cache=True)
     def _gamma(state, a, ke, we, fe):
+        if a == 1.0:  # the default prior's unvisited cells: one exponential
+            return _exponential(state, ke, we, fe)
         m = int(a)
         if m == a and m <= 16:  # integer shape: a sum of m exponentials
             g = 0.0
@@ -133,8 +139,8 @@ if HAVE_NUMBA:
                 g += e
             return state, g
         if a >= 1.0:
-            return _gamma_mt(state, a)
-        state, g = _gamma_mt(state, a + 1.0)
+            return _gamma_mt(state, a, ke, we, fe)
+        state, g = _gamma_mt(state, a + 1.0, ke, we, fe)
         state, u = _uniform(state)
         return state, g * (1.0 - u) ** (1.0 / a)
 
@@ -158,20 +164,21 @@ if HAVE_NUMBA:
         n_s, n_a = alpha.shape[0], alpha.shape[1]
         for k in prange(n_k):
             st = seeds[k]
-            acc = np.empty(n_grid)
+            buf = np.empty(n_next)
             for s in range(n_s):
                 for a in range(n_a):
                     tot = 0.0
                     while tot == 0.0:  # all-underflow is possible only for tiny shapes
-                        tot = 0.0
-                        acc[:] = 0.0
                         for j in range(n_next):
                             st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                            buf[j] = g
                             tot += g
-                            for q in range(n_grid):
-                                acc[q] += g * values[q, k, j]
+                    inv = 1.0 / tot
                     for q in range(n_grid):
-                        out[q, k, s, a] = acc[q] / tot
+                        acc = 0.0
+                        for j in range(n_next):
+                            acc += buf[j] * values[q, k, j]
+                        out[q, k, s, a] = acc * inv
 
     @njit(parallel=True, cache=True)
     def dirichlet_rows(alpha, seeds, out, ke, we, fe):
@@ -193,7 +200,7 @@ if HAVE_NUMBA:
                         out[k, s, a, j] /= tot
 
     @njit(parallel=True, cache=True)
-    def normal_gamma_means(mu, kappa, shape, rate, seeds, out):
+    def normal_gamma_means(mu, kappa, shape, rate, seeds, out, ke, we, fe):
         """``out[k, s, a] = mu_k`` with ``tau ~ Gamma(shape, rate)``, ``mu_k ~ N(mu, 1 / (kappa tau))``."""
         n_k = out.shape[0]
         n_s, n_a = mu.shape
@@ -201,15 +208,9 @@ if HAVE_NUMBA:
             st = seeds[k]
             for s in range(n_s):
                 for a in range(n_a):
-                    a_ = shape[s, a]
-                    if a_ >= 1.0:
-                        st, g = _gamma_mt(st, a_)
-                    else:
-                        st, g = _gamma_mt(st, a_ + 1.0)
-                        st, u = _uniform(st)
-                        g = g * (1.0 - u) ** (1.0 / a_)
+                    st, g = _gamma(st, shape[s, a], ke, we, fe)
                     tau = max(g / rate[s, a], 1e-300)
-                    st, z = _normal(st)
+                    st, z = _normal(st, ke, we, fe)
                     out[k, s, a] = mu[s, a] + z / math.sqrt(kappa[s, a] * tau)
 
     @njit(cache=True)

@@ -83,7 +83,11 @@ class SLTD:
         prior: Dirichlet pseudo-count per next state. The default 1 is the uniform
             (Laplace) prior: every row of an unvisited (s, a, t) is uniform on the simplex.
             Integer pseudo-counts also keep the fast sampler on its fastest path.
-        reward_prior: Dirichlet pseudo-count per observed reward value.
+        reward_prior: Dirichlet pseudo-count per observed reward value; ``None`` (the
+            default) uses ``1 / V`` for V distinct values (Perks' prior: one pseudo-
+            observation in all), so rarely tried actions are not pulled hard towards the
+            average reward; the Normal-Gamma prior is described in
+            :mod:`agents.sltd.posterior`.
         reward_model: ``"auto"`` (categorical for at most 16 distinct reward values, else
             Normal-Gamma), ``"categorical"`` or ``"normal_gamma"``.
         charge_future_costs: See above.
@@ -112,7 +116,7 @@ class SLTD:
         variant: str = "full",
         *,
         prior: float = 1.0,
-        reward_prior: float = 1.0,
+        reward_prior: float | None = None,
         reward_model: str = "auto",
         charge_future_costs: bool = True,
         sampler: str = "auto",
@@ -130,8 +134,8 @@ class SLTD:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant = variant
         self.prior = _real(prior, "prior")
-        self.reward_prior = _real(reward_prior, "reward_prior")
-        if self.prior <= 0 or self.reward_prior <= 0:
+        self.reward_prior = None if reward_prior is None else _real(reward_prior, "reward_prior")
+        if self.prior <= 0 or (self.reward_prior is not None and self.reward_prior <= 0):
             raise ValueError("prior and reward_prior must be > 0")
         if reward_model not in ("auto", "categorical", "normal_gamma"):
             raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")

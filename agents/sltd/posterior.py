@@ -118,7 +118,7 @@ class TabularPosterior:
         data: EpisodeDataset,
         *,
         prior: float = 1.0,
-        reward_prior: float = 1.0,
+        reward_prior: float | None = None,
         reward_model: str = "auto",
         stationary: bool = False,
     ) -> TabularPosterior:
@@ -127,7 +127,8 @@ class TabularPosterior:
         Args:
             data: Episodes with Discrete observations.
             prior: Dirichlet pseudo-count added to every next-state entry.
-            reward_prior: Dirichlet pseudo-count per reward value (categorical rewards).
+            reward_prior: Dirichlet pseudo-count per reward value (categorical rewards);
+                ``None`` gives ``1 / V`` for V distinct values.
             reward_model: ``"categorical"``, ``"normal_gamma"`` or ``"auto"`` (categorical
                 when at most 16 distinct reward values occur).
             stationary: Pool all steps into one model.
@@ -156,7 +157,8 @@ class TabularPosterior:
                 values = np.zeros(1)
             rc = np.zeros((Tm, S, A, len(values)))
             np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
-            rewards: CategoricalRewards | NormalGammaRewards = CategoricalRewards(values, rc + reward_prior)
+            pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
+            rewards: CategoricalRewards | NormalGammaRewards = CategoricalRewards(values, rc + pseudo)
         elif reward_model == "normal_gamma":
             rewards = _normal_gamma(r, m, s, a, (Tm, S, A))
         else:
@@ -313,5 +315,7 @@ class NumbaSampler:
             _kernels.dirichlet_expectations(rw.alpha[m], vals, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE)
             return out[0]
         out = np.empty((self.n_samples, *rw.mu[m].shape))
-        _kernels.normal_gamma_means(rw.mu[m], rw.kappa[m], rw.shape[m], rw.rate[m], seeds, out)
+        _kernels.normal_gamma_means(
+            rw.mu[m], rw.kappa[m], rw.shape[m], rw.rate[m], seeds, out, _kernels.KE, _kernels.WE, _kernels.FE
+        )
         return out

@@ -1,0 +1,86 @@
+"""Reproduce the paper's synthetic results for SLTD, its variants and the K=1 ablations.
+
+Collects batch data with the expert on sltd/Synthetic-v0, sweeps c and tau over the
+paper's grids for every SLTD variant (K = 200 and K = 1, 5 bootstraps), picks each
+method's best parameters by exact value, and prints value ± 2 s.e. over 1000 Monte-Carlo
+episodes and the deferral frequency beside the paper's Table "value_results". It also
+prints the deferral-probability maps g~(s, t) at c = 0 (the paper's Figure
+"def_policy_plot") and the uncertainty decomposition at SLTD's first deferral.
+
+Run:
+    python examples/synthetic_sltd.py               # the full protocol (about a minute)
+    python examples/synthetic_sltd.py --samples 20  # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+import sltd_envs  # noqa: F401
+from agents import decompose_uncertainty
+from agents.experiments.synthetic import reproduce_synthetic
+from agents.sltd import SLTD
+
+
+@dataclass
+class Args:
+    episodes: int = 1000  #: batch episodes from the expert
+    samples: int = 200  #: K posterior samples per bootstrap
+    bootstraps: int = 5  #: bootstrap resamples
+    eval_episodes: int = 1000  #: Monte-Carlo evaluation episodes
+    seed: int = 0
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=Args.episodes)
+    p.add_argument("--samples", type=int, default=Args.samples)
+    p.add_argument("--bootstraps", type=int, default=Args.bootstraps)
+    p.add_argument("--eval-episodes", type=int, default=Args.eval_episodes)
+    p.add_argument("--seed", type=int, default=Args.seed)
+    return Args(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
+
+
+def main(argv: list[str] | None = None):
+    args = parse_args(argv)
+    rep = reproduce_synthetic(
+        n_episodes=args.episodes,
+        n_samples=args.samples,
+        n_bootstraps=args.bootstraps,
+        n_eval=args.eval_episodes,
+        seed=args.seed,
+    )
+    print(f"sltd/Synthetic-v0, {rep.dataset.n_episodes} expert episodes, seed {args.seed}\n")
+    print(rep.table())
+    np.set_printoptions(precision=2, suppress=True, linewidth=120)
+    for name, g in rep.maps.items():
+        print(f"\n{name}: g~(s, t) at c = 0 (rows: states 0..7, columns: t = 0..14)")
+        print(g.T)
+    best = rep.results["SLTD"]
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    agent = SLTD(n_samples=args.samples, n_bootstraps=args.bootstraps, seed=args.seed)
+    dec = decompose_uncertainty(
+        env,
+        rep.dataset,
+        u.target_policy,
+        u.expert_policy,
+        best.policy,
+        agent=agent,
+        n_models=200,
+        n_trajectories=50,
+        seed=args.seed,
+    )
+    print(
+        f"\nuncertainty at SLTD's first deferral (t={dec.t}, s={dec.state}): total {dec.total:.3f} = "
+        f"epistemic {dec.epistemic:.3f} + aleatoric {dec.aleatoric:.3f} (epistemic share {dec.epistemic_fraction:.1%})"
+    )
+    return rep
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Monte-Carlo evaluation against exact values, and the uncertainty decomposition."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from agents import SLTD, DeferralPolicy, collect, decompose_uncertainty, evaluate, exact_value
+from agents.sltd import NumpySampler, TabularPosterior
+from agents.uncertainty import _reward_moments, exact_moments
+from sltd_envs.core.tabular import mixture_table
+
+
+@pytest.fixture(scope="module")
+def setup():
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    data = collect(env, u.expert_policy, n_episodes=300, seed=0)
+    agent = SLTD(cost=0.05, threshold=0.4, n_samples=50, n_bootstraps=2, seed=0)
+    policy = agent.fit(data, u.target_policy, u.expert_policy)
+    return env, u.target_policy, u.expert_policy, data, agent, policy
+
+
+@pytest.mark.parametrize("which", ["sltd", "never", "always", "risky"])
+def test_monte_carlo_agrees_with_exact(setup, which):
+    env, tar, exp, _, _, policy = setup
+    if which == "never":
+        policy = DeferralPolicy.never(15, 8)
+    elif which == "always":
+        policy = DeferralPolicy.always(15, 8)
+    elif which == "risky":
+        g = np.zeros((15, 8))
+        g[:, 2:5] = 1
+        policy = DeferralPolicy(g)
+    P, R = env.unwrapped.transition_model()
+    exact = exact_value(P, R, tar, exp, policy)
+    # "Within two standard errors" is a 95% statement, so check it as one: over six
+    # independent evaluations at least four must fall within 2 s.e. (a calibrated MC fails
+    # this with probability 0.2%), and none may be off by 3.5 s.e.
+    within = 0
+    for seed in range(6):
+        mc = evaluate(env, tar, exp, policy, n_episodes=1000, seed=100 + seed)
+        err = abs(mc.value_mean - exact.value_mean)
+        within += err < mc.value_se2
+        assert err < 1.75 * mc.value_se2
+        assert abs(mc.defer_frequency - exact.defer_frequency) < 0.03
+        if exact.first_deferral is not None:
+            assert mc.first_deferral == pytest.approx(exact.first_deferral, abs=0.3)
+    assert within >= 4
+
+
+def test_evaluate_is_seeded_and_never_cost_penalized(setup):
+    env, tar, exp, _, _, policy = setup
+    a = evaluate(env, tar, exp, policy, n_episodes=50, seed=3)
+    b = evaluate(env, tar, exp, policy, n_episodes=50, seed=3)
+    c = evaluate(env, tar, exp, policy, n_episodes=50, seed=4)
+    np.testing.assert_array_equal(a.returns, b.returns)
+    assert not np.array_equal(a.returns, c.returns)
+    # Returns are sums of env rewards (+1 / -5), whatever the deferral cost was.
+    assert np.all(np.isin(a.returns % 1, [0.0]))
+
+
+def test_evaluate_bad_input(setup):
+    env, tar, exp, _, _, policy = setup
+    with pytest.raises(ValueError, match="n_episodes"):
+        evaluate(env, tar, exp, policy, n_episodes=1)
+    with pytest.raises(TypeError, match="defer"):
+        evaluate(env, tar, exp, object(), n_episodes=10)
+    P, R = env.unwrapped.transition_model()
+    with pytest.raises(ValueError, match="shape"):
+        exact_value(P, R, tar, exp, np.zeros((3, 8)))
+    with pytest.raises(ValueError, match="initial_state"):
+        exact_value(P, R, tar, exp, policy, initial_state=9)
+
+
+def test_decomposition_total_is_epistemic_plus_aleatoric(setup):
+    env, tar, exp, data, agent, policy = setup
+    dec = decompose_uncertainty(env, data, tar, exp, policy, agent=agent, n_models=400, n_trajectories=60, seed=0)
+    assert policy.defer(dec.state, dec.t)
+    assert dec.outcomes.shape == (400, 60)
+    # Law of total variance, within sampling error (the variance of a variance estimate).
+    y = dec.outcomes.ravel()
+    se_total = np.sqrt((np.mean((y - y.mean()) ** 4) - y.var() ** 2) / y.size)
+    assert abs(dec.total - (dec.epistemic + dec.aleatoric)) < 3 * se_total
+
+
+def test_decomposition_matches_exact_moments(setup):
+    """MC epistemic/aleatoric against the exact second-moment recursion on many drawn models."""
+    env, tar, exp, _, _, _ = setup
+    small = collect(env, exp, n_episodes=30, seed=8)  # little data: visible epistemic share
+    agent = SLTD(cost=0.0, threshold=0.5, n_samples=30, n_bootstraps=1, seed=1)
+    policy = agent.fit(small, tar, exp)
+    start = (3, 2)
+    dec = decompose_uncertainty(
+        env, small, tar, exp, policy, agent=agent, n_models=600, n_trajectories=80, start=start, seed=5
+    )
+    post = TabularPosterior.from_dataset(small)
+    n = 20_000
+    P_d = NumpySampler(post, n, np.random.SeedSequence(77)).transitions(start[0])
+    rng = np.random.default_rng(78)
+    rw = post.rewards
+    w = rng.standard_gamma(np.broadcast_to(rw.alpha[start[0]], (n, *rw.alpha[start[0]].shape)))
+    w /= w.sum(axis=-1, keepdims=True)
+    r1, r2 = w @ rw.values, w @ rw.values**2
+    mix = mixture_table(tar.table, exp.table, policy.decisions)
+    mean, var = exact_moments(post, P_d, r1, r2, exp.table, mix, *start)
+    exact_epi, exact_ale = mean.var(), var.mean()
+    assert dec.mean == pytest.approx(mean.mean(), abs=0.25)
+    assert dec.aleatoric == pytest.approx(exact_ale, rel=0.08)
+    assert dec.epistemic == pytest.approx(exact_epi, rel=0.35, abs=0.05)
+    assert exact_epi > 0.01 * exact_ale  # the check is not vacuous
+    # The predictive reward moments used after t_d are those of the categorical posterior.
+    m1, m2 = _reward_moments(rw, 0)
+    assert np.all(m2 >= m1**2 - 1e-12)
+
+
+def test_decomposition_bad_input(setup):
+    env, tar, exp, data, agent, policy = setup
+    with pytest.raises(ValueError, match="n_models"):
+        decompose_uncertainty(env, data, tar, exp, policy, n_models=1)
+    with pytest.raises(ValueError, match="never deferred"):
+        decompose_uncertainty(env, data, tar, exp, DeferralPolicy.never(15, 8))
+    with pytest.raises(ValueError, match="outside"):
+        decompose_uncertainty(env, data, tar, exp, policy, start=(20, 0))
