@@ -43,8 +43,86 @@ class EvalResult:
 
 
 def _probs(policy: Any, obs: Any, t: int) -> np.ndarray:
-    p = np.asarray(policy.action_probs(obs, t), dtype=np.float64)
-    return p
+    return np.asarray(policy.action_probs(obs, t), dtype=np.float64)
+
+
+def _batch_probs(policy: Any, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N, A) action probabilities for a batch; tabular policies index their table at once."""
+    table = getattr(policy, "table", None)
+    if isinstance(table, np.ndarray) and obs.ndim == 1:
+        return table[np.minimum(t, table.shape[0] - 1), obs]
+    return np.stack([_probs(policy, o, int(k)) for o, k in zip(obs, t, strict=True)])
+
+
+def _batch_defer(deferral_policy: Any, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
+    if callable(getattr(deferral_policy, "defer_batch", None)) and obs.ndim == 1:
+        horizon = getattr(deferral_policy, "horizon", None)
+        tt = t if horizon is None else np.minimum(t, horizon - 1)
+        return np.asarray(deferral_policy.defer_batch(obs, tt), dtype=bool)
+    return np.array([bool(deferral_policy.defer(o, int(k))) for o, k in zip(obs, t, strict=True)])
+
+
+def _vector_spec(env: gym.Env | str) -> Any:
+    spec = gym.spec(env) if isinstance(env, str) else env.spec
+    return spec if spec is not None and spec.vector_entry_point is not None else None
+
+
+def _evaluate_vector(
+    spec: Any, target_policy: Any, expert_policy: Any, deferral_policy: Any, n_episodes: int, seed: int | None,
+    batch_size: int,
+) -> EvalResult:
+    """Batched rollouts through the env's native ``VectorEnv`` (``vector_entry_point``).
+
+    Each batch resets every sub-env and steps until all of them have finished one
+    episode; sub-envs that finish early keep stepping under Gymnasium's NEXT_STEP
+    autoreset, but their later episodes are masked out, so exactly ``n_episodes``
+    first episodes are counted.
+    """
+    n_envs = min(batch_size, n_episodes)
+    envs = gym.make_vec(spec, num_envs=n_envs, vectorization_mode="vector_entry_point")
+    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
+    rng = np.random.default_rng(act_seq)
+    start = int(envs.single_action_space.start)
+    returns, firsts = [], []
+    deferred_steps = total_steps = 0
+    done_episodes = 0
+    first_batch = True
+    try:
+        while done_episodes < n_episodes:
+            obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]) if first_batch else None)
+            first_batch = False
+            t = np.asarray(info.get("t", np.zeros(n_envs, dtype=np.int64)), dtype=np.int64)
+            active = np.ones(n_envs, dtype=bool)
+            active[n_episodes - done_episodes :] = False  # the last batch may need fewer
+            ret = np.zeros(n_envs)
+            first = np.full(n_envs, -1)
+            while active.any():
+                defer = _batch_defer(deferral_policy, obs, t) & active
+                p = np.where(defer[:, None], _batch_probs(expert_policy, obs, t), _batch_probs(target_policy, obs, t))
+                cdf = np.cumsum(p, axis=1)
+                a = np.minimum((rng.random(n_envs)[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), p.shape[1] - 1)
+                first = np.where(defer & (first < 0), t, first)
+                deferred_steps += int(defer.sum())
+                total_steps += int(active.sum())
+                obs, r, terminated, truncated, info = envs.step(start + a)
+                ret += np.where(active, r, 0.0)
+                t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
+                active &= ~(terminated | truncated)
+            n_batch = min(n_envs, n_episodes - done_episodes)
+            returns.append(ret[:n_batch])
+            firsts.extend(int(f) for f in first[:n_batch] if f >= 0)
+            done_episodes += n_batch
+    finally:
+        envs.close()
+    returns_arr = np.concatenate(returns)
+    return EvalResult(
+        value_mean=float(returns_arr.mean()),
+        value_se2=float(2.0 * returns_arr.std(ddof=1) / np.sqrt(n_episodes)),
+        defer_frequency=deferred_steps / total_steps,
+        n_episodes=n_episodes,
+        first_deferral=float(np.mean(firsts)) if firsts else None,
+        returns=returns_arr,
+    )
 
 
 def evaluate(
@@ -54,8 +132,15 @@ def evaluate(
     deferral_policy: DeferralPolicy,
     n_episodes: int = 1000,
     seed: int | None = 0,
+    *,
+    vectorized: bool | None = None,
+    batch_size: int = 1000,
 ) -> EvalResult:
     """Roll the composed policy out in the env.
+
+    Envs registered with a native ``vector_entry_point`` (such as
+    ``sltd/DiabetesDrift-v0``) are rolled out in batches through it, from the env's spec
+    (its registered kwargs included); others step one env in a plain loop.
 
     Args:
         env: An env or a registered env id.
@@ -63,17 +148,25 @@ def evaluate(
         deferral_policy: Object with ``defer(obs, t) -> bool``.
         n_episodes: Episodes to roll out, >= 2 (for a standard error).
         seed: Seed of the env and of the action draws.
+        vectorized: Force (``True``) or forbid (``False``) the vector-env path; ``None``
+            uses it when the env has one.
+        batch_size: Sub-envs per batch on the vector path.
 
     Returns:
         An :class:`EvalResult` with the mean return, two standard errors and the
         fraction of steps deferred.
     """
-    if isinstance(env, str):
-        env = gym.make(env)
     if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 2:
         raise ValueError(f"n_episodes must be an integer >= 2, got {n_episodes!r}")
     if not callable(getattr(deferral_policy, "defer", None)):
         raise TypeError("deferral_policy must have a defer(obs, t) method")
+    spec = _vector_spec(env)
+    if vectorized and spec is None:
+        raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
+    if spec is not None and vectorized is not False:
+        return _evaluate_vector(spec, target_policy, expert_policy, deferral_policy, n_episodes, seed, batch_size)
+    if isinstance(env, str):
+        env = gym.make(env)
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     start = int(env.action_space.start)

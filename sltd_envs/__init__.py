@@ -35,4 +35,13 @@ _register(
     max_episode_steps=15,
 )
 
+# --- glucose ---------------------------------------------------------------
+# The entry points load lazily: importing sltd_envs never needs simglucose.
+_register(
+    "sltd/DiabetesDrift-v0",
+    entry_point="sltd_envs.glucose.env:DiabetesDriftEnv",
+    vector_entry_point="sltd_envs.glucose.vector_env:DiabetesDriftVectorEnv",
+    max_episode_steps=96,
+)
+
 __all__ = ["ENV_IDS", "Policy", "TabularPolicy", "__version__"]

@@ -1,0 +1,210 @@
+"""Native Gymnasium ``VectorEnv`` of ``sltd/DiabetesDrift-v0``: all patients in one numpy batch.
+
+``gym.make_vec("sltd/DiabetesDrift-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+returns :class:`DiabetesDriftVectorEnv`. Sub-env ``i`` is the MDP of
+:class:`~sltd_envs.glucose.env.DiabetesDriftEnv` (same spaces, reward, termination and
+info keys); one :class:`~sltd_envs.glucose.simulator.BatchSimulator` steps all of them,
+drawing every random number from the vector env's ``np_random``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from sltd_envs.glucose import policies, task
+from sltd_envs.glucose.env import DEFAULT_SPEED, RESET_OPTIONS, check_pool, check_speed, pair_from_option
+from sltd_envs.glucose.params import ADOLESCENTS
+from sltd_envs.glucose.simulator import BatchSimulator, patient_indices
+
+_INFO_KEYS = ("t", "cgm", "bg", "risk", "drift_weight", "insulin", "cho", "patient_a", "patient_b")
+
+
+class DiabetesDriftVectorEnv(VectorEnv):
+    """``num_envs`` drifting patients stepped together (see ``DiabetesDriftEnv`` for the MDP).
+
+    Args:
+        num_envs: Number of sub-envs (patients).
+        max_episode_steps: Truncation horizon, at most 96 (``make_vec`` passes the
+            registered 96).
+        render_mode: Only ``None``; render single envs instead.
+        speed, reward, patients, drift: As for ``DiabetesDriftEnv``.
+        autoreset_mode: ``AutoresetMode.NEXT_STEP`` (Gymnasium's default: a finished
+            sub-env resets on the next call, ignoring that call's action) or
+            ``AutoresetMode.SAME_STEP`` (it resets at once; ``info["final_obs"]`` and
+            ``info["final_info"]`` hold the last observation and info).
+
+    ``reset(options=...)`` takes ``patients`` as one pair for all sub-envs or an (N, 2)
+    array of names, ``speed`` and ``drift`` as scalars or (N,) arrays.
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> envs = gym.make_vec("sltd/DiabetesDrift-v0", num_envs=4, vectorization_mode="vector_entry_point")
+        >>> obs, info = envs.reset(seed=0)
+        >>> obs.shape, info["cgm"].shape
+        ((4,), (4,))
+    """
+
+    metadata = {"render_modes": [], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int = task.HORIZON,
+        render_mode: str | None = None,
+        speed: float = DEFAULT_SPEED,
+        reward: str = "risk_diff",
+        patients: Sequence[str] = ADOLESCENTS,
+        drift: bool = True,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+    ) -> None:
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if int(max_episode_steps) != max_episode_steps or not 1 <= max_episode_steps <= task.HORIZON:
+            raise ValueError(f"max_episode_steps must be an integer in [1, {task.HORIZON}], got {max_episode_steps!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
+        if reward not in task.REWARDS:
+            raise ValueError(f"reward must be one of {task.REWARDS}, got {reward!r}")
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = int(max_episode_steps)
+        self.render_mode = None
+        self.speed = check_speed(speed)
+        self.reward_kind = reward
+        self.patients = check_pool(patients)
+        self.drift = bool(drift)
+        self.autoreset_mode = mode
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.horizon = task.HORIZON
+        self.single_observation_space = spaces.Discrete(task.N_BINS)
+        self.single_action_space = spaces.Discrete(task.N_ACTIONS)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.target_policy = policies.target_policy()
+        self.expert_policy = policies.expert_policy()
+        self._sim = BatchSimulator(self.num_envs)
+        self._pool_rows = patient_indices(self.patients)
+        n = self.num_envs
+        self._t = np.zeros(n, dtype=np.int64)
+        self._cgm = np.zeros(n)
+        self._prev_done = np.zeros(n, dtype=bool)
+        self._episode_speed = np.full(n, self.speed)
+        self._episode_drift = np.full(n, self.drift)
+        self._reset_called = False
+
+    # --- Gymnasium API -------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every sub-env (a seeded reset fixes all of them)."""
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - set(RESET_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(RESET_OPTIONS)}")
+        n = self.num_envs
+        speed = np.broadcast_to(np.asarray(options.get("speed", self.speed), dtype=object), (n,))
+        self._episode_speed = np.array([check_speed(s) for s in speed])
+        self._episode_drift = np.broadcast_to(np.asarray(options.get("drift", self.drift), dtype=bool), (n,)).copy()
+        if "patients" in options:
+            value = options["patients"]
+            arr = np.asarray(value, dtype=object)
+            pairs_in = [value] * n if arr.ndim <= 1 else list(arr)
+            if len(pairs_in) != n:
+                raise ValueError(f"options['patients'] must be one pair or {n} pairs, got {len(pairs_in)}")
+            rows = patient_indices([pair_from_option(tuple(p) if not isinstance(p, str) else p) for p in pairs_in])
+        else:
+            rows = None
+        self._reset_rows(np.ones(n, dtype=bool), rows)
+        self._prev_done[:] = False
+        self._reset_called = True
+        return self._obs(), self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Step every sub-env by 15 simulated minutes (see the class docstring for autoreset)."""
+        if not self._reset_called:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or not self.action_space.contains(actions.astype(np.int64, copy=False)):
+            raise ValueError(f"actions {actions!r} are not in {self.action_space}")
+        if actions.dtype.kind not in "iu":
+            raise ValueError(f"actions must be integers, got dtype {actions.dtype} (not in {self.action_space})")
+        n = self.num_envs
+        restart = self._prev_done.copy() if self.autoreset_mode is AutoresetMode.NEXT_STEP else np.zeros(n, bool)
+        active = ~restart
+        bolus, basal = task.action_doses(actions)
+        trace = self._sim.advance(bolus, basal, task.STEP_MINUTES, active=active)
+        cgm, bg = trace.cgm.mean(axis=0), trace.bg.mean(axis=0)
+        rewards = np.where(active, task.reward(self.reward_kind, self._cgm, cgm), 0.0)
+        self._cgm = np.where(active, cgm, self._cgm)
+        self._t = np.where(active, self._t + 1, self._t)
+        terminated = active & task.severe(bg)
+        truncated = active & ~terminated & (self._t >= self.max_episode_steps)
+        insulin, cho = trace.insulin.mean(axis=0), trace.cho.sum(axis=0)
+        obs = self._obs()
+        info = self._info(insulin, cho, bg)
+        done = terminated | truncated
+        if restart.any():
+            self._reset_rows(restart, None)
+            obs[restart] = self._obs()[restart]
+            reset_info = self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
+            for key in _INFO_KEYS:
+                info[key][restart] = reset_info[key][restart]
+        if self.autoreset_mode is AutoresetMode.SAME_STEP and done.any():
+            info["final_obs"] = obs.copy()
+            info["_final_obs"] = done.copy()
+            info["final_info"] = {key: info[key].copy() for key in _INFO_KEYS}
+            info["final_info"].update({f"_{key}": done.copy() for key in _INFO_KEYS})
+            info["_final_info"] = done.copy()
+            self._reset_rows(done, None)
+            obs[done] = self._obs()[done]
+            reset_info = self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
+            for key in _INFO_KEYS:
+                info[key][done] = reset_info[key][done]
+        self._prev_done = done
+        return obs, rewards, terminated, truncated, info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Nothing to release: the simulator is plain numpy."""
+
+    # --- helpers -----------------------------------------------------------------
+    def _reset_rows(self, mask: np.ndarray, rows: np.ndarray | None) -> None:
+        k = int(mask.sum())
+        if rows is None:
+            # Distinct pairs from the pool: draw a, then b among the others.
+            m = len(self._pool_rows)
+            first = self.np_random.integers(0, m, size=k)
+            second = (first + self.np_random.integers(1, m, size=k)) % m
+            rows = np.stack([self._pool_rows[first], self._pool_rows[second]], axis=1)
+        else:
+            rows = rows[mask]
+        self._sim.reset(self.np_random, rows, self._episode_speed[mask], self._episode_drift[mask], mask=mask)
+        self._cgm[mask] = self._sim.cgm[mask]
+        self._t[mask] = 0
+
+    def _obs(self) -> np.ndarray:
+        return task.glucose_bin(self._cgm)
+
+    def _info(self, insulin: np.ndarray, cho: np.ndarray, bg: np.ndarray) -> dict[str, Any]:
+        ones = np.ones(self.num_envs, dtype=bool)
+        info = {
+            "t": self._t.copy(),
+            "cgm": self._cgm.copy(),
+            "bg": np.asarray(bg, dtype=np.float64).copy(),
+            "risk": task.risk(self._cgm),
+            "drift_weight": self._sim.last_weights(),
+            "insulin": np.asarray(insulin, dtype=np.float64).copy(),
+            "cho": np.asarray(cho, dtype=np.float64).copy(),
+            "patient_a": self._sim.pair[:, 0].copy(),
+            "patient_b": self._sim.pair[:, 1].copy(),
+        }
+        info.update({f"_{key}": ones.copy() for key in _INFO_KEYS})
+        return info
