@@ -1,0 +1,175 @@
+"""The two case studies: patient populations, discretizer and reward.
+
+Everything here is plain data and numpy; :mod:`sltd_envs.hiv.env` wraps it in Gymnasium.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sltd_envs.hiv.drugs import LOCI, efficacy_table, regimen_toxicity
+from sltd_envs.hiv.model import UNHEALTHY_STATE, Adams2004
+from sltd_envs.hiv.resistance import DEFAULT_FITNESS_COST, DEFAULT_MUTATION_RATE
+
+VISIT_DAYS = 180.0  #: days between clinical visits (one env step) [day]
+HORIZON = 28  #: visits per episode: 28 × 180 days ≈ 13.8 years [-]
+LLOQ = 50.0  #: viral-load assay's lower limit of quantification [copies/mL]
+GENOTYPE_MIN_VL = 1000.0  #: resistance tests need at least this viral load [copies/mL]
+FAILURE_VL = 1000.0  #: virologic failure threshold of the guideline [copies/mL]
+LOG10_VL_MAX = 7.0  #: observation ceiling [log10 copies/mL]
+CD4_MAX = 2000.0  #: observation ceiling [cells/µL]
+ML_PER_UL = 1e-3  #: cells/mL -> cells/µL
+
+#: Parameters perturbed per patient, multiplicatively, by exp(N(0, σ²)) (hip-mdp style).
+PATIENT_PARAMS: tuple[str, ...] = ("lambda1", "k1", "k2", "bE")
+PATIENT_SIGMA = 0.1  #: log-sd of the per-patient parameter multipliers [-]
+INITIAL_SIGMA = 0.1  #: log-sd of the per-compartment initial-state multipliers [-]
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Adams-style reward per visit, in clinical units, scaled so a visit scores about [−2, 1].
+
+    ``r = −viral_load·log10(V̄) + immune·CD4̄/1000 − toxicity·Σ_d tox_d``, where ``V̄``
+    [copies/mL, floored at 1] and ``CD4̄`` [cells/µL] are averages over the visit's
+    interval. Adams et al. penalize ``Q·V`` and ``R·ε²`` and reward ``S·E``; on a
+    180-day scale the effector term swamps the others by orders of magnitude (and
+    rewards viral rebound, which stimulates E), so we use the log viral load, the CD4
+    count (the clinically measured immune response) and per-drug toxicities.
+
+    Attributes:
+        viral_load: Penalty per log10 copies/mL [points].
+        immune: Reward per 1000 CD4 cells/µL [points].
+        toxicity: Multiplier of the regimen's toxicity (drugs.DRUGS) [-].
+    """
+
+    viral_load: float = 0.25
+    immune: float = 1.0
+    toxicity: float = 1.0
+
+
+@dataclass(frozen=True)
+class Subtype:
+    """A viral subtype: baseline drug susceptibility and mutation-rate multipliers."""
+
+    name: str
+    susceptibility: dict[str, float] = field(default_factory=dict)
+    mutation_multiplier: tuple[float, ...] = (1.0, 1.0)
+
+
+#: Subtype B (the commonest non-C subtype in European cohorts; the paper's "subtype M"
+#: patients): polymorphisms lower the activity of lopinavir and atazanavir (illustrative).
+SUBTYPE_B = Subtype("B", {"LPV/r": 0.35, "ATV/r": 0.5}, (1.0, 1.0))
+#: Subtype C: NNRTI resistance emerges about 10 times faster (V106M needs one
+#: transition instead of two), protease mutations somewhat faster (illustrative).
+SUBTYPE_C = Subtype("C", {}, (10.0, 2.0))
+#: The reference virus of Case I.
+SUBTYPE_REF = Subtype("ref", {}, (1.0, 1.0))
+
+
+@dataclass(frozen=True)
+class Case:
+    """A patient population.
+
+    Attributes:
+        name: ``"I"`` or ``"II"``.
+        subtypes: Possible subtypes and their probabilities (drawn per patient at reset).
+        mutation_rates: Per-locus mutation rates of the reference virus [per infection].
+        fitness_costs: Per-locus burst-size costs of the resistant alleles [-].
+        base: Population-mean Adams parameters.
+    """
+
+    name: str
+    subtypes: tuple[tuple[Subtype, float], ...]
+    mutation_rates: tuple[float, ...] = (DEFAULT_MUTATION_RATE,) * len(LOCI)
+    fitness_costs: tuple[float, ...] = (0.05, DEFAULT_FITNESS_COST)
+    base: Adams2004 = field(default_factory=Adams2004)
+
+
+CASES: dict[str, Case] = {
+    "I": Case("I", ((SUBTYPE_REF, 1.0),)),
+    "II": Case("II", ((SUBTYPE_B, 0.5), (SUBTYPE_C, 0.5))),
+}
+
+
+def get_case(case: str | Case) -> Case:
+    """Look a case up by name.
+
+    Raises:
+        ValueError: for an unknown case name.
+    """
+    if isinstance(case, Case):
+        return case
+    if case not in CASES:
+        raise ValueError(f"unknown case {case!r}; expected one of {sorted(CASES)}")
+    return CASES[case]
+
+
+@dataclass(frozen=True)
+class GridDiscretizer:
+    """Maps HIV observations to a grid of log10 viral load × CD4 count cells.
+
+    ``state = vl_bin * len(cd4 bins) + cd4_bin`` with the bins defined by the inner edges
+    (a value equal to an edge goes to the upper bin). The default 10 × 10 grid has 100
+    states; viral-load bin 0 is "below 50 copies/mL", bins 0–2 are "not failing"
+    (< 1000 copies/mL).
+
+    Example:
+        >>> import numpy as np
+        >>> d = GridDiscretizer()
+        >>> d.n_states, d(np.array([1.69897, 950.0, 0.0, 0.0], dtype=np.float32))
+        (100, 8)
+        >>> d.transform(np.array([[4.8, 175.0, 0, 0], [6.5, 50.0, 0, 0]])).tolist()
+        [61, 90]
+    """
+
+    log10_vl_edges: tuple[float, ...] = (1.70, 2.30, 3.00, 3.50, 4.00, 4.50, 5.00, 5.50, 6.00)
+    cd4_edges: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 750.0, 900.0, 1100.0)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(viral-load bins, CD4 bins)."""
+        return len(self.log10_vl_edges) + 1, len(self.cd4_edges) + 1
+
+    @property
+    def n_states(self) -> int:
+        """Number of grid cells."""
+        return self.shape[0] * self.shape[1]
+
+    def transform(self, obs: np.ndarray) -> np.ndarray:
+        """Grid cells of a batch of observations, shape (N, ≥2) -> (N,) int64."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] < 2:
+            raise ValueError(f"observations must have shape (N, >=2), got {obs.shape}")
+        vl = np.searchsorted(np.asarray(self.log10_vl_edges), obs[:, 0], side="right")
+        cd4 = np.searchsorted(np.asarray(self.cd4_edges), obs[:, 1], side="right")
+        return (vl * self.shape[1] + cd4).astype(np.int64)
+
+    def __call__(self, obs: np.ndarray) -> int:
+        """Grid cell of one observation (log10 viral load, CD4 cells/µL, ...)."""
+        return int(self.transform(np.asarray(obs, dtype=np.float64).reshape(1, -1))[0])
+
+    def failing(self) -> np.ndarray:
+        """Boolean mask (n_states,) of cells with viral load >= 1000 copies/mL."""
+        vl_bin = np.arange(self.n_states) // self.shape[1]
+        lo = np.concatenate([[-np.inf], self.log10_vl_edges])[vl_bin]
+        return lo >= np.log10(FAILURE_VL) - 1e-12
+
+    def cd4_low(self, threshold: float = 200.0) -> np.ndarray:
+        """Boolean mask (n_states,) of cells whose CD4 bin lies below ``threshold`` cells/µL."""
+        cd4_bin = np.arange(self.n_states) % self.shape[1]
+        hi = np.concatenate([self.cd4_edges, [np.inf]])[cd4_bin]
+        return hi <= threshold
+
+
+def regimen_tables(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-subtype efficacies ``(eps1, eps2)`` of shape (n_subtypes, 25, S) and toxicities (25,)."""
+    e1, e2 = zip(*(efficacy_table(sub.susceptibility) for sub, _ in case.subtypes), strict=True)
+    return np.stack(e1), np.stack(e2), regimen_toxicity()
+
+
+def initial_adams_state() -> np.ndarray:
+    """Population-mean initial state: the untreated chronic infection of Adams et al."""
+    return UNHEALTHY_STATE.copy()

@@ -1,0 +1,132 @@
+"""The paper's 25 drug combinations and their per-strain efficacies (illustrative, not clinical).
+
+Each drug has a *potency*, the fraction of infection events it blocks on its own against
+a fully susceptible virus, in one of the model's two channels:
+
+* the RTI channel ``ε1`` (blocks new infections): nucleoside and non-nucleoside
+  reverse-transcriptase inhibitors, and the integrase inhibitor DTG, which also acts
+  before the provirus is established;
+* the PI channel ``ε2`` (blocks the production of infectious virions): protease
+  inhibitors (``/r`` marks ritonavir boosting).
+
+Resistance alleles scale a drug's potency by a residual susceptibility ``φ`` per locus
+(:data:`SUSCEPTIBILITY`). Drugs combine by **Bliss independence** within a channel::
+
+    ε_channel(strain) = 1 − Π_d (1 − potency_d · φ_d(strain) · φ_d(subtype))
+
+The numbers are chosen so that the benchmark shows the phenomena the paper describes
+(first-line failure through resistance, subtype differences); they are **illustrative,
+not clinical**, and must not guide treatment. Efficacies of modern combination therapy
+exceed the Adams 2004 "full dose" (ε1 = 0.7, ε2 = 0.3, calibrated on early therapy); in
+this model only combinations that reach ``ε1 ≳ 0.9`` with a PI, or ``ε1 ≳ 0.97``, keep
+the viral load below 1000 copies/mL, because macrophages (T2) are shielded from RTIs
+(``f = 0.34``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Channel ("rti" or "pi"), single-drug potency [-] and toxicity [reward points per visit].
+DRUGS: dict[str, tuple[str, float, float]] = {
+    "TDF": ("rti", 0.75, 0.02),
+    "FTC": ("rti", 0.70, 0.01),
+    "3TC": ("rti", 0.70, 0.01),
+    "AZT": ("rti", 0.60, 0.08),
+    "ABC": ("rti", 0.65, 0.04),
+    "d4T": ("rti", 0.55, 0.15),
+    "ddI": ("rti", 0.50, 0.15),
+    "EFV": ("rti", 0.85, 0.05),
+    "NVP": ("rti", 0.75, 0.06),
+    "DTG": ("rti", 0.85, 0.03),
+    "ATV/r": ("pi", 0.70, 0.05),
+    "LPV/r": ("pi", 0.70, 0.08),
+    "DRV/r": ("pi", 0.80, 0.05),
+    "NFV": ("pi", 0.45, 0.06),
+    "SQV/r": ("pi", 0.60, 0.08),
+    "IDV/r": ("pi", 0.60, 0.12),
+}
+
+#: The paper's Table "hiv-drugs": discrete action -> drug combination.
+REGIMENS: tuple[tuple[str, ...], ...] = (
+    ("TDF", "FTC", "EFV"),  # 0
+    ("TDF", "FTC", "ATV/r"),  # 1
+    ("3TC", "AZT", "LPV/r"),  # 2
+    ("TDF", "FTC", "DRV/r"),  # 3
+    ("TDF", "FTC", "LPV/r"),  # 4
+    ("3TC", "ABC", "LPV/r"),  # 5
+    ("3TC", "TDF", "d4T"),  # 6
+    ("3TC", "AZT", "EFV"),  # 7
+    ("3TC", "ABC", "EFV"),  # 8
+    ("3TC", "TDF", "LPV/r"),  # 9
+    ("3TC", "AZT", "NVP"),  # 10
+    ("3TC", "ddI", "EFV"),  # 11
+    ("TDF", "FTC"),  # 12
+    ("3TC", "d4T", "LPV/r"),  # 13
+    ("3TC", "DRV/r", "ABC"),  # 14
+    ("EFV", "3TC"),  # 15
+    ("EFV", "3TC", "FTC"),  # 16
+    ("DTG", "3TC", "TDF"),  # 17
+    ("DTG", "3TC"),  # 18
+    ("AZT", "TDF", "LPV/r"),  # 19
+    ("d4T", "NFV"),  # 20
+    ("ddI", "d4T", "SQV/r"),  # 21
+    ("ddI", "TDF", "EFV"),  # 22
+    ("AZT", "ddI", "NVP"),  # 23
+    ("ddI", "d4T", "IDV/r"),  # 24
+)
+N_REGIMENS = len(REGIMENS)
+
+#: Resistance loci of the envs' virus, in bit order of the strain index.
+LOCI: tuple[str, ...] = ("RT", "PR")
+
+#: Residual susceptibility φ of each drug to the resistant allele of each locus:
+#: "RT" lumps the NNRTI mutation K103N with the 3TC/FTC mutation M184V (they are
+#: selected together on failing NNRTI first lines); "PR" lumps major protease mutations
+#: (boosted darunavir keeps most of its activity). Unlisted drugs keep φ = 1.
+SUSCEPTIBILITY: dict[str, dict[str, float]] = {
+    "RT": {"EFV": 0.05, "NVP": 0.05, "3TC": 0.1, "FTC": 0.1},
+    "PR": {"ATV/r": 0.3, "LPV/r": 0.3, "NFV": 0.2, "SQV/r": 0.3, "IDV/r": 0.3, "DRV/r": 0.7},
+}
+
+
+def regimen_name(action: int) -> str:
+    """``"TDF+FTC+EFV"`` for action 0, and so on."""
+    return "+".join(REGIMENS[int(action)])
+
+
+def regimen_toxicity() -> np.ndarray:
+    """Summed toxicity of each regimen [reward points per visit], shape (25,)."""
+    return np.array([sum(DRUGS[d][2] for d in reg) for reg in REGIMENS])
+
+
+def efficacy_table(subtype_susceptibility: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-regimen, per-strain efficacies by Bliss independence.
+
+    Args:
+        subtype_susceptibility: Optional baseline susceptibility multipliers of the
+            patient's viral subtype, ``{drug: φ}`` (default: 1 for every drug).
+
+    Returns:
+        ``(eps1, eps2)``, each of shape (25, S) with ``S = 2**len(LOCI)`` strains
+        (bit ``l`` of the strain index marks the resistant allele at ``LOCI[l]``).
+    """
+    base = subtype_susceptibility or {}
+    unknown = set(base) - set(DRUGS)
+    if unknown:
+        raise ValueError(f"unknown drugs in subtype_susceptibility: {sorted(unknown)}")
+    n_strains = 2 ** len(LOCI)
+    eps = {"rti": np.zeros((N_REGIMENS, n_strains)), "pi": np.zeros((N_REGIMENS, n_strains))}
+    for a, regimen in enumerate(REGIMENS):
+        for s in range(n_strains):
+            escape = {"rti": 1.0, "pi": 1.0}
+            for drug in regimen:
+                channel, potency, _ = DRUGS[drug]
+                phi = base.get(drug, 1.0)
+                for bit, locus in enumerate(LOCI):
+                    if (s >> bit) & 1:
+                        phi *= SUSCEPTIBILITY[locus].get(drug, 1.0)
+                escape[channel] *= 1.0 - potency * phi
+            eps["rti"][a, s] = 1.0 - escape["rti"]
+            eps["pi"][a, s] = 1.0 - escape["pi"]
+    return eps["rti"], eps["pi"]
