@@ -47,6 +47,16 @@ def test_ziggurat_exponential():
 
 
 @needs_numba
+def test_ziggurat_normal():
+    x = K.normals(400_000, 4321, K.KE, K.WE, K.FE)
+    assert stats.kstest(x, "norm").pvalue > 1e-3
+    # The tail beyond the base layer (|x| > 3.654) has the right mass.
+    tail = np.mean(np.abs(x) > 3.7)
+    expected = 2 * stats.norm.sf(3.7)
+    assert abs(tail - expected) < 4 * np.sqrt(expected / x.size)
+
+
+@needs_numba
 @pytest.mark.parametrize("shape", [0.07, 0.5, 1.0, 3.0, 7.5, 16.0, 17.0, 250.0])
 def test_gamma_shapes(shape):
     x = K.gammas(60_000, shape, 777, K.KE, K.WE, K.FE)

@@ -4,10 +4,11 @@ A diabetes-sized SLTD fit needs about 4e8 gamma variates, which is where the tim
 (numpy's sampler costs about 25 ns a draw here). These kernels make it fast in three
 ways, none of which changes the distribution sampled:
 
-* **Ziggurat exponentials.** Under the default prior every pseudo-count is an integer,
-  and ``Gamma(m) = E_1 + ... + E_m`` for i.i.d. unit exponentials. Exponentials come from
-  Marsaglia & Tsang's 256-level ziggurat (a table look-up and a compare 99% of the time).
-  Other shapes use Marsaglia & Tsang's gamma method (boosted by ``U^(1/a)`` below 1).
+* **Ziggurat exponentials and normals.** Under the default prior every pseudo-count is an
+  integer, and ``Gamma(m) = E_1 + ... + E_m`` for i.i.d. unit exponentials. Exponentials
+  and normals come from Marsaglia & Tsang's 256-level ziggurats (a table look-up and a
+  compare 99% of the time). Other shapes use Marsaglia & Tsang's gamma method (boosted by
+  ``U^(1/a)`` below 1).
 * **Fusion.** The planner only needs ``E_theta[V(s')] = sum_s' theta(s') V(s')`` for each
   sampled transition row ``theta ~ Dir(alpha)``, so rows are drawn, normalized and
   contracted with the next-step values on the fly; ``P`` is never materialized and the
@@ -61,14 +62,41 @@ def _exp_ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ke, we, fe
 
 
+def _normal_ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tables of Marsaglia & Tsang (2000) for the half-normal, 256 levels, 53-bit."""
+    m = 2.0**53
+    dn = 3.6541528853610088
+    tn = dn
+    vn = 0.00492867323399
+    kn = np.zeros(256, np.uint64)
+    wn = np.zeros(256)
+    fn = np.zeros(256)
+    q = vn / math.exp(-0.5 * dn * dn)
+    kn[0] = np.uint64((dn / q) * m)
+    wn[0] = q / m
+    wn[255] = dn / m
+    fn[0] = 1.0
+    fn[255] = math.exp(-0.5 * dn * dn)
+    for i in range(254, 0, -1):
+        dn = math.sqrt(-2.0 * math.log(vn / dn + math.exp(-0.5 * dn * dn)))
+        kn[i + 1] = np.uint64((dn / tn) * m)
+        tn = dn
+        fn[i] = math.exp(-0.5 * dn * dn)
+        wn[i] = dn / m
+    return kn, wn, fn
+
+
 KE, WE, FE = _exp_ziggurat_tables()
+KN, WN, FN = _normal_ziggurat_tables()
 _ZIG_R = 7.697117470131487  #: start of the exponential ziggurat's tail
+_ZIG_NR = 3.6541528853610088  #: start of the normal ziggurat's tail
 
 if HAVE_NUMBA:
     _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
     _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
     _MIX2 = np.uint64(0x94D049BB133111EB)
     _TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+    _KN, _WN, _FN = KN, WN, FN  # global arrays are frozen into the compiled kernels
 
     @njit(inline="always", cache=True)
     def _next(state):
@@ -101,14 +129,29 @@ if HAVE_NUMBA:
 
     @njit(inline="always", cache=True)
     def _normal(state, ke, we, fe):
-        # Half-normal by exponential rejection (accept E1 when E2 >= (E1 - 1)^2 / 2, rate
-        # 0.76), then a random sign: exact, and built on the fast ziggurat exponentials.
+        # Normal ziggurat (256 levels): bits 0-7 pick the layer, bit 8 the sign and the top
+        # 53 bits the abscissa; the tail uses Marsaglia's exponential method. The
+        # exponential tables ride along so the tail needs no second set of arguments.
         while True:
-            state, e1 = _exponential(state, ke, we, fe)
-            state, e2 = _exponential(state, ke, we, fe)
-            if e2 >= 0.5 * (e1 - 1.0) * (e1 - 1.0):
-                state, z = _next(state)
-                return state, e1 if (z >> np.uint64(63)) == np.uint64(0) else -e1
+            state, z = _next(state)
+            iz = z & np.uint64(255)
+            neg = (z >> np.uint64(8)) & np.uint64(1)
+            jz = z >> np.uint64(11)
+            x = jz * _WN[iz]
+            if jz < _KN[iz]:
+                return state, -x if neg else x
+            if iz == 0:
+                while True:
+                    state, e1 = _exponential(state, ke, we, fe)
+                    state, e2 = _exponential(state, ke, we, fe)
+                    xt = e1 / _ZIG_NR
+                    if e2 + e2 >= xt * xt:
+                        break
+                x = _ZIG_NR + xt
+                return state, -x if neg else x
+            state, u = _uniform(state)
+            if _FN[iz] + u * (_FN[iz - 1] - _FN[iz]) < math.exp(-0.5 * x * x):
+                return state, -x if neg else x
 
     @njit(cache=True)
     def _gamma_mt(state, a, ke, we, fe):
@@ -168,7 +211,17 @@ if HAVE_NUMBA:
             for s in range(n_s):
                 for a in range(n_a):
                     tot = 0.0
-                    while tot == 0.0:  # all-underflow is possible only for tiny shapes
+                    if n_grid == 1:  # one value vector: contract on the fly, no buffer
+                        acc1 = 0.0
+                        while tot == 0.0:  # all-underflow is possible only for tiny shapes
+                            acc1 = 0.0
+                            for j in range(n_next):
+                                st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                                tot += g
+                                acc1 += g * values[0, k, j]
+                        out[0, k, s, a] = acc1 / tot
+                        continue
+                    while tot == 0.0:
                         for j in range(n_next):
                             st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
                             buf[j] = g
@@ -220,6 +273,15 @@ if HAVE_NUMBA:
         st = np.uint64(seed)
         for i in range(n):
             st, out[i] = _exponential(st, ke, we, fe)
+        return out
+
+    @njit(cache=True)
+    def normals(n, seed, ke, we, fe):
+        """``n`` standard normals from one stream (for distribution tests)."""
+        out = np.empty(n)
+        st = np.uint64(seed)
+        for i in range(n):
+            st, out[i] = _normal(st, ke, we, fe)
         return out
 
     @njit(cache=True)
