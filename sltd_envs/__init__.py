@@ -32,6 +32,7 @@ def _register(env_id: str, **kwargs) -> None:
 _register(
     "sltd/Synthetic-v0",
     entry_point="sltd_envs.synthetic.env:SyntheticEnv",
+    vector_entry_point="sltd_envs.synthetic.vector_env:SyntheticVectorEnv",
     max_episode_steps=15,
 )
 
@@ -42,6 +43,23 @@ _register(
     entry_point="sltd_envs.glucose.env:DiabetesDriftEnv",
     vector_entry_point="sltd_envs.glucose.vector_env:DiabetesDriftVectorEnv",
     max_episode_steps=96,
+)
+
+# --- hiv -------------------------------------------------------------------
+# Variants differ only by kwargs; observation="grid" gives the 100-state tabular variant.
+_register(
+    "sltd/HIV-CaseI-v0",
+    entry_point="sltd_envs.hiv.env:HIVEnv",
+    vector_entry_point="sltd_envs.hiv.vector_env:HIVVectorEnv",
+    max_episode_steps=28,
+    kwargs={"case": "I"},
+)
+_register(
+    "sltd/HIV-CaseII-v0",
+    entry_point="sltd_envs.hiv.env:HIVEnv",
+    vector_entry_point="sltd_envs.hiv.vector_env:HIVVectorEnv",
+    max_episode_steps=28,
+    kwargs={"case": "II"},
 )
 
 __all__ = ["ENV_IDS", "Policy", "TabularPolicy", "__version__"]

@@ -22,8 +22,11 @@ def setup():
     return env, u.target_policy, u.expert_policy, data, agent, policy
 
 
-@pytest.mark.parametrize("which", ["sltd", "never", "always", "risky"])
-def test_monte_carlo_agrees_with_exact(setup, which):
+@pytest.mark.parametrize(
+    ("which", "vectorized"),
+    [("sltd", None), ("never", None), ("always", None), ("risky", None), ("risky", False)],
+)
+def test_monte_carlo_agrees_with_exact(setup, which, vectorized):
     env, tar, exp, _, _, policy = setup
     if which == "never":
         policy = DeferralPolicy.never(15, 8)
@@ -40,7 +43,7 @@ def test_monte_carlo_agrees_with_exact(setup, which):
     # this with probability 0.2%), and none may be off by 3.5 s.e.
     within = 0
     for seed in range(6):
-        mc = evaluate(env, tar, exp, policy, n_episodes=1000, seed=100 + seed)
+        mc = evaluate(env, tar, exp, policy, n_episodes=1000, seed=100 + seed, vectorized=vectorized)
         err = abs(mc.value_mean - exact.value_mean)
         within += err < mc.value_se2
         assert err < 1.75 * mc.value_se2
@@ -50,11 +53,12 @@ def test_monte_carlo_agrees_with_exact(setup, which):
     assert within >= 4
 
 
-def test_evaluate_is_seeded_and_never_cost_penalized(setup):
+@pytest.mark.parametrize("vectorized", [None, False])
+def test_evaluate_is_seeded_and_never_cost_penalized(setup, vectorized):
     env, tar, exp, _, _, policy = setup
-    a = evaluate(env, tar, exp, policy, n_episodes=50, seed=3)
-    b = evaluate(env, tar, exp, policy, n_episodes=50, seed=3)
-    c = evaluate(env, tar, exp, policy, n_episodes=50, seed=4)
+    a = evaluate(env, tar, exp, policy, n_episodes=50, seed=3, vectorized=vectorized)
+    b = evaluate(env, tar, exp, policy, n_episodes=50, seed=3, vectorized=vectorized)
+    c = evaluate(env, tar, exp, policy, n_episodes=50, seed=4, vectorized=vectorized)
     np.testing.assert_array_equal(a.returns, b.returns)
     assert not np.array_equal(a.returns, c.returns)
     # Returns are sums of env rewards (+1 / -5), whatever the deferral cost was.

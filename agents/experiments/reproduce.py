@@ -1,0 +1,99 @@
+"""``sltd reproduce``: sweep, tables and figures for one env or for all of them."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from agents.data import collect
+from agents.experiments import plots
+from agents.experiments.report import format_table, summarize
+from agents.experiments.runner import ENVS, TaskConfig, available_envs, available_methods, make_tasks, run_sweep
+from agents.experiments.trajectories import rollouts
+from agents.sltd import SLTD
+from agents.uncertainty import decompose_uncertainty
+
+#: Budgets: "fast" is the README's main command (minutes on 2 cores), "full" the paper's protocol.
+PROFILES = {
+    "fast": {"seeds": 2, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=100)},
+    "full": {"seeds": 5, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=200)},
+}
+
+
+def reproduce(
+    envs: list[str],
+    *,
+    out: str | os.PathLike = "sltd-results",
+    profile: str = "fast",
+    seeds: int | None = None,
+    methods: list[str] | None = None,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    figures: bool = True,
+    progress: bool = True,
+    config: TaskConfig | None = None,
+) -> dict[str, Any]:
+    """Run the study for ``envs`` and write ``results.jsonl``, ``table.md`` and figures to ``out``.
+
+    Returns:
+        ``{"summary": ..., "tables": {env: str}, "figures": [paths]}``.
+    """
+    if profile not in PROFILES:
+        raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
+    envs = available_envs() if envs == ["all"] else envs
+    prof = PROFILES[profile]
+    cfg = config or prof["config"]
+    n_seeds = seeds or prof["seeds"]
+    methods = methods or available_methods()
+    out = Path(out)
+    tasks = make_tasks(envs, range(n_seeds), methods, cfg)
+    rows = run_sweep(tasks, out / "results.jsonl", backend=backend, workers=workers, address=address, progress=progress)
+    summary = summarize(rows)
+    tables = {env: format_table(summary, env) for env in envs}
+    (out / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")
+    paths: list[Path] = []
+    if figures:
+        for env in envs:
+            paths += _figures(env, rows, summary, out / "figures", cfg)
+    return {"summary": summary, "tables": tables, "figures": paths, "rows": rows}
+
+
+def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, cfg: TaskConfig) -> list[Path]:
+    from agents.deferral import DeferralPolicy
+
+    env_id = ENVS[env][0]
+    e = gym.make(env_id)
+    u = e.unwrapped
+    tar, exp = u.target_policy, u.expert_policy
+    paths = [plots.plot_tradeoff(rows, env, folder / f"{env}_tradeoff.png")]
+    data = collect(e, exp, n_episodes=cfg.n_episodes or ENVS[env][1], seed=0)
+    maps = {}
+    for variant in ("full", "stationary", "one_step"):
+        agent = SLTD(
+            cost=0.0, threshold=0.0, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, variant=variant, seed=0
+        )
+        maps[agent.name] = agent.fit(data, tar, exp).probabilities
+    paths.append(plots.plot_deferral_maps(maps, folder / f"{env}_deferral_maps.png", title=f"{env}, c = 0"))
+    best = summary[env].get("SLTD")
+    if best is None:
+        return paths
+    p = best["params"]
+    agent = SLTD(cost=p["c"], threshold=p["tau"], n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
+    g = agent.fit(data, tar, exp)
+    T, S = g.probabilities.shape
+    runs = {
+        "target": rollouts(e, tar, exp, DeferralPolicy.never(T, S), n_episodes=300, seed=1),
+        "expert": rollouts(e, tar, exp, DeferralPolicy.always(T, S), n_episodes=300, seed=1),
+        "SLTD": rollouts(e, tar, exp, g, n_episodes=300, seed=1),
+    }
+    paths.append(plots.plot_trajectories(runs, folder / f"{env}_trajectories.png", title=env))
+    try:
+        dec = decompose_uncertainty(e, data, tar, exp, g, agent=agent, n_models=200, n_trajectories=50, seed=0)
+        paths.append(plots.plot_uncertainty({env: dec}, folder / f"{env}_uncertainty.png"))
+    except ValueError:  # the best policy never defers: nothing to decompose
+        pass
+    return paths

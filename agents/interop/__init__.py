@@ -1,0 +1,1 @@
+"""Interop with the offline-RL ecosystem (optional extras)."""

@@ -1,0 +1,127 @@
+"""Export an :class:`~agents.EpisodeDataset` to Minari and load Minari datasets back.
+
+Minari (``pip install 'sltd[minari]'``) stores episodes in the same layout as ours:
+``L + 1`` observations and ``L`` actions, rewards, terminations and truncations. We build
+``minari.data_collector.EpisodeBuffer`` objects straight from our arrays and call
+``minari.create_dataset_from_buffers`` (its ``DataCollector`` needs jax, and the
+maintainers give this route for "create a dataset from numpy"). The step index of every
+observation travels in ``infos["t"]`` so time-indexed agents get it back exactly.
+
+Datasets live under ``$MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from agents.data import EpisodeDataset
+
+
+def _minari():
+    try:
+        import minari
+        from minari.data_collector import EpisodeBuffer
+    except ImportError as err:  # pragma: no cover - depends on the extra
+        raise ImportError("Minari interop needs the minari extra: pip install 'sltd[minari]'") from err
+    return minari, EpisodeBuffer
+
+
+def to_minari(
+    dataset: EpisodeDataset,
+    dataset_id: str,
+    *,
+    env: Any = None,
+    algorithm_name: str | None = None,
+    author: str | None = None,
+    description: str | None = None,
+):
+    """Write ``dataset`` as a local Minari dataset and return the ``MinariDataset``.
+
+    Args:
+        dataset: Our episodes.
+        dataset_id: Minari id, e.g. ``"sltd/synthetic-expert-v0"`` (namespace/name-version).
+        env: Env id or spec to record (defaults to the dataset's ``metadata["env_id"]``).
+        algorithm_name: Name of the behaviour policy (defaults to ``metadata["policy"]``).
+        author, description: Free text stored by Minari.
+    """
+    minari, EpisodeBuffer = _minari()
+    buffers = []
+    for i, ep in enumerate(dataset):
+        t_obs = np.concatenate([ep.timesteps, [ep.timesteps[-1] + 1]])
+        buffers.append(
+            EpisodeBuffer(
+                id=i,
+                observations=np.array(ep.observations),
+                actions=np.array(ep.actions),
+                rewards=list(np.asarray(ep.rewards, dtype=np.float64)),
+                terminations=list(np.asarray(ep.terminations, dtype=bool)),
+                truncations=list(np.asarray(ep.truncations, dtype=bool)),
+                infos={"t": t_obs.astype(np.int64)},
+            )
+        )
+    env = env if env is not None else dataset.metadata.get("env_id")
+    return minari.create_dataset_from_buffers(
+        dataset_id=dataset_id,
+        buffer=buffers,
+        env=env,
+        algorithm_name=algorithm_name or str(dataset.metadata.get("policy", "unknown")),
+        author=author,
+        description=description,
+        observation_space=dataset.observation_space,
+        action_space=dataset.action_space,
+    )
+
+
+def from_minari(source: Any, *, horizon: int | None = None) -> EpisodeDataset:
+    """Load a Minari dataset (an id or a ``MinariDataset``) as an :class:`EpisodeDataset`.
+
+    Args:
+        source: A local dataset id or a loaded ``MinariDataset``.
+        horizon: The env horizon T; defaults to the longest episode (or the recorded
+            ``infos["t"]`` maximum, when present).
+
+    Raises:
+        ValueError: if the dataset's spaces are not Discrete/Box with Discrete actions, or
+            its episodes are malformed (the :class:`EpisodeDataset` checks apply).
+    """
+    minari, _ = _minari()
+    ds = minari.load_dataset(source) if isinstance(source, str) else source
+    obs, acts, rews, ts, terms, truncs, lengths = [], [], [], [], [], [], []
+    max_t = 0
+    for ep in ds.iterate_episodes():
+        L = len(ep.rewards)
+        o = np.asarray(ep.observations)
+        if o.shape[0] != L + 1:
+            raise ValueError(f"episode {ep.id} has {o.shape[0]} observations for {L} steps (expected {L + 1})")
+        t_info = ep.infos.get("t") if isinstance(ep.infos, dict) else None
+        t = np.asarray(t_info)[:L] if t_info is not None else np.arange(L)
+        max_t = max(max_t, int(t.max()) + 1)
+        obs.append(o)
+        acts.append(np.asarray(ep.actions))
+        rews.append(np.asarray(ep.rewards, dtype=np.float64))
+        ts.append(t)
+        terms.append(np.asarray(ep.terminations, dtype=bool))
+        truncs.append(np.asarray(ep.truncations, dtype=bool))
+        lengths.append(L)
+    if not lengths:
+        raise ValueError("the Minari dataset has no episodes")
+    meta = {
+        "env_id": getattr(ds.spec, "env_spec", None) and ds.spec.env_spec.id,
+        "source": "minari",
+        "dataset_id": ds.spec.dataset_id,
+    }
+    return EpisodeDataset(
+        observations=np.concatenate(obs),
+        actions=np.concatenate(acts),
+        rewards=np.concatenate(rews),
+        timesteps=np.concatenate(ts),
+        terminations=np.concatenate(terms),
+        truncations=np.concatenate(truncs),
+        episode_lengths=np.asarray(lengths),
+        observation_space=ds.observation_space,
+        action_space=ds.action_space,
+        horizon=horizon if horizon is not None else max_t,
+        metadata=meta,
+    )

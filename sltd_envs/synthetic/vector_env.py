@@ -1,0 +1,112 @@
+"""Native Gymnasium ``VectorEnv`` of ``sltd/Synthetic-v0``: N copies stepped in one numpy call."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.synthetic import model
+from sltd_envs.synthetic.model import SyntheticParams
+
+
+class SyntheticVectorEnv(VectorEnv):
+    """``num_envs`` independent copies of :class:`~sltd_envs.synthetic.env.SyntheticEnv`.
+
+    ``gym.make_vec("sltd/Synthetic-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+    returns it. Every sub-env follows the same true model; all draws come from the vector
+    env's ``np_random``. Episodes last ``max_episode_steps`` (the horizon, 15) and end by
+    truncation; the autoreset mode is Gymnasium's default NEXT_STEP (a finished sub-env
+    resets on the next call and ignores that call's action) or SAME_STEP.
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> envs = gym.make_vec("sltd/Synthetic-v0", num_envs=3, vectorization_mode="vector_entry_point")
+        >>> obs, info = envs.reset(seed=0)
+        >>> obs.tolist(), info["t"].tolist()
+        ([0, 0, 0], [0, 0, 0])
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int = model.HORIZON,
+        render_mode: str | None = None,
+        params: SyntheticParams | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+    ) -> None:
+        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if not 1 <= int(max_episode_steps) <= model.HORIZON:
+            raise ValueError(f"max_episode_steps must lie in [1, {model.HORIZON}], got {max_episode_steps!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
+        if params is not None and not isinstance(params, SyntheticParams):
+            raise TypeError(f"params must be a SyntheticParams, got {type(params).__name__}")
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = int(max_episode_steps)
+        self.render_mode = None
+        self.params = params or SyntheticParams()
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.horizon = model.HORIZON
+        self.single_observation_space = spaces.Discrete(model.N_STATES)
+        self.single_action_space = spaces.Discrete(model.N_ACTIONS)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        P, R = model.transition_model(self.params)
+        self._cdf = np.cumsum(P, axis=-1)
+        self._R = R
+        self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
+        self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
+        self._state = np.zeros(self.num_envs, dtype=np.int64)
+        self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset every sub-env to state 0 at step 0."""
+        super().reset(seed=seed)
+        self._state[:] = model.START_STATE
+        self._t[:] = 0
+        self._needs_reset[:] = False
+        return self._state.copy(), {"t": self._t.copy(), "_t": np.ones(self.num_envs, dtype=bool)}
+
+    def step(self, actions: np.ndarray):
+        """Step every sub-env with its action (ignored for sub-envs being auto-reset)."""
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or not self.action_space.contains(actions.astype(np.int64)):
+            raise ValueError(f"actions must be {self.num_envs} integers in [0, {model.N_ACTIONS})")
+        a = actions.astype(np.int64)
+        reset_now = self._needs_reset.copy()
+        s, t = self._state, np.minimum(self._t, self.horizon - 1)
+        rewards = self._R[t, s, a]
+        u = self.np_random.random(self.num_envs)
+        nxt = np.minimum((u[:, None] >= self._cdf[t, s, a]).sum(axis=1), model.N_STATES - 1)
+        self._state = np.where(reset_now, model.START_STATE, nxt)
+        self._t = np.where(reset_now, 0, self._t + 1)
+        rewards = np.where(reset_now, 0.0, rewards)
+        truncated = (~reset_now) & (self._t >= self.max_episode_steps)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        info: dict[str, Any] = {"t": self._t.copy(), "_t": np.ones(self.num_envs, dtype=bool)}
+        obs = self._state.copy()
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and truncated.any():
+            info["final_obs"] = np.where(truncated, obs, 0)
+            info["_final_obs"] = truncated.copy()
+            info["final_info"] = {"t": self._t.copy(), "_t": truncated.copy()}
+            info["_final_info"] = truncated.copy()
+            self._state = np.where(truncated, model.START_STATE, self._state)
+            self._t = np.where(truncated, 0, self._t)
+            obs = self._state.copy()
+            info["t"] = self._t.copy()
+            self._needs_reset[:] = False
+        else:
+            self._needs_reset = truncated
+        return obs, rewards.astype(np.float64), terminated, truncated, info

@@ -1,0 +1,230 @@
+"""Sweeps (backends, resume after a kill), reports, figures and the sltd command line."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from agents.cli import main
+from agents.experiments.report import format_table, summarize
+from agents.experiments.runner import TaskConfig, load_results, make_tasks, run_sweep
+
+TINY = TaskConfig(
+    n_episodes=60,
+    n_samples=6,
+    n_bootstraps=2,
+    n_eval=50,
+    n_screen=20,
+    costs=(0.0, 0.5),
+    thresholds=(0.2, 0.6),
+    alphas=(1.0,),
+)
+METHODS = ["SLTD", "SLTD (K=1)", "target", "expert"]
+
+
+def canonical(rows):
+    return sorted(json.dumps(r, sort_keys=True) for r in rows)
+
+
+@pytest.fixture(scope="module")
+def local_rows(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sweep") / "results.jsonl"
+    tasks = make_tasks(["synthetic"], [0, 1], METHODS, TINY)
+    return run_sweep(tasks, path, progress=False)
+
+
+def test_local_sweep_rows(local_rows):
+    tasks = {r["task"] for r in local_rows}
+    assert len(tasks) == 8
+    finals = [r for r in local_rows if r["stage"] == "final"]
+    assert len(finals) == 8
+    sltd = [r for r in local_rows if r["method"] == "SLTD" and r["stage"] == "screen"]
+    assert len(sltd) == 2 * 4  # 2 seeds x (2 costs x 2 thresholds)
+    summary = summarize(local_rows)
+    table = format_table(summary, "synthetic")
+    for name in METHODS:
+        assert name in table
+    assert summary["synthetic"]["target"]["exact"] == pytest.approx(-1.793, abs=1e-3)
+
+
+def test_process_backend_matches_local(local_rows, tmp_path):
+    tasks = make_tasks(["synthetic"], [0, 1], METHODS, TINY)
+    rows = run_sweep(tasks, tmp_path / "r.jsonl", backend="process", workers=2, progress=False)
+    assert canonical(rows) == canonical(local_rows)
+
+
+def test_ray_backend_matches_local(local_rows, tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    import shutil
+    import tempfile
+
+    short = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay under 108 bytes
+    monkeypatch.setenv("RAY_TMPDIR", short)
+    monkeypatch.setenv("HOME", str(tmp_path))  # ~/.ray state (an auth token) goes to a temp dir
+    tasks = make_tasks(["synthetic"], [1], ["SLTD", "target"], TINY)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=short)
+    try:
+        rows = run_sweep(tasks, tmp_path / "r.jsonl", backend="ray", progress=False)
+    finally:
+        ray.shutdown()
+        shutil.rmtree(short, ignore_errors=True)
+    expected = [r for r in local_rows if r["task"] in {t.key for t in tasks}]
+    assert canonical(rows) == canonical(expected)
+
+
+def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
+    path = tmp_path / "results.jsonl"
+    cmd = [
+        sys.executable,
+        "-m",
+        "agents.cli",
+        "sweep",
+        "--env",
+        "synthetic",
+        "--seeds",
+        "2",
+        "--methods",
+        *METHODS,
+        "--results",
+        str(path),
+        "--quiet",
+        "--episodes",
+        "60",
+        "--samples",
+        "6",
+        "--bootstraps",
+        "2",
+        "--eval-episodes",
+        "50",
+        "--screen-episodes",
+        "20",
+    ]
+    # The CLI sweeps the paper's full grid; resume with the same grid in-process below.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if path.exists() and len({r["task"] for r in load_results(path)}) >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, f"the sweep ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = {r["task"] for r in load_results(path)}
+    assert 2 <= len(done_before) < 8
+    with open(path, "a") as fh:  # a torn write, as a kill in mid-append leaves it
+        fh.write('{"task": "synthetic|1|SLTD", "stage": "scr')
+    cfg = TaskConfig(n_episodes=60, n_samples=6, n_bootstraps=2, n_eval=50, n_screen=20)
+    tasks = make_tasks(["synthetic"], [0, 1], METHODS, cfg)
+    rows = run_sweep(tasks, path, progress=False)
+    reference = run_sweep(tasks, tmp_path / "reference.jsonl", progress=False)
+    assert canonical(rows) == canonical(reference)
+    lines = path.read_text().splitlines()
+    assert len(lines) == len(reference)  # nothing duplicated, the torn line is gone
+
+
+def test_load_results_errors(tmp_path):
+    path = tmp_path / "bad.jsonl"
+    path.write_text('{"format_version": 1, "task": "a", "n_rows": 1}\nnot json\n{"format_version": 1}\n')
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_results(path)
+    path.write_text('{"format_version": 99, "task": "a", "n_rows": 1}\n')
+    with pytest.raises(ValueError, match="format version"):
+        load_results(path)
+    assert load_results(tmp_path / "missing.jsonl") == []
+    with pytest.raises(ValueError, match="unknown method"):
+        make_tasks(["synthetic"], [0], ["nope"], TINY)
+    with pytest.raises(ValueError, match="unknown or unavailable env"):
+        make_tasks(["mars"], [0], ["SLTD"], TINY)
+
+
+def test_cli_help_and_errors(capsys):
+    for sub in ([], ["collect"], ["fit"], ["evaluate"], ["sweep"], ["report"], ["reproduce"]):
+        with pytest.raises(SystemExit) as exc:
+            main([*sub, "--help"])
+        assert exc.value.code == 0
+    with pytest.raises(SystemExit) as exc:
+        main(["collect", "--env", "mars", "--out", "x"])
+    assert exc.value.code == 2
+    assert "unknown or unavailable env" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["collect", "--env", "synthetic", "--episodes", "-3", "--out", "x"])
+    assert exc.value.code == 2
+    assert "positive" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="unknown or unavailable env"):
+        main(["reproduce", "--env", "mars"])
+
+
+def test_cli_pipeline(tmp_path, capsys):
+    data, policy = tmp_path / "d.npz", tmp_path / "g.npz"
+    assert main(["collect", "--env", "synthetic", "--episodes", "80", "--seed", "1", "--out", str(data)]) == 0
+    assert (
+        main(
+            [
+                "fit",
+                "--data",
+                str(data),
+                "--env",
+                "synthetic",
+                "--method",
+                "SLTD",
+                "--cost",
+                "0.2",
+                "--threshold",
+                "0.4",
+                "--samples",
+                "10",
+                "--bootstraps",
+                "2",
+                "--out",
+                str(policy),
+            ]
+        )
+        == 0
+    )
+    assert main(["evaluate", "--env", "synthetic", "--policy", str(policy), "--episodes", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "Monte-Carlo (200 episodes)" in out and "exact: value" in out
+    with pytest.raises(SystemExit, match="unknown method"):
+        main(["fit", "--data", str(data), "--env", "synthetic", "--method", "nope", "--out", str(policy)])
+
+
+def test_cli_reproduce_and_report(tmp_path, capsys):
+    out = tmp_path / "repro"
+    args = [
+        "reproduce",
+        "--env",
+        "synthetic",
+        "--out",
+        str(out),
+        "--seeds",
+        "1",
+        "--episodes",
+        "60",
+        "--samples",
+        "6",
+        "--bootstraps",
+        "2",
+        "--eval-episodes",
+        "50",
+        "--screen-episodes",
+        "20",
+        "--quiet",
+    ]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "== synthetic" in text and "paper" in text and "8.029" in text
+    for name in ("tradeoff", "deferral_maps", "trajectories"):
+        png = out / "figures" / f"synthetic_{name}.png"
+        assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "table.md").exists()
+    assert main(["report", "--results", str(out / "results.jsonl"), "--figures", str(tmp_path / "f")]) == 0
+    assert Path(tmp_path / "f" / "synthetic_tradeoff.png").exists()
+    with pytest.raises(SystemExit, match="no complete results"):
+        main(["report", "--results", str(tmp_path / "none.jsonl")])
