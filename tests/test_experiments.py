@@ -27,6 +27,20 @@ TINY = TaskConfig(
     alphas=(1.0,),
 )
 METHODS = ["SLTD", "SLTD (K=1)", "target", "expert"]
+#: The TINY budget as command-line flags.
+TINY_FLAGS = [
+    "--episodes",
+    "60",
+    "--samples",
+    "6",
+    "--bootstraps",
+    "2",
+    "--eval-episodes",
+    "50",
+    "--screen-episodes",
+    "20",
+    "--quiet",
+]
 
 
 def canonical(rows):
@@ -94,17 +108,7 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
         *METHODS,
         "--results",
         str(path),
-        "--quiet",
-        "--episodes",
-        "60",
-        "--samples",
-        "6",
-        "--bootstraps",
-        "2",
-        "--eval-episodes",
-        "50",
-        "--screen-episodes",
-        "20",
+        *TINY_FLAGS,
     ]
     # The CLI sweeps the paper's full grid; resume with the same grid in-process below.
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -205,17 +209,7 @@ def test_cli_reproduce_and_report(tmp_path, capsys):
         str(out),
         "--seeds",
         "1",
-        "--episodes",
-        "60",
-        "--samples",
-        "6",
-        "--bootstraps",
-        "2",
-        "--eval-episodes",
-        "50",
-        "--screen-episodes",
-        "20",
-        "--quiet",
+        *TINY_FLAGS,
     ]
     assert main(args) == 0
     text = capsys.readouterr().out
