@@ -222,3 +222,26 @@ def test_cli_reproduce_and_report(tmp_path, capsys):
     assert Path(tmp_path / "f" / "synthetic_tradeoff.png").exists()
     with pytest.raises(SystemExit, match="no complete results"):
         main(["report", "--results", str(tmp_path / "none.jsonl")])
+
+
+@pytest.mark.parametrize("vector", [True, False])
+def test_rollouts_match_exact_value(vector):
+    import gymnasium as gym
+    import numpy as np
+
+    from agents import DeferralPolicy, exact_value
+    from agents.experiments.trajectories import rollouts
+
+    env = gym.make("sltd/Synthetic-v0") if vector else gym.make("sltd/Synthetic-v0").unwrapped
+    u = env.unwrapped
+    g = np.zeros((15, 8))
+    g[:, 2:5] = 1
+    policy = DeferralPolicy(g)
+    if not vector:  # a bare env has no spec, so the plain loop runs
+        assert env.spec is None
+    run = rollouts(env, u.target_policy, u.expert_policy, policy, n_episodes=1500, seed=4)
+    returns = run["rewards"].sum(axis=1)
+    exact = exact_value(*u.transition_model(), u.target_policy, u.expert_policy, policy)
+    assert abs(returns.mean() - exact.value_mean) < 3.5 * returns.std() / np.sqrt(len(returns))
+    assert abs(run["deferred"].sum() / run["alive"].sum() - exact.defer_frequency) < 0.03
+    assert run["alive"].all()  # the synthetic env never terminates early
