@@ -232,7 +232,9 @@ def test_rollouts_match_exact_value(vector):
     from agents import DeferralPolicy, exact_value
     from agents.experiments.trajectories import rollouts
 
-    env = gym.make("sltd/Synthetic-v0") if vector else gym.make("sltd/Synthetic-v0").unwrapped
+    from sltd_envs.synthetic import SyntheticEnv
+
+    env = gym.make("sltd/Synthetic-v0") if vector else SyntheticEnv()
     u = env.unwrapped
     g = np.zeros((15, 8))
     g[:, 2:5] = 1
