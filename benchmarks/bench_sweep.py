@@ -1,0 +1,53 @@
+"""Wall time of the full paper sweep on this machine (issue: under 30 minutes on 2 cores).
+
+Every available env, every available method, the paper's full grids, 5 seeds and
+1000-episode evaluations of each task's best grid point (the ``full`` profile of
+``sltd reproduce``). Results go to a fresh JSON-lines file; per-env wall times print as
+they finish. The reference is the same sweep's total, so the printed ratio is against the
+30-minute target.
+
+Run:
+    python benchmarks/bench_sweep.py --backend process --workers 2
+    python benchmarks/bench_sweep.py --env synthetic --seeds 1   # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from agents.experiments.reproduce import PROFILES
+from agents.experiments.runner import available_envs, available_methods, make_tasks, run_sweep
+
+TARGET_S = 30 * 60
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", nargs="+", default=None, help="default: every available env")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--backend", choices=["local", "process", "ray"], default="process")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    envs = args.env or available_envs()
+    cfg = PROFILES["full"]["config"]
+    methods = available_methods()
+    print(f"envs {envs}; methods {methods}; {args.seeds} seeds; backend {args.backend} x {args.workers}")
+    total = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for env in envs:
+            tasks = make_tasks([env], range(args.seeds), methods, cfg)
+            t0 = time.perf_counter()
+            rows = run_sweep(
+                tasks, Path(tmp) / f"{env}.jsonl", backend=args.backend, workers=args.workers, progress=False
+            )
+            dt = time.perf_counter() - t0
+            total += dt
+            print(f"  {env:<10} {len(tasks):4d} tasks  {len(rows):6d} rows  {dt:8.1f} s")
+    print(f"total wall time {total:.1f} s = {total / 60:.1f} min; {total / TARGET_S:.2f} of the 30-minute target")
+
+
+if __name__ == "__main__":
+    main()
