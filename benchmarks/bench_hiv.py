@@ -1,8 +1,11 @@
 """Episodes per second of the batched HIV engine against a one-patient solve_ivp loop, in one run.
 
 Both simulate Case I patients (4 strains, 28 visits of 180 days) under uniformly random
-regimens; the reference integrates each patient's visits with ``scipy.integrate.solve_ivp``
-(LSODA, log space, rtol 1e-6) one patient at a time.
+regimens. The batched side is the envs' ``vector_entry_point``
+(``gym.make_vec(..., vectorization_mode="vector_entry_point")``: one adaptive Rosenbrock
+2(3) integration with an analytic Jacobian for all patients); the reference integrates
+each patient's visits with ``scipy.integrate.solve_ivp`` (LSODA, log space, rtol 1e-6)
+one patient at a time.
 
 Run:
     python benchmarks/bench_hiv.py --episodes 1000 --reference-episodes 3
@@ -13,22 +16,23 @@ from __future__ import annotations
 import argparse
 import time
 
+import gymnasium as gym
 import numpy as np
 
+import sltd_envs  # noqa: F401  (registers the envs)
 from sltd_envs.hiv.cases import CASES, HORIZON, VISIT_DAYS
-from sltd_envs.hiv.cohort import Cohort
 from sltd_envs.hiv.drugs import N_REGIMENS, efficacy_table
 from sltd_envs.hiv.resistance import ResistanceModel
 
 
 def batched(n_episodes: int, seed: int) -> float:
+    """Seconds for ``n_episodes`` whole episodes through the native vector env."""
     rng = np.random.default_rng(seed)
-    cohort = Cohort(CASES["I"], n_episodes)
-    cohort.reset_patients(np.arange(n_episodes), [np.random.default_rng(seed + 1 + i) for i in range(n_episodes)])
-    idx = np.arange(n_episodes)
+    envs = gym.make_vec("sltd/HIV-CaseI-v0", num_envs=n_episodes, vectorization_mode="vector_entry_point")
     t0 = time.perf_counter()
+    envs.reset(seed=seed + 1_000_000)  # env seeds apart from the action stream
     for _ in range(HORIZON):
-        cohort.step(idx, rng.integers(0, N_REGIMENS, n_episodes))
+        envs.step(rng.integers(0, N_REGIMENS, n_episodes))
     return time.perf_counter() - t0
 
 
@@ -55,7 +59,7 @@ def main() -> None:
     ref_eps = args.reference_episodes / t_ref
     batch_eps = args.episodes / t_batch
     print(f"one-patient solve_ivp loop : {ref_eps:8.3f} episodes/s ({args.reference_episodes} episodes)")
-    print(f"batched ROS2 cohort        : {batch_eps:8.3f} episodes/s ({args.episodes} episodes, {t_batch:.1f} s)")
+    print(f"vector env (batched Ros23) : {batch_eps:8.3f} episodes/s ({args.episodes} episodes, {t_batch:.1f} s)")
     print(f"speed-up                   : {batch_eps / ref_eps:8.1f}x")
 
 

@@ -12,6 +12,14 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 TINY_ARGS = {
     "synthetic_quickstart.py": ["--episodes", "3"],
+    "hiv_policies.py": ["--patients", "4", "--rounds", "1", "--out", "hiv_data", "--eval-episodes", "4"],
+    "online_deferral.py": ["--timesteps", "1000", "--episodes", "50", "--eval-episodes", "20"],
+    # --out is relative to the test's tmp_path cwd: never overwrite the shipped files.
+    "glucose_policies.py": ["--episodes", "30", "--eval-episodes", "4", "--out", "policies"],
+    "glucose_sltd.py": [
+        *("--grid", "small", "--samples", "5", "--bootstraps", "2", "--screen", "10"),
+        *("--finalists", "1", "--eval-episodes", "20", "--no-baselines"),
+    ],
     "synthetic_sltd.py": ["--episodes", "100", "--samples", "8", "--bootstraps", "2", "--eval-episodes", "20"],
 }
 

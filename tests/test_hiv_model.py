@@ -146,16 +146,34 @@ def _batched_vs_reference(model: ResistanceModel, actions: list[int]) -> tuple[f
 
 def test_batched_integrator_matches_reference():
     err_vl, err_cd4 = _batched_vs_reference(ResistanceModel(), [0, 2])
-    assert err_vl < 0.1  # log10 copies/mL
-    assert err_cd4 < 0.02  # relative
+    assert err_vl < 0.05  # log10 copies/mL
+    assert err_cd4 < 0.01  # relative
 
 
 @pytest.mark.slow
 def test_batched_integrator_matches_reference_full_episode():
     actions = list(np.random.default_rng(104).integers(0, N_REGIMENS, 28))
     err_vl, err_cd4 = _batched_vs_reference(ResistanceModel(), actions)
-    assert err_vl < 0.15  # measured 0.107 log10 copies/mL
-    assert err_cd4 < 0.06  # measured 3.9 %
+    assert err_vl < 0.1  # log10 copies/mL
+    assert err_cd4 < 0.03  # relative
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    model = ResistanceModel()
+    e1, e2 = efficacy_table()
+    rng = np.random.default_rng(105)
+    x = model.initial_state(UNHEALTHY_STATE) * np.exp(rng.normal(0, 1, (3, 15)))
+    y = np.log(x)
+    p = integ.ParamArrays(model.base, {"k1": np.exp(rng.normal(0, 0.1, 3))})
+    Q, w = np.repeat(model.mutation_matrix()[None], 3, 0), np.repeat(model.fitness()[None], 3, 0)
+    E1, E2 = e1[[0, 3, 17]], e2[[0, 3, 17]]
+    J = integ.log_jacobian(y, p, E1, E2, Q, w)
+    fd = np.empty_like(J)
+    for j in range(15):
+        d = np.zeros(15)
+        d[j] = 1e-6
+        fd[:, :, j] = (integ.log_rhs(y + d, p, E1, E2, Q, w) - integ.log_rhs(y - d, p, E1, E2, Q, w)) / 2e-6
+    np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(fd).max())
 
 
 def test_batch_does_not_change_a_patients_trajectory():
@@ -255,8 +273,9 @@ def test_bad_efficacy_duration_and_parameters_raise():
         ResistanceModel(mutation_rates=(1e-5,), fitness_costs=(0.1, 0.2))
     with pytest.raises(ValueError, match="fitness_costs must lie"):
         ResistanceModel(fitness_costs=(1.0, 0.1))
-    with pytest.raises(ValueError, match="multiple of the step"):
-        integ.step_schedule(10.5)
+    p, y = integ.ParamArrays(Adams2004(), n=1), np.log(UNHEALTHY_STATE)[None]
+    with pytest.raises(ValueError, match="days must be a positive"):
+        integ.advance(y, p, np.zeros((1, 1)), np.zeros((1, 1)), None, np.ones((1, 1)), 0.0)
 
 
 def test_unknown_case_raises():

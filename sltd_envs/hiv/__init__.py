@@ -5,7 +5,10 @@
   per-strain drug efficacy; one strain and no mutation is exactly Adams 2004.
 * :mod:`sltd_envs.hiv.drugs` — the paper's 25 drug combinations and their per-strain
   efficacies (Bliss independence; illustrative, not clinical).
-* :mod:`sltd_envs.hiv.integrate` — batched log-space ROS2 integrator for many patients.
+* :mod:`sltd_envs.hiv.integrate` — batched adaptive log-space Rosenbrock 2(3) integrator
+  (analytic Jacobian) for many patients.
+* :mod:`sltd_envs.hiv.env` / :mod:`sltd_envs.hiv.vector_env` — `sltd/HIV-CaseI-v0` and
+  `sltd/HIV-CaseII-v0`, single and native vector envs; :mod:`sltd_envs.hiv.policies`.
 * :mod:`sltd_envs.hiv.cases` / :mod:`sltd_envs.hiv.cohort` — the Case I / II patient
   populations, the reward, the 100-state :class:`GridDiscretizer` and the batched engine.
 """

@@ -108,6 +108,19 @@ class Cohort:
         """Populations (cells or copies per mL), shape (k, 3 + 3S) (a fresh array)."""
         return np.exp(self.y[idx])
 
+    def measurements(self, idx: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
+        """Unclipped viral load [copies/mL], CD4 [cells/µL] and true resistant fractions (k, L)."""
+        x = self.state(idx)
+        S = self.n_strains
+        V = x[:, 2 + 2 * S : 2 + 3 * S]
+        vl = V.sum(axis=1)
+        frac = (V @ self._alleles.astype(np.float64)) / vl[:, None] if self.mutation else np.zeros((len(x), len(LOCI)))
+        return {
+            "viral_load": vl,
+            "cd4": (x[:, 0] + x[:, 2 : 2 + S].sum(axis=1)) * ML_PER_UL,
+            "resistant_fraction": frac,
+        }
+
     def observe(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Box observations, shape (k, 2 + L), float32."""
         x = self.state(idx)

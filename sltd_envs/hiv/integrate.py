@@ -1,21 +1,27 @@
-"""Batched fixed-step integrator for many patients at once (the envs' engine).
+"""Batched adaptive Rosenbrock integrator for many patients at once (the envs' engine).
 
 :meth:`Adams2004.simulate` calls ``scipy.integrate.solve_ivp`` once per patient; the
-envs instead advance ``N`` patients together with the second-order, L-stable
-Rosenbrock method ROS2 (Verwer, Spee, Blom & Hundsdorfer 1999) on the log-populations,
-at a fixed step of :data:`STEP_DAYS` days:
+envs instead advance ``N`` patients together with the Rosenbrock 2(3) pair of
+Shampine & Reichelt 1997 (MATLAB's ``ode23s``) on the log-populations ``y = log x``::
 
-    (I − γ·h·J)·k1 = g(y)
-    (I − γ·h·J)·k2 = g(y + h·k1) − 2·k1
-    y ← y + h·(3/2·k1 + 1/2·k2),            γ = 1 + 1/√2
+    W  = I − d·h·J,                           d = 1 / (2 + √2)
+    k1 = W⁻¹ g(y)
+    k2 = W⁻¹ (g(y + h/2·k1) − k1) + k1
+    y⁺ = y + h·k2                             (second order, L-stable)
+    k3 = W⁻¹ (g(y⁺) − e32·(k2 − g(y + h/2·k1)) − 2·(k1 − g(y))),   e32 = 6 + √2
+    err = h/6 · (k1 − 2·k2 + k3)              (third-order error estimate)
 
-ROS2 keeps second order with *any* approximation ``J`` of the Jacobian (it is a
-W-method), so ``J`` is a batched finite-difference Jacobian refreshed every
-:data:`JACOBIAN_EVERY` steps; its L-stability damps the fast virion dynamics
-(``c = 13 /day``) without resolving them. Working in log space keeps every population
-positive and finite, and a fixed step makes each patient's trajectory independent of
-the batch it is simulated in (one patient alone gives the same numbers as in a batch).
-``tests/test_hiv_model.py`` checks it against a tight-tolerance Radau solve.
+``J`` is the *analytic* Jacobian of the log-space right-hand side (:func:`log_jacobian`),
+one batched inverse per step serves the three stages, and the L-stability damps the fast
+virion clearance (``c = 13 /day``) without resolving it.
+
+Every patient has its own step size, chosen from its own error estimate
+(``max |err| ≤`` :data:`TOL` in log units, i.e. a relative error in the populations),
+so a patient's trajectory does not depend on the batch it is simulated in: one patient
+alone gives the same numbers as inside a batch of 1000. A regimen change restarts at
+:data:`FIRST_STEP_DAYS` (the virions re-equilibrate within hours); steps never exceed
+:data:`MAX_STEP_DAYS`. Working in log space keeps every population positive and finite.
+``tests/test_hiv_model.py`` checks the engine against a tight-tolerance LSODA solve.
 """
 
 from __future__ import annotations
@@ -27,17 +33,18 @@ import numpy as np
 from sltd_envs.hiv.model import FLOOR_INFLUX, MIN_POPULATION, Adams2004
 from sltd_envs.hiv.resistance import multistrain_rhs
 
-STEP_DAYS = 1.0  #: ROS2 step [day]
-JACOBIAN_EVERY = 1  #: ROS2 steps between Jacobian refreshes [-]
-FIRST_STEP_DAYS = 1.0 / 64  #: first ROS2 step after a change of regimen [day]
-_GAMMA = 1.0 + 1.0 / np.sqrt(2.0)
-_FD_STEP = 1e-6  #: finite-difference step in log units [-]
+TOL = 1e-2  #: local error tolerance per step [log units, i.e. relative]
+MAX_STEP_DAYS = 20.0  #: largest step [day]; also bounds the quadrature of the visit means
+FIRST_STEP_DAYS = 1.0 / 32  #: first step after a change of regimen [day]
+MAX_STEPS = 5000  #: safety bound on steps per patient and visit [-]
+_D = 1.0 / (2.0 + np.sqrt(2.0))
+_E32 = 6.0 + np.sqrt(2.0)
 _LOG_FLOOR = float(np.log(MIN_POPULATION))
 _LOG_CEIL = float(np.log(1e12))  #: no compartment exceeds 1e12 per mL; guards exp overflow
 
 
 class ParamArrays:
-    """Per-patient :class:`Adams2004` parameters as arrays of shape (N, 1, 1).
+    """Per-patient :class:`Adams2004` parameters as arrays of shape (N, 1).
 
     Args:
         base: The population's parameters.
@@ -61,7 +68,7 @@ class ParamArrays:
             value = np.full(self.n, getattr(base, name), dtype=np.float64)
             if name in multipliers:
                 value = value * np.asarray(multipliers[name], dtype=np.float64).reshape(self.n)
-            setattr(self, name, value.reshape(self.n, 1, 1))
+            setattr(self, name, value.reshape(self.n, 1))
 
     def take(self, idx: np.ndarray) -> ParamArrays:
         """The parameters of the patients ``idx``."""
@@ -84,41 +91,172 @@ class VisitSummary:
     mean_viral_load: np.ndarray  #: time-averaged total V over the interval [copies/mL]
     mean_cd4: np.ndarray  #: time-averaged T1 + Σ T1*_i over the interval [cells/mL]
     mean_effectors: np.ndarray  #: time-averaged E over the interval [cells/mL]
+    n_steps: np.ndarray  #: accepted steps per patient [-]
 
 
-def _g(y: np.ndarray, p: ParamArrays, eps1, eps2, Q, w) -> np.ndarray:
-    """Log-space right-hand side, y of shape (N, K, D)."""
+def log_rhs(y: np.ndarray, p: ParamArrays, eps1, eps2, Q, w) -> np.ndarray:
+    """Log-space right-hand side ``g(y) = (f(e^y) + floor) / e^y`` [per day], y of shape (N, D)."""
     x = np.exp(y)
     return (multistrain_rhs(x, p, eps1, eps2, Q, w) + FLOOR_INFLUX) / x
 
 
-def _jacobian(y: np.ndarray, g0: np.ndarray, p: ParamArrays, eps1, eps2, Q, w) -> np.ndarray:
-    D = y.shape[-1]
-    Y = y[:, None, :] + _FD_STEP * np.eye(D)[None]  # row j perturbs component j
-    G = _g(Y, p, eps1, eps2, Q, w)
-    return np.swapaxes(G - g0[:, None, :], 1, 2) / _FD_STEP
+def _jacobian_pattern(S: int) -> np.ndarray:
+    """Flat indices ``i·D + j`` of the structural non-zeros of ``∂f/∂x``, in :func:`_jacobian_values` order."""
+    D = 3 + 3 * S
+    iT1, iT2, iE = 0, 1, D - 1
+    s1, s2, sv = np.arange(2, 2 + S), np.arange(2 + S, 2 + 2 * S), np.arange(2 + 2 * S, 2 + 3 * S)
+    one = np.zeros(S, dtype=np.int64)
+    rows = [
+        [iT1],
+        [iT2],
+        iT1 + one,
+        iT2 + one,
+        s1,
+        s2,
+        np.repeat(s1, S),
+        np.repeat(s2, S),
+        s1,
+        s2,
+        s1,
+        s2,
+        sv,
+        sv,
+        sv,
+        sv,
+        sv,
+        [iE],
+        iE + one,
+        iE + one,
+    ]
+    cols = [
+        [iT1],
+        [iT2],
+        sv,
+        sv,
+        iT1 + one,
+        iT2 + one,
+        np.tile(sv, S),
+        np.tile(sv, S),
+        s1,
+        s2,
+        iE + one,
+        iE + one,
+        s1,
+        s2,
+        sv,
+        iT1 + one,
+        iT2 + one,
+        [iE],
+        s1,
+        s2,
+    ]
+    return np.concatenate(rows) * D + np.concatenate(cols)
 
 
-def step_schedule(days: float, max_step: float = STEP_DAYS, first_step: float = FIRST_STEP_DAYS) -> np.ndarray:
-    """Step sizes [day] for one interval: doubling from ``first_step`` up to ``max_step``.
+_PATTERNS: dict[int, np.ndarray] = {}
 
-    The short first steps resolve the transient after a change of regimen (virions
-    clear within hours); the remaining whole steps cover the rest of the interval.
 
-    Raises:
-        ValueError: if ``days`` is not a positive multiple of ``max_step``.
+def _rhs_and_jacobian(y: np.ndarray, p: ParamArrays, eps1, eps2, Q, w) -> tuple[np.ndarray, np.ndarray]:
+    """``log_rhs(y)`` and its analytic Jacobian ``diag(1/x)·∂f/∂x·diag(x) − diag(g)``.
+
+    One fused pass with a single scatter of the ``3 + 15S + 2S²`` structural non-zeros:
+    at one patient, numpy's per-call overhead, not arithmetic, sets the cost.
     """
-    n_big = int(round(days / max_step))
-    if n_big < 1 or abs(n_big * max_step - days) > 1e-9 * days:
-        raise ValueError(f"days={days} must be a positive multiple of the step {max_step}")
-    ramp = []
-    h = first_step
-    while h < max_step and sum(ramp) + h <= max_step / 2:
-        ramp.append(h)
-        h *= 2.0
-    # The ramp replaces the first whole step: it covers max_step - last ramp ... exactly.
-    rest = max_step - sum(ramp)
-    return np.array([*ramp, rest, *([max_step] * (n_big - 1))], dtype=np.float64)
+    x = np.exp(y)
+    N, D = x.shape
+    S = (D - 3) // 3
+    T1, T2, E = x[:, 0:1], x[:, 1:2], x[:, D - 1 :]
+    T1s, T2s, V = x[:, 2 : 2 + S], x[:, 2 + S : 2 + 2 * S], x[:, 2 + 2 * S : 2 + 3 * S]
+    r1 = (1.0 - eps1) * p.k1  # (N, S) infection rate constants per strain
+    r2 = (1.0 - p.f * eps1) * p.k2
+    r1V, r2V = r1 * V, r2 * V
+    if Q is None:
+        Qm = np.broadcast_to(np.eye(S), (N, S, S))
+    else:
+        Qm = Q
+    # new1[i] = Σ_j r1V_j·T1·Q[j, i]
+    q1 = (r1V[:, None, :] @ Qm)[:, 0, :]
+    q2 = (r2V[:, None, :] @ Qm)[:, 0, :]
+    kill1, kill2 = p.delta + p.m1 * E, p.delta + p.m2 * E
+    burst = (1.0 - eps2) * w * p.NT * p.delta
+    absorb = (1.0 - eps1) * p.rho1 * p.k1 * T1 + (1.0 - p.f * eps1) * p.rho2 * p.k2 * T2
+    Ii = T1s + T2s
+    infected = Ii.sum(axis=1, keepdims=True)
+    sat_b, sat_d = infected / (infected + p.Kb), infected / (infected + p.Kd)
+    f = np.concatenate(
+        [
+            p.lambda1 - p.d1 * T1 - r1V.sum(axis=1, keepdims=True) * T1,
+            p.lambda2 - p.d2 * T2 - r2V.sum(axis=1, keepdims=True) * T2,
+            q1 * T1 - kill1 * T1s,
+            q2 * T2 - kill2 * T2s,
+            burst * Ii - p.c * V - absorb * V,
+            p.lambdaE + (p.bE * sat_b - p.dE * sat_d) * E - p.deltaE * E,
+        ],
+        axis=1,
+    )
+    g = (f + FLOOR_INFLUX) / x
+    dI = (p.bE * p.Kb / (infected + p.Kb) ** 2 - p.dE * p.Kd / (infected + p.Kd) ** 2) * E
+    QT1 = np.swapaxes(r1[:, :, None] * T1[:, :, None] * Qm, 1, 2).reshape(N, S * S)
+    QT2 = np.swapaxes(r2[:, :, None] * T2[:, :, None] * Qm, 1, 2).reshape(N, S * S)
+    one_s = np.ones((N, S))
+    values = np.concatenate(
+        [
+            -p.d1 - r1V.sum(axis=1, keepdims=True),
+            -p.d2 - r2V.sum(axis=1, keepdims=True),
+            -r1 * T1,
+            -r2 * T2,
+            q1,
+            q2,
+            QT1,
+            QT2,
+            -kill1 * one_s,
+            -kill2 * one_s,
+            -p.m1 * T1s,
+            -p.m2 * T2s,
+            burst * one_s,
+            burst * one_s,
+            -p.c - absorb,
+            -(1.0 - eps1) * p.rho1 * p.k1 * V,
+            -(1.0 - p.f * eps1) * p.rho2 * p.k2 * V,
+            p.bE * sat_b - p.dE * sat_d - p.deltaE,
+            dI * one_s,
+            dI * one_s,
+        ],
+        axis=1,
+    )
+    pattern = _PATTERNS.get(S)
+    if pattern is None:
+        pattern = _PATTERNS[S] = _jacobian_pattern(S)
+    J = np.zeros((N, D * D))
+    J[:, pattern] = values
+    J = J.reshape(N, D, D) * (x[:, None, :] / x[:, :, None])
+    diag = np.arange(D)
+    J[:, diag, diag] -= g
+    return g, J
+
+
+def log_jacobian(y: np.ndarray, p: ParamArrays, eps1, eps2, Q, w) -> np.ndarray:
+    """Analytic Jacobian of :func:`log_rhs` [per day], shape (N, D, D)."""
+    return _rhs_and_jacobian(y, p, eps1, eps2, Q, w)[1]
+
+
+def _log_mean(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean over a step of a quantity that moves exponentially from ``a`` to ``b`` (> 0).
+
+    Exact for exponential growth or decay, which is how viral loads move; the trapezoid
+    rule would overstate a 1000-fold drop within one step by a factor of about 70.
+    """
+    la, lb = np.log(a), np.log(b)
+    diff = lb - la
+    small = np.abs(diff) < 1e-6
+    safe = np.where(small, 1.0, diff)
+    return np.where(small, 0.5 * (a + b), (b - a) / safe)
+
+
+def _totals(y: np.ndarray, S: int) -> np.ndarray:
+    """(N, 3): total viral load, CD4 (T1 + Σ T1*_i) and effectors."""
+    x = np.exp(y)
+    return np.stack([x[:, 2 + 2 * S : 2 + 3 * S].sum(axis=1), x[:, 0] + x[:, 2 : 2 + S].sum(axis=1), x[:, -1]], 1)
 
 
 def advance(
@@ -130,9 +268,9 @@ def advance(
     w: np.ndarray,
     days: float,
     *,
-    max_step: float = STEP_DAYS,
+    tol: float = TOL,
+    max_step: float = MAX_STEP_DAYS,
     first_step: float = FIRST_STEP_DAYS,
-    jacobian_every: int = JACOBIAN_EVERY,
 ) -> tuple[np.ndarray, VisitSummary]:
     """Advance ``N`` patients by ``days`` days at constant per-strain efficacies.
 
@@ -142,46 +280,77 @@ def advance(
         eps1, eps2: Per-strain efficacies, shape (N, S).
         Q: Mutation matrices, shape (N, S, S), or ``None`` for no mutation.
         w: Per-strain fitness, shape (N, S).
-        days: Interval length [day]; a whole multiple of ``max_step``.
-        max_step: Largest ROS2 step [day].
-        first_step: First ROS2 step after the (possible) change of regimen [day].
-        jacobian_every: Steps between Jacobian refreshes (it is also refreshed whenever
-            the step size changes).
+        days: Interval length [day], > 0.
+        tol: Local error tolerance per step [log units].
+        max_step: Largest step [day].
+        first_step: First step of the interval [day].
 
     Returns:
         ``(y_new, summary)``; ``y_new`` is clipped to the population floor and ceiling.
+
+    Raises:
+        ValueError: for a non-positive ``days`` or ``tol``.
+        RuntimeError: if a patient needs more than :data:`MAX_STEPS` steps.
     """
-    steps = step_schedule(days, max_step, first_step)
+    days = float(days)
+    if not np.isfinite(days) or days <= 0:
+        raise ValueError(f"days must be a positive number, got {days!r}")
+    if not tol > 0:
+        raise ValueError(f"tol must be > 0, got {tol!r}")
+    y = np.clip(np.array(y, dtype=np.float64), _LOG_FLOOR, _LOG_CEIL)
     N, D = y.shape
     S = (D - 3) // 3
-    e1, e2 = eps1[:, None, :], eps2[:, None, :]
-    Qb = None if Q is None else Q[:, None]
-    wb = w[:, None, :]
-    y = y[:, None, :].copy()  # (N, 1, D): K = 1 evaluation point per patient
-    eye = np.eye(D)[None]
+    t = np.zeros(N)
+    h = np.full(N, min(first_step, days))
+    acc = np.zeros((N, 3))
+    prev = _totals(y, S)
+    n_steps = np.zeros(N, dtype=np.int64)
+    g0_all, J_all = _rhs_and_jacobian(y, p, eps1, eps2, Q, w)
+    for _ in range(MAX_STEPS * 2):
+        act = np.flatnonzero(t < days * (1.0 - 1e-12))
+        if act.size == 0:
+            break
+        full = act.size == N
+        # Work on the unfinished patients only; with all of them, skip the copies.
+        ya, ga, J = (y, g0_all, J_all) if full else (y[act], g0_all[act], J_all[act])
+        pa = p if full else p.take(act)
+        e1, e2, wa = (eps1, eps2, w) if full else (eps1[act], eps2[act], w[act])
+        Qa = None if Q is None else (Q if full else Q[act])
+        ha = np.minimum(h[act], days - t[act])[:, None]
+        W_inv = np.linalg.inv(np.eye(D) - (_D * ha)[:, :, None] * J)
 
-    def totals(y3: np.ndarray) -> np.ndarray:
-        x = np.exp(y3[:, 0])
-        return np.stack([x[:, 2 + 2 * S : 2 + 3 * S].sum(axis=1), x[:, 0] + x[:, 2 : 2 + S].sum(axis=1), x[:, -1]])
+        def solve(b: np.ndarray, W_inv: np.ndarray = W_inv) -> np.ndarray:
+            return (W_inv @ b[:, :, None])[:, :, 0]
 
-    prev = totals(y)
-    acc = np.zeros_like(prev)  # trapezoid rule on the step grid
-    M_inv, h_prev, age = None, -1.0, 0
-    for h in steps:
-        g0 = _g(y, p, e1, e2, Qb, wb)
-        if h != h_prev or age >= jacobian_every:
-            J = _jacobian(y[:, 0], g0[:, 0], p, e1, e2, Qb, wb)
-            M_inv = np.linalg.inv(eye - (_GAMMA * h) * J)
-            h_prev, age = h, 0
-        age += 1
-        k1 = (M_inv @ g0[:, 0, :, None])[..., 0]
-        g1 = _g(np.clip(y + h * k1[:, None], _LOG_FLOOR, _LOG_CEIL), p, e1, e2, Qb, wb)
-        k2 = (M_inv @ (g1[:, 0] - 2.0 * k1)[..., None])[..., 0]
-        y = y + (h * (1.5 * k1 + 0.5 * k2))[:, None]
-        np.clip(y, _LOG_FLOOR, _LOG_CEIL, out=y)
-        cur = totals(y)
-        acc += 0.5 * h * (prev + cur)
-        prev = cur
+        k1 = solve(ga)
+        f1 = log_rhs(np.clip(ya + 0.5 * ha * k1, _LOG_FLOOR, _LOG_CEIL), pa, e1, e2, Qa, wa)
+        k2 = solve(f1 - k1) + k1
+        y_new = np.clip(ya + ha * k2, _LOG_FLOOR, _LOG_CEIL)
+        # FSAL: the end-point derivative and Jacobian start the next step when accepted.
+        g_new, J_new = _rhs_and_jacobian(y_new, pa, e1, e2, Qa, wa)
+        k3 = solve(g_new - _E32 * (k2 - f1) - 2.0 * (k1 - ga))
+        # Log errors are relative errors, so every compartment, however small, counts:
+        # the rare resistant strains set the timing of virologic failure.
+        err = np.abs(ha / 6.0 * (k1 - 2.0 * k2 + k3)).max(axis=1) / tol
+        err = np.where(np.isfinite(err), err, np.inf)
+        ok = err <= 1.0
+        # Standard controller for an order-2 method with an order-3 estimate.
+        factor = np.clip(0.8 * np.maximum(err, 1e-10) ** (-1.0 / 3.0), 0.2, 4.0)
+        factor = np.where(np.isfinite(factor), factor, 0.2)
+        acc_idx = act[ok]
+        if acc_idx.size:
+            cur = _totals(y_new[ok], S)
+            acc[acc_idx] += ha[ok] * _log_mean(prev[acc_idx], cur)
+            prev[acc_idx] = cur
+            y[acc_idx] = y_new[ok]
+            g0_all[acc_idx] = g_new[ok]
+            J_all[acc_idx] = J_new[ok]
+            t[acc_idx] += ha[ok, 0]
+            n_steps[acc_idx] += 1
+        h[act] = np.minimum(ha[:, 0] * factor, max_step)
+        if np.any(n_steps > MAX_STEPS):
+            raise RuntimeError(f"the HIV integrator needed more than {MAX_STEPS} steps for one visit")
+    else:  # pragma: no cover - guarded by MAX_STEPS
+        raise RuntimeError("the HIV integrator did not finish the interval")
     acc /= days
-    summary = VisitSummary(acc[0], acc[1], acc[2])
-    return y[:, 0], summary
+    return y, VisitSummary(acc[:, 0], acc[:, 1], acc[:, 2], n_steps)

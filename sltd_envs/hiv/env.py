@@ -1,0 +1,217 @@
+"""Gymnasium shell over :class:`sltd_envs.hiv.cohort.Cohort` (one patient)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sltd_envs.hiv import policies
+from sltd_envs.hiv.cases import HORIZON, VISIT_DAYS, GridDiscretizer, get_case
+from sltd_envs.hiv.cohort import OBS_HIGH, OBS_LOW, OBS_NAMES, Cohort
+from sltd_envs.hiv.drugs import N_REGIMENS, regimen_name
+
+OBSERVATIONS = ("box", "grid")
+
+
+def check_observation(observation: str) -> str:
+    """Validate the ``observation`` argument."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    return observation
+
+
+def make_policies(case: str, observation: str, discretizer: GridDiscretizer) -> tuple[Any, Any]:
+    """The env's ``(target, expert)``: tabular on the grid, discretizing for the Box."""
+    target, expert = policies.tabular_policies(case)
+    if observation == "grid":
+        return target, expert
+    return policies.DiscretizedPolicy(target, discretizer), policies.DiscretizedPolicy(expert, discretizer)
+
+
+class HIVEnv(gym.Env):
+    """
+    ## Description
+
+    Antiretroviral therapy of one chronically infected HIV patient over about 14 years,
+    on the six-compartment model of Adams, Banks, Kwon & Tran (2004) extended with four
+    viral strains (two resistance loci, mutation during infection, fitness costs; see
+    :mod:`sltd_envs.hiv.resistance`). The SLTD paper's HIV benchmark (Section
+    "Real-world: HIV Data") uses private EuResist records; this open simulator shows the
+    same phenomenon: under drug pressure the virus evolves, so the best regimen changes
+    within an episode. Each step is a clinical visit: the agent picks a regimen, which is
+    taken for the next 180 days.
+
+    ## Action Space
+
+    `Discrete(25)`: the paper's Table "hiv-drugs" (`sltd_envs.hiv.drugs.REGIMENS`), e.g.
+    0 = TDF+FTC+EFV, 2 = 3TC+AZT+LPV/r, 3 = TDF+FTC+DRV/r, 17 = DTG+3TC+TDF. Each drug
+    has a potency in the RTI or PI channel, resistance alleles scale it, and drugs combine
+    by Bliss independence: `ε = 1 − Π_d (1 − potency_d·φ_d)`. The mapping is
+    **illustrative, not clinical**.
+
+    ## Observation Space
+
+    `observation="box"` (default): `Box(4,)` float32 with
+    `(log10 viral load [copies/mL], CD4 [cells/µL], resistant fraction at RT, at PR)`,
+    the clinical measurements at the visit; the viral load is floored at the assay's 50
+    copies/mL (1.70) and capped at 7; CD4 in [0, 2000]; the genotype fractions read 0
+    when the viral load is below 1000 copies/mL (the test does not amplify).
+
+    `observation="grid"`: `Discrete(100)`, the `GridDiscretizer` cell
+    `10·vl_bin + cd4_bin` of the Box observation (viral-load edges 1.7, 2.3, 3, 3.5, 4,
+    4.5, 5, 5.5, 6 log10 copies/mL; CD4 edges 100, 200, 300, 400, 500, 600, 750, 900,
+    1100 cells/µL). `env.unwrapped.discretizer` maps Box observations to cells in both
+    variants.
+
+    ## Rewards
+
+    Per visit, `r = −0.25·log10(V̄) + CD4̄/1000 − toxicity(regimen)`, with `V̄` the
+    visit's mean viral load [copies/mL] and `CD4̄` its mean CD4 count [cells/µL]
+    (Adams-style: viral load and drug cost penalized, immune response rewarded; scaled so
+    a visit scores about −2 to 1). See `sltd_envs.hiv.cases.RewardWeights`.
+
+    ## Starting State
+
+    Untreated chronic infection: the Adams et al. "unhealthy" equilibrium with each
+    compartment perturbed by `exp(N(0, 0.1²))`, per-patient parameters (λ1, k1, k2, bE)
+    multiplied by `exp(N(0, 0.1²))`, resistant strains at mutation–selection balance,
+    and (Case II) the viral subtype drawn, all from the env's `np_random`.
+
+    ## Episode End
+
+    * Termination: never (the model has no death state).
+    * Truncation: after `T = 28` visits (28 × 180 days ≈ 13.8 years, the paper's 4–6
+      month visits over about 14 years) by the `TimeLimit` that `gym.make` adds. Stepping
+      the bare env past its horizon raises a `RuntimeError`.
+
+    ## Information
+
+    * `t` (int): visit index of the returned observation;
+    * `day` (float): days since the start of therapy;
+    * `viral_load` [copies/mL], `cd4` [cells/µL]: the unclipped measurements;
+    * `resistant_fraction` (ndarray (2,)): true fractions of virions carrying the RT and
+      PR resistance alleles (a copy);
+    * `subtype` (int): index of the patient's subtype in the case (always 0 in Case I);
+    * `regimen` (str): name of the last regimen given ("" after reset).
+
+    ## Non-stationarity
+
+    Resistant strains, rare at the start, take over under the drugs they escape (for
+    TDF+FTC+EFV within the first 180-day visit, when the RT strain escapes EFV and FTC), so the
+    transition kernel over the observed cells drifts with the treatment history. In
+    Case II a hidden subtype changes drug susceptibility (subtype B: lopinavir and
+    atazanavir less active) and mutation rates (subtype C: NNRTI resistance 10 times
+    faster).
+
+    ## Units
+
+    Viral load in copies/mL (log10 in observations), CD4 in cells/µL, time in days
+    (one step = 180 days); model state in cells or copies per mL (`sltd_envs.hiv.model`).
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym
+    import sltd_envs
+    env = gym.make("sltd/HIV-CaseI-v0")                       # Box observations
+    env = gym.make("sltd/HIV-CaseII-v0", observation="grid")  # 100 tabular states
+    env = gym.make("sltd/HIV-CaseI-v0", mutation=False)       # the target's training patients
+    envs = gym.make_vec("sltd/HIV-CaseI-v0", num_envs=1000, vectorization_mode="vector_entry_point")
+    ```
+
+    * `case`: `"I"` or `"II"` (set by the registered id).
+    * `observation`: `"box"` (default) or `"grid"`.
+    * `mutation` (default True): False gives one wild-type strain that never mutates.
+    * `render_mode`: `"ansi"` (a one-line text summary) or None.
+
+    Target and expert policies (`env.unwrapped.target_policy`, `.expert_policy`,
+    `action_probs(obs, t)`): Case I target Q-learned on non-mutating patients (blind to
+    resistance), expert = guideline second line on virologic failure; Case II target =
+    first line suited to subtype B, expert = rule-based first line for subtype C (see
+    `sltd_envs.hiv.policies`). With `observation="grid"` they are `TabularPolicy`
+    objects with `.table` of shape (28, 100, 25); with the Box they discretize internally.
+
+    ## Version History
+
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": ["ansi"], "render_fps": 1}
+
+    def __init__(
+        self, render_mode: str | None = None, case: str = "I", observation: str = "box", mutation: bool = True
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.case = get_case(case)
+        self.observation = check_observation(observation)
+        self.mutation = bool(mutation)
+        self.horizon = HORIZON
+        self.discretizer = GridDiscretizer()
+        self.action_space = spaces.Discrete(N_REGIMENS)
+        if self.observation == "box":
+            self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        else:
+            self.observation_space = spaces.Discrete(self.discretizer.n_states)
+        self.obs_names = OBS_NAMES
+        self.target_policy, self.expert_policy = make_policies(self.case.name, self.observation, self.discretizer)
+        self._cohort = Cohort(self.case, 1, mutation=self.mutation)
+        self._t = 0
+        self._regimen = ""
+        self._started = False
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Draw a new untreated patient (no reset options)."""
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"the HIV env takes no reset options, got {sorted(options)}")
+        self._cohort.reset_patients(np.array([0]), [self.np_random])
+        self._t = 0
+        self._regimen = ""
+        self._started = True
+        return self._obs(), self._info()
+
+    def step(self, action: int) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Give regimen ``action`` for one 180-day visit interval."""
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        if self._t >= self.horizon:
+            raise RuntimeError(f"the episode is over after {self.horizon} visits; call reset()")
+        reward = float(self._cohort.step(np.array([0]), np.array([int(action)]))[0])
+        self._t += 1
+        self._regimen = regimen_name(int(action))
+        return self._obs(), reward, False, False, self._info()
+
+    def render(self) -> str | None:
+        """A one-line text summary of the last visit (``render_mode="ansi"``)."""
+        if self.render_mode != "ansi":
+            return None
+        info = self._info()
+        return (
+            f"visit {self._t:2d} (day {info['day']:.0f}): VL {info['viral_load']:.3g} copies/mL, "
+            f"CD4 {info['cd4']:.0f} cells/uL, resistant RT/PR {info['resistant_fraction'].round(2).tolist()}, "
+            f"regimen {self._regimen or '-'}"
+        )
+
+    # --- helpers ---------------------------------------------------------------
+    def _obs(self) -> Any:
+        box = self._cohort.observe()[0]
+        return box if self.observation == "box" else int(self.discretizer(box))
+
+    def _info(self) -> dict[str, Any]:
+        m = self._cohort.measurements()
+        return {
+            "t": self._t,
+            "day": self._t * VISIT_DAYS,
+            "viral_load": float(m["viral_load"][0]),
+            "cd4": float(m["cd4"][0]),
+            "resistant_fraction": m["resistant_fraction"][0].copy(),
+            "subtype": int(self._cohort.subtype[0]),
+            "regimen": self._regimen,
+        }

@@ -1,0 +1,153 @@
+"""Native Gymnasium ``VectorEnv`` of the HIV envs: all patients in one batched integration.
+
+``gym.make_vec("sltd/HIV-CaseI-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+returns :class:`HIVVectorEnv`. Sub-env ``i`` is the MDP of
+:class:`~sltd_envs.hiv.env.HIVEnv` (same spaces, reward and info keys); one
+:class:`~sltd_envs.hiv.cohort.Cohort` advances all of them with the batched Rosenbrock
+integrator. Sub-env ``i`` of a vector env reset with ``seed`` draws its patients from
+``np.random.default_rng(seed + i)``, exactly as a single env reset with ``seed + i``
+(the adaptive step of each patient depends only on that patient).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from sltd_envs.hiv.cases import HORIZON, VISIT_DAYS, GridDiscretizer, get_case
+from sltd_envs.hiv.cohort import OBS_HIGH, OBS_LOW, OBS_NAMES, Cohort
+from sltd_envs.hiv.drugs import N_REGIMENS
+from sltd_envs.hiv.env import check_observation, make_policies
+
+_INFO_KEYS = ("t", "day", "viral_load", "cd4", "resistant_fraction", "subtype")
+
+
+class HIVVectorEnv(VectorEnv):
+    """``num_envs`` HIV patients stepped together (see ``HIVEnv`` for the MDP).
+
+    Args:
+        num_envs: Number of sub-envs (patients).
+        max_episode_steps: Truncation horizon, at most 28 (``make_vec`` passes 28).
+        render_mode: Only ``None``; render single envs instead.
+        case, observation, mutation: As for ``HIVEnv``.
+
+    Autoreset follows Gymnasium's default ``AutoresetMode.NEXT_STEP``: a finished sub-env
+    resets on the next call, ignoring that call's action (its reward is 0).
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> envs = gym.make_vec("sltd/HIV-CaseI-v0", num_envs=3, vectorization_mode="vector_entry_point")
+        >>> obs, info = envs.reset(seed=0)
+        >>> obs.shape, info["t"].tolist()
+        ((3, 4), [0, 0, 0])
+    """
+
+    metadata = {"render_modes": [], "render_fps": 1, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int = HORIZON,
+        render_mode: str | None = None,
+        case: str = "I",
+        observation: str = "box",
+        mutation: bool = True,
+    ) -> None:
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if int(max_episode_steps) != max_episode_steps or not 1 <= max_episode_steps <= HORIZON:
+            raise ValueError(f"max_episode_steps must be an integer in [1, {HORIZON}], got {max_episode_steps!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = int(max_episode_steps)
+        self.render_mode = None
+        self.case = get_case(case)
+        self.observation = check_observation(observation)
+        self.mutation = bool(mutation)
+        self.horizon = HORIZON
+        self.discretizer = GridDiscretizer()
+        self.obs_names = OBS_NAMES
+        self.single_action_space = spaces.Discrete(N_REGIMENS)
+        if self.observation == "box":
+            self.single_observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        else:
+            self.single_observation_space = spaces.Discrete(self.discretizer.n_states)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.target_policy, self.expert_policy = make_policies(self.case.name, self.observation, self.discretizer)
+        self._cohort = Cohort(self.case, self.num_envs, mutation=self.mutation)
+        self._rngs: list[np.random.Generator] = []
+        self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._prev_done = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every sub-env; ``seed`` seeds sub-env ``i`` with ``seed + i``."""
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"the HIV env takes no reset options, got {sorted(options)}")
+        if seed is not None:
+            self._rngs = [np.random.default_rng(int(seed) + i) for i in range(self.num_envs)]
+        elif not self._rngs:
+            # Unseeded: independent streams from the vector env's own generator.
+            seeds = self.np_random.integers(0, 2**63 - 1, size=self.num_envs)
+            self._rngs = [np.random.default_rng(int(s)) for s in seeds]
+        idx = np.arange(self.num_envs)
+        self._cohort.reset_patients(idx, self._rngs)
+        self._t[:] = 0
+        self._prev_done[:] = False
+        return self._obs(), self._info()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Give every sub-env its regimen for one 180-day visit interval."""
+        if not self._rngs:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions)
+        if (
+            actions.shape != (self.num_envs,)
+            or actions.dtype.kind not in "iu"
+            or not self.action_space.contains(actions.astype(np.int64, copy=False))
+        ):
+            raise ValueError(f"actions {actions!r} are not in {self.action_space}")
+        restart = self._prev_done.copy()
+        active = np.flatnonzero(~restart)
+        rewards = np.zeros(self.num_envs)
+        if active.size:
+            rewards[active] = self._cohort.step(active, actions[active])
+            self._t[active] += 1
+        if restart.any():
+            ridx = np.flatnonzero(restart)
+            self._cohort.reset_patients(ridx, [self._rngs[i] for i in ridx])
+            self._t[ridx] = 0
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = ~restart & (self._t >= self.max_episode_steps)
+        self._prev_done = truncated.copy()
+        return self._obs(), rewards, terminated, truncated, self._info()
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Nothing to release: the engine is plain numpy."""
+
+    # --- helpers -----------------------------------------------------------------
+    def _obs(self) -> np.ndarray:
+        box = self._cohort.observe()
+        return box if self.observation == "box" else self.discretizer.transform(box)
+
+    def _info(self) -> dict[str, Any]:
+        m = self._cohort.measurements()
+        info: dict[str, Any] = {
+            "t": self._t.copy(),
+            "day": self._t * VISIT_DAYS,
+            "viral_load": m["viral_load"],
+            "cd4": m["cd4"],
+            "resistant_fraction": m["resistant_fraction"],
+            "subtype": self._cohort.subtype.copy(),
+        }
+        ones = np.ones(self.num_envs, dtype=bool)
+        info.update({f"_{key}": ones.copy() for key in _INFO_KEYS})
+        return info

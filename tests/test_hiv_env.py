@@ -1,0 +1,77 @@
+"""HIV envs (issue 6, items 3, 4 and 7): spaces, policies, vector env = single envs."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sltd_envs  # noqa: F401
+from sltd_envs.core import TabularPolicy
+from sltd_envs.hiv import GridDiscretizer
+from sltd_envs.hiv.policies import DiscretizedPolicy, tabular_policies
+
+IDS = ["sltd/HIV-CaseI-v0", "sltd/HIV-CaseII-v0"]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_vector_env_matches_single_envs(env_id):
+    envs = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point")
+    singles = [gym.make(env_id) for _ in range(3)]
+    obs, info = envs.reset(seed=40)
+    for i, env in enumerate(singles):
+        o, _ = env.reset(seed=40 + i)  # sub-env i is the single env seeded seed + i
+        np.testing.assert_array_equal(obs[i], o)
+    actions = np.array([0, 3, 17])
+    for _ in range(2):
+        obs, r, _, _, info = envs.step(actions)
+        for i, env in enumerate(singles):
+            o, ri, _, _, inf = env.step(int(actions[i]))
+            np.testing.assert_allclose(obs[i], o, rtol=1e-6)
+            assert r[i] == pytest.approx(ri, rel=1e-9)
+            assert info["t"][i] == inf["t"]
+
+
+def test_vector_env_truncates_and_autoresets():
+    envs = gym.make_vec("sltd/HIV-CaseI-v0", num_envs=2, vectorization_mode="vector_entry_point", mutation=False)
+    envs.reset(seed=50)
+    for _ in range(28):
+        _, _, term, trunc, info = envs.step(np.zeros(2, dtype=np.int64))
+    assert trunc.all() and not term.any() and (info["t"] == 28).all()
+    _, r, _, trunc, info = envs.step(np.zeros(2, dtype=np.int64))  # NEXT_STEP autoreset
+    assert (info["t"] == 0).all() and not trunc.any() and np.all(r == 0)
+
+
+def test_grid_variant_and_policies():
+    env = gym.make("sltd/HIV-CaseI-v0", observation="grid")
+    u = env.unwrapped
+    assert env.observation_space == gym.spaces.Discrete(100)
+    assert isinstance(u.discretizer, GridDiscretizer)
+    for pol in (u.target_policy, u.expert_policy):
+        assert isinstance(pol, TabularPolicy) and pol.table.shape == (28, 100, 25)
+    box = gym.make("sltd/HIV-CaseI-v0").unwrapped
+    assert isinstance(box.target_policy, DiscretizedPolicy) and not hasattr(box.target_policy, "table")
+    obs, _ = box.reset(seed=51)
+    np.testing.assert_array_equal(
+        box.target_policy.action_probs(obs, 0), u.target_policy.action_probs(box.discretizer(obs), 0)
+    )
+
+
+def test_expert_switches_to_second_line_on_failure():
+    _, expert = tabular_policies("I")
+    d = GridDiscretizer()
+    suppressed, failing = d(np.array([1.7, 500.0])), d(np.array([4.5, 300.0]))
+    assert expert.greedy(suppressed, 3) == 0  # TDF+FTC+EFV
+    assert expert.greedy(failing, 3) == 2  # 3TC+AZT+LPV/r
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="unknown case"):
+        gym.make("sltd/HIV-CaseI-v0", case="III")
+    with pytest.raises(ValueError, match="observation must be one of"):
+        gym.make("sltd/HIV-CaseI-v0", observation="pixels")
+    with pytest.raises(ValueError, match="unknown case"):
+        tabular_policies("III")
+    env = gym.make("sltd/HIV-CaseII-v0").unwrapped
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
