@@ -383,12 +383,17 @@ def collect(
     seed: int | None = 0,
     *,
     max_steps: int | None = None,
+    vectorized: bool | None = None,
+    batch_size: int = 1000,
 ) -> EpisodeDataset:
     """Roll a behaviour policy out in an env and return the episodes.
 
     The first ``reset`` is seeded and later episodes continue the env's generator, as
     Gymnasium intends; actions are drawn from a separate generator derived from the same
-    ``seed``, so one seed fixes the whole dataset.
+    ``seed``, so one seed fixes the whole dataset. Envs registered with a native
+    ``vector_entry_point`` are rolled out in batches through it (each batch resets every
+    sub-env and keeps each one's first episode), unless ``vectorized=False``; the two paths
+    draw different (equally valid) random streams.
 
     Args:
         env: An env (Discrete actions) or a registered env id.
@@ -397,6 +402,9 @@ def collect(
         n_episodes: Number of episodes, >= 1.
         seed: Seed for the env and the action draws.
         max_steps: Safety cap on an episode's length; defaults to the env's horizon.
+        vectorized: Force (``True``) or forbid (``False``) the vector-env path; ``None``
+            uses it when the env has one.
+        batch_size: Sub-envs per batch on the vector path.
 
     Returns:
         An :class:`EpisodeDataset`.
@@ -423,6 +431,11 @@ def collect(
     cap = max_steps if max_steps is not None else horizon
     if cap is None:
         raise ValueError("the env has no horizon or max_episode_steps; pass max_steps=")
+    spec = env.spec if env.spec is not None and env.spec.vector_entry_point is not None else None
+    if vectorized and spec is None:
+        raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
+    if spec is not None and vectorized is not False:
+        return _collect_vector(env, spec, policy, int(n_episodes), seed, cap, horizon, batch_size)
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     n_actions, start = int(env.action_space.n), int(env.action_space.start)
@@ -464,5 +477,86 @@ def collect(
             "policy": getattr(policy, "name", type(policy).__name__),
             "seed": None if seed is None else int(seed),
             "n_episodes": int(n_episodes),
+        },
+    )
+
+
+def _batch_action_probs(policy: Any, obs: np.ndarray, t: np.ndarray, n_actions: int) -> np.ndarray:
+    table = getattr(policy, "table", None)
+    if isinstance(table, np.ndarray) and obs.ndim == 1:
+        return table[np.minimum(t, table.shape[0] - 1), obs]
+    if not callable(getattr(policy, "action_probs", None)):
+        raise TypeError("the vector path needs a policy with action_probs(obs, t); pass vectorized=False")
+    p = np.stack([np.asarray(policy.action_probs(o, int(k)), dtype=np.float64) for o, k in zip(obs, t, strict=True)])
+    if p.shape[1] != n_actions:
+        raise ValueError(f"policy.action_probs must return shape ({n_actions},), got {p.shape[1:]}")
+    return p
+
+
+def _collect_vector(
+    env: gym.Env,
+    spec: Any,
+    policy: Any,
+    n_episodes: int,
+    seed: int | None,
+    cap: int,
+    horizon: int | None,
+    batch_size: int,
+) -> EpisodeDataset:
+    """:func:`collect` through the env's native ``VectorEnv``, batch by batch."""
+    n_envs = min(batch_size, n_episodes)
+    envs = gym.make_vec(spec, num_envs=n_envs, vectorization_mode="vector_entry_point")
+    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
+    rng = np.random.default_rng(act_seq)
+    n_actions, start = int(envs.single_action_space.n), int(envs.single_action_space.start)
+    episodes: list[dict[str, list]] = []
+    first = True
+    try:
+        while len(episodes) < n_episodes:
+            k = min(n_envs, n_episodes - len(episodes))
+            obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]) if first else None)
+            first = False
+            t = np.asarray(info.get("t", np.zeros(n_envs, dtype=np.int64)), dtype=np.int64)
+            batch = [{"obs": [obs[i]], "act": [], "rew": [], "t": [], "term": [], "trunc": []} for i in range(k)]
+            active = np.zeros(n_envs, dtype=bool)
+            active[:k] = True
+            steps = 0
+            while active.any():
+                p = _batch_action_probs(policy, obs, t, n_actions)
+                cdf = np.cumsum(p, axis=1)
+                a = np.minimum((rng.random(n_envs)[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), n_actions - 1)
+                obs, r, terminated, truncated, info = envs.step(start + a)
+                steps += 1
+                truncated = np.asarray(truncated) | ((steps >= cap) & ~np.asarray(terminated))
+                for i in np.flatnonzero(active):
+                    ep = batch[i]
+                    ep["obs"].append(obs[i])
+                    ep["act"].append(start + int(a[i]))
+                    ep["rew"].append(float(r[i]))
+                    ep["t"].append(int(t[i]))
+                    ep["term"].append(bool(terminated[i]))
+                    ep["trunc"].append(bool(truncated[i]))
+                t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
+                active &= ~(np.asarray(terminated) | truncated)
+            episodes.extend(batch)
+    finally:
+        envs.close()
+    return EpisodeDataset(
+        observations=np.concatenate([np.asarray(ep["obs"]) for ep in episodes]),
+        actions=np.concatenate([ep["act"] for ep in episodes]),
+        rewards=np.concatenate([ep["rew"] for ep in episodes]),
+        timesteps=np.concatenate([ep["t"] for ep in episodes]),
+        terminations=np.concatenate([ep["term"] for ep in episodes]),
+        truncations=np.concatenate([ep["trunc"] for ep in episodes]),
+        episode_lengths=np.array([len(ep["act"]) for ep in episodes]),
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        horizon=horizon if horizon is not None else cap,
+        metadata={
+            "env_id": spec.id,
+            "policy": getattr(policy, "name", type(policy).__name__),
+            "seed": None if seed is None else int(seed),
+            "n_episodes": int(n_episodes),
+            "vectorized": True,
         },
     )

@@ -223,3 +223,37 @@ def test_collect_accepts_env_id():
     env = gym.make("sltd/Synthetic-v0")
     data = collect("sltd/Synthetic-v0", env.unwrapped.target_policy, 3, seed=0)
     assert data.metadata["policy"] == "target"
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_vector_and_loop_collect_agree(env_id):
+    """Both collect paths give valid datasets from the same behaviour distribution."""
+    env = gym.make(env_id)
+    if env.spec.vector_entry_point is None:
+        pytest.skip("no vector env")
+    pol = env.unwrapped.expert_policy
+    vec = collect(env, pol, n_episodes=6, seed=3)
+    loop = collect(env, pol, n_episodes=6, seed=3, vectorized=False)
+    assert vec.metadata.get("vectorized") and not loop.metadata.get("vectorized")
+    assert vec.n_episodes == loop.n_episodes == 6
+    assert vec == collect(env, pol, n_episodes=6, seed=3)
+    for data in (vec, loop):
+        for ep in data:
+            np.testing.assert_array_equal(ep.timesteps, np.arange(len(ep)))
+            assert ep.terminations[-1] or ep.truncations[-1]
+
+
+def test_vector_collect_matches_behaviour_returns():
+    env = gym.make("sltd/Synthetic-v0")
+    pol = env.unwrapped.expert_policy
+    a = collect(env, pol, n_episodes=3000, seed=0)
+    b = collect(env, pol, n_episodes=3000, seed=1, vectorized=False)
+
+    def returns(d):
+        return np.add.reduceat(d.rewards, np.concatenate([[0], np.cumsum(d.episode_lengths)[:-1]]))
+
+    ra, rb = returns(a), returns(b)
+    se = np.hypot(ra.std() / np.sqrt(ra.size), rb.std() / np.sqrt(rb.size))
+    assert abs(ra.mean() - rb.mean()) < 4 * se
+    with pytest.raises(ValueError, match="vector_entry_point"):
+        collect(ContinuousToy(), Uniform(3), 2, seed=0, vectorized=True)

@@ -92,7 +92,7 @@ def test_decomposition_total_is_epistemic_plus_aleatoric(setup):
 def test_decomposition_matches_exact_moments(setup):
     """MC epistemic/aleatoric against the exact second-moment recursion on many drawn models."""
     env, tar, exp, _, _, _ = setup
-    small = collect(env, exp, n_episodes=30, seed=8)  # little data: visible epistemic share
+    small = collect(env, exp, n_episodes=10, seed=8)  # little data: visible epistemic share
     agent = SLTD(cost=0.0, threshold=0.5, n_samples=30, n_bootstraps=1, seed=1)
     policy = agent.fit(small, tar, exp)
     start = (3, 2)
