@@ -247,3 +247,19 @@ def test_rollouts_match_exact_value(vector):
     assert abs(returns.mean() - exact.value_mean) < 3.5 * returns.std() / np.sqrt(len(returns))
     assert abs(run["deferred"].sum() / run["alive"].sum() - exact.defer_frequency) < 0.03
     assert run["alive"].all()  # the synthetic env never terminates early
+
+
+def test_mle_screening_on_hiv_grid():
+    """Envs without a true model are screened on a fitted MLE model, then evaluated by MC."""
+    import numpy as np
+
+    from agents.experiments.runner import Task, run_task, screening_model
+
+    P, R, d0 = screening_model("hiv1", n_episodes=12)
+    assert P.shape == (28, 100, 25, 100) and np.allclose(P.sum(axis=-1), 1.0)
+    assert np.all(np.isfinite(R)) and d0.sum() == pytest.approx(1.0)
+    cfg = TaskConfig(n_episodes=8, n_samples=4, n_bootstraps=1, n_eval=8, n_model=12, costs=(0.5,), thresholds=(0.4,))
+    rows = run_task(Task("hiv1", 0, "SLTD", cfg))
+    assert [r["stage"] for r in rows] == ["screen", "final"]
+    assert rows[0]["screen"] == "mle" and rows[0]["exact"] is None
+    assert rows[1]["n_episodes"] == 8

@@ -6,12 +6,18 @@ import os
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
-
 from agents.data import collect
 from agents.experiments import plots
 from agents.experiments.report import format_table, summarize
-from agents.experiments.runner import ENVS, TaskConfig, available_envs, available_methods, make_tasks, run_sweep
+from agents.experiments.runner import (
+    ENVS,
+    TaskConfig,
+    available_envs,
+    available_methods,
+    make_env,
+    make_tasks,
+    run_sweep,
+)
 from agents.experiments.trajectories import rollouts
 from agents.sltd import SLTD
 from agents.uncertainty import decompose_uncertainty
@@ -65,8 +71,7 @@ def reproduce(
 def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, cfg: TaskConfig) -> list[Path]:
     from agents.deferral import DeferralPolicy
 
-    env_id = ENVS[env][0]
-    e = gym.make(env_id)
+    e = make_env(env)
     u = e.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     paths = [plots.plot_tradeoff(rows, env, folder / f"{env}_tradeoff.png")]

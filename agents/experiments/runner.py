@@ -41,6 +41,14 @@ ENVS: dict[str, tuple[str, int]] = {
     "hiv1": ("sltd/HIV-CaseI-v0", 100),
     "hiv2": ("sltd/HIV-CaseII-v0", 100),
 }
+#: Constructor arguments of the sweep's envs. The tabular methods need discrete states,
+#: so the HIV envs run on their 100-state grid.
+ENV_KWARGS: dict[str, dict[str, Any]] = {"hiv1": {"observation": "grid"}, "hiv2": {"observation": "grid"}}
+#: Envs whose grid points are screened on a maximum-likelihood model of the dynamics, fitted
+#: from a large rollout set, as the paper evaluates HIV (exact screening where a true model
+#: exists; Monte-Carlo screening otherwise).
+MLE_SCREEN = {"hiv1", "hiv2"}
+
 ALPHAS = (0.0, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 RESULTS_FORMAT_VERSION = 1
 
@@ -137,6 +145,7 @@ class TaskConfig:
     n_bootstraps: int = 5
     n_eval: int = 1000  #: Monte-Carlo episodes for the best grid point
     n_screen: int = 200  #: Monte-Carlo episodes per grid point where no exact value exists
+    n_model: int = 1000  #: episodes per policy for the MLE screening model (MLE_SCREEN envs)
     costs: tuple[float, ...] = COSTS
     thresholds: tuple[float, ...] = THRESHOLDS
     alphas: tuple[float, ...] = ALPHAS
@@ -170,6 +179,55 @@ def make_tasks(envs: Iterable[str], seeds: Iterable[int], methods: Iterable[str]
     return [Task(e, int(s), m, config) for e in envs for s in seeds for m in methods]
 
 
+def make_env(name: str) -> gym.Env:
+    """The sweep's env for a short name (or an env id), with its sweep arguments."""
+    return gym.make(resolve_env(name), **ENV_KWARGS.get(name, {}))
+
+
+_MLE_CACHE: dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def screening_model(name: str, n_episodes: int = 1000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Maximum-likelihood tabular model ``(P, R, d0)`` of an env without a true model.
+
+    Fitted from ``n_episodes`` episodes of each of the target and the expert (seeded
+    independently of every sweep seed), counting transitions per step; unvisited
+    (s, a, t) get uniform rows and zero reward; ``d0`` is the empirical start-state
+    distribution. Cached per process.
+
+    Raises:
+        ValueError: if episodes terminate early (the model would need a terminal state).
+    """
+    if (name, n_episodes) not in _MLE_CACHE:
+        from agents.data import EpisodeDataset
+        from agents.sltd.posterior import TabularPosterior
+
+        env = make_env(name)
+        u = env.unwrapped
+        parts = [
+            collect(env, pol, n_episodes, seed=987_654 + i) for i, pol in enumerate((u.target_policy, u.expert_policy))
+        ]
+        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
+        both = EpisodeDataset(
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in names},
+            observation_space=parts[0].observation_space,
+            action_space=parts[0].action_space,
+            horizon=parts[0].horizon,
+        )
+        if both.terminations.any():
+            raise ValueError(f"{name}: MLE screening needs episodes that run to the horizon")
+        tiny = 1e-9  # a vanishing prior: the posterior mean is the MLE where there is data
+        post = TabularPosterior.from_dataset(both, prior=tiny, reward_prior=tiny, reward_model="normal_gamma")
+        T, S = both.horizon, post.n_states
+        P = np.stack([post.mean_transitions(t) for t in range(T)])
+        visited = post.alpha.sum(axis=-1) > S * tiny * 2
+        R = np.where(visited, np.stack([post.mean_rewards(t) for t in range(T)]), 0.0)
+        starts = both.observations[np.concatenate([[0], np.cumsum(both.episode_lengths + 1)[:-1]])]
+        d0 = np.bincount(starts, minlength=S) / len(starts)
+        _MLE_CACHE[(name, n_episodes)] = (P, R, d0)
+    return _MLE_CACHE[(name, n_episodes)]
+
+
 def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     """Run one task and return its result rows (JSON-ready dicts)."""
     if threads is not None:
@@ -179,25 +237,38 @@ def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
             _kernels.set_threads(threads)
     cfg = asdict(task.config)
     env_id = resolve_env(task.env)
-    env = gym.make(env_id)
+    env = make_env(task.env)
     u = env.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     n_episodes = cfg["n_episodes"] or ENVS.get(task.env, (env_id, 100))[1]
     # The data depend on (env, seed) only, so every method of a seed sees the same D*.
     data = collect(env, exp, n_episodes=n_episodes, seed=task.seed)
     fitted = METHODS[task.method](data, tar, exp, cfg, task.seed)
-    model = u.transition_model() if hasattr(u, "transition_model") else None
+    if hasattr(u, "transition_model"):
+        screen, (P, R), d0 = "exact", u.transition_model(), 0
+    elif task.env in MLE_SCREEN:
+        screen, (P, R, d0) = "mle", screening_model(task.env, cfg["n_model"])
+    else:
+        screen = "mc"
     eval_seed = task.seed + 10_000
     rows: list[dict[str, Any]] = []
     scores = []
     for params, policy in fitted:
-        ex = exact_value(*model, tar, exp, policy) if model is not None else None
-        if ex is not None:
-            score = ex
-        else:
+        if screen == "mc":
             score = evaluate(env, tar, exp, policy, n_episodes=cfg["n_screen"], seed=eval_seed)
+        else:
+            score = exact_value(P, R, tar, exp, policy, initial_state=d0)
         scores.append(score.value_mean)
-        rows.append(_row(task, "screen", params, score, exact=ex, n_episodes=0 if ex is not None else cfg["n_screen"]))
+        row = _row(
+            task,
+            "screen",
+            params,
+            score,
+            exact=score if screen == "exact" else None,
+            n_episodes=cfg["n_screen"] if screen == "mc" else 0,
+        )
+        row["screen"] = screen  # "exact" (true model), "mle" (fitted model) or "mc" (Monte-Carlo)
+        rows.append(row)
     best = int(np.argmax(scores))
     params, policy = fitted[best]
     mc = evaluate(env, tar, exp, policy, n_episodes=cfg["n_eval"], seed=eval_seed + 1)
