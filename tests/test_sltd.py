@@ -312,3 +312,16 @@ def test_exact_value_of_never_and_always(synthetic):
     assert never.value_mean == pytest.approx(-1.793, abs=1e-3) and never.defer_frequency == 0
     assert always.value_mean == pytest.approx(5.495, abs=1e-3) and always.defer_frequency == 1
     assert always.first_deferral == 0 and never.first_deferral is None
+
+
+@pytest.mark.parametrize("n_samples", [1, 5])
+def test_bootstraps_share_the_terminal_state(n_samples):
+    """A resample without terminating episodes still gets the absorbing terminal state."""
+    data, tar, exp = random_problem(6, n_episodes=20, terminate=True)
+    ended = np.flatnonzero(np.add.reduceat(data.terminations, np.r_[0, np.cumsum(data.episode_lengths)[:-1]]))
+    assert 0 < len(ended) < data.n_episodes
+    keep = np.setdiff1d(np.arange(data.n_episodes), ended[1:])  # exactly one terminating episode
+    one = data.select(keep)
+    for seed in range(8):
+        g = SLTD(cost=0.1, threshold=0.3, n_samples=n_samples, n_bootstraps=4, seed=seed).fit(one, tar, exp)
+        assert np.all(np.isfinite(g.arrays["value_mean"]))

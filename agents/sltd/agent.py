@@ -206,7 +206,11 @@ class SLTD:
         if not isinstance(dataset, EpisodeDataset):
             raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
         if not isinstance(dataset.observation_space, spaces.Discrete):
-            raise ValueError("SLTD needs Discrete observations; discretize continuous states first")
+            # Hook for continuous states: agents.sltd.continuous.ContinuousSLTD overrides _prepare.
+            raise ValueError(
+                "SLTD needs Discrete observations; for Box observations use "
+                "agents.sltd.ContinuousSLTD(discretizer=...) or discretize the states first"
+            )
         target = policy_table(target_policy, "target_policy")
         expert = policy_table(expert_policy, "expert_policy")
         if target.shape != expert.shape:
@@ -221,6 +225,8 @@ class SLTD:
         datasets = (
             [dataset] if self.n_bootstraps == 1 else [dataset.bootstrap(boot_rng) for _ in range(self.n_bootstraps)]
         )
+        # One state space for every bootstrap: a resample may miss every terminating episode.
+        terminal = bool(dataset.terminations.any())
         posteriors = [
             TabularPosterior.from_dataset(
                 d,
@@ -228,6 +234,7 @@ class SLTD:
                 reward_prior=self.reward_prior,
                 reward_model=self.reward_model,
                 stationary=self.variant == "stationary",
+                terminal=terminal,
             )
             for d in datasets
         ]

@@ -121,6 +121,7 @@ class TabularPosterior:
         reward_prior: float | None = None,
         reward_model: str = "auto",
         stationary: bool = False,
+        terminal: bool | None = None,
     ) -> TabularPosterior:
         """Count the batch data and form the conjugate posterior.
 
@@ -132,6 +133,9 @@ class TabularPosterior:
             reward_model: ``"categorical"``, ``"normal_gamma"`` or ``"auto"`` (categorical
                 when at most 16 distinct reward values occur).
             stationary: Pool all steps into one model.
+            terminal: Model the absorbing terminal state; ``None`` does so when ``data``
+                has terminations. Bootstrap resamples pass the full dataset's answer so
+                that every resample's posterior has the same state space.
         """
         T, S, A = data.horizon, data.n_states, data.n_actions
         tr = data.transitions()
@@ -139,7 +143,7 @@ class TabularPosterior:
         s = tr["obs"] - data.observation_space.start
         a = tr["action"] - data.action_space.start
         s2 = tr["next_obs"] - data.observation_space.start
-        has_terminal = bool(np.any(tr["terminated"]))
+        has_terminal = bool(np.any(tr["terminated"])) if terminal is None else bool(terminal)
         n_next = S + 1 if has_terminal else S
         s2 = np.where(tr["terminated"], S, s2) if has_terminal else s2
         Tm = 1 if stationary else T
