@@ -1,5 +1,6 @@
 """Offline deferral agents, batch data and evaluation for sequential learning-to-defer."""
 
+from agents.baselines import AugmentedMDP, MadrasDefer, MozannarDefer, OnlineDeferral
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, exact_value
@@ -9,10 +10,14 @@ __all__ = [
     "DATASET_FORMAT_VERSION",
     "POLICY_FORMAT_VERSION",
     "SLTD",
+    "AugmentedMDP",
     "DeferralPolicy",
     "Episode",
     "EpisodeDataset",
     "EvalResult",
+    "MadrasDefer",
+    "MozannarDefer",
+    "OnlineDeferral",
     "collect",
     "evaluate",
     "exact_value",

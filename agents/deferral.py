@@ -10,8 +10,13 @@ import numpy as np
 
 from agents._io import load_npz, save_npz
 
-#: Version of the on-disk layout written by :meth:`DeferralPolicy.save`.
-POLICY_FORMAT_VERSION = 1
+#: Version of the on-disk layout written by :meth:`DeferralPolicy.save`. Version 2 added
+#: the ``permanent`` flag; version-1 files still load (as non-permanent policies). The
+#: version was bumped, not merely a key added, because a reader that ignored the flag would
+#: silently evaluate a permanent hand-over as a per-step rule.
+POLICY_FORMAT_VERSION = 2
+#: Every format version :meth:`DeferralPolicy.load` reads.
+READABLE_POLICY_VERSIONS = (1, 2)
 _KIND = "sltd.DeferralPolicy"
 
 
@@ -27,6 +32,12 @@ class DeferralPolicy:
         method: Name of the agent that produced it.
         params: JSON-ready hyper-parameters (cost, threshold, ...), saved with the policy.
         arrays: Extra named float arrays saved with the policy (e.g. value estimates).
+        permanent: Whether a deferral hands over *for good*: once ``g(s, t)`` defers, the
+            expert acts for the rest of the episode, whatever ``g`` says later (the
+            Augmented-MDP baseline). ``False`` (the default) is the per-step rule of SLTD,
+            where control returns to the target as soon as ``g`` stops deferring.
+            :meth:`defer` stays a per-(s, t) query ("hand over here if not yet handed
+            over"); :func:`agents.evaluate` and :func:`agents.exact_value` track the mode.
 
     Raises:
         ValueError: on shapes that disagree, values outside [0, 1], or NaN.
@@ -47,6 +58,7 @@ class DeferralPolicy:
         method: str = "custom",
         params: dict[str, Any] | None = None,
         arrays: dict[str, np.ndarray] | None = None,
+        permanent: bool = False,
     ) -> None:
         p = np.asarray(probabilities, dtype=np.float64)
         if p.ndim != 2:
@@ -68,6 +80,9 @@ class DeferralPolicy:
         self.method = method
         self.params = dict(params or {})
         self.arrays = {k: np.asarray(v, dtype=np.float64) for k, v in (arrays or {}).items()}
+        if not isinstance(permanent, (bool, np.bool_)):
+            raise TypeError(f"permanent must be a bool, got {type(permanent).__name__}")
+        self.permanent = bool(permanent)
 
     @property
     def horizon(self) -> int:
@@ -80,7 +95,11 @@ class DeferralPolicy:
         return self.decisions.shape[1]
 
     def defer(self, obs: Any, t: int) -> bool:
-        """Whether to hand step ``t`` in state ``obs`` to the expert."""
+        """Whether to hand step ``t`` in state ``obs`` to the expert.
+
+        For a :attr:`permanent` policy this is whether to hand over *here*, if control
+        has not been handed over yet; after a hand-over the expert keeps acting.
+        """
         s, t = int(obs), int(t)
         if not 0 <= t < self.horizon:
             raise ValueError(f"step t={t} is outside the policy horizon [0, {self.horizon})")
@@ -96,17 +115,38 @@ class DeferralPolicy:
         """Write ``.npz`` + JSON metadata (never pickle) and return the path written."""
         arrays = {"probabilities": self.probabilities, "decisions": self.decisions}
         arrays.update({f"extra_{k}": v for k, v in self.arrays.items()})
-        meta = {"threshold": self.threshold, "method": self.method, "params": self.params}
+        meta = {"threshold": self.threshold, "method": self.method, "params": self.params, "permanent": self.permanent}
         return save_npz(path, arrays, meta, kind=_KIND, version=POLICY_FORMAT_VERSION)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DeferralPolicy:
-        """Read a policy written by :meth:`save`.
+        """Read a policy written by :meth:`save` (any of :data:`READABLE_POLICY_VERSIONS`).
+
+        Version-1 files predate the ``permanent`` flag and load as per-step rules.
 
         Raises:
             ValueError: for a corrupt file, a wrong format version or bad content.
         """
-        arrays, meta = load_npz(path, kind=_KIND, version=POLICY_FORMAT_VERSION)
+        try:
+            arrays, meta = load_npz(path, kind=_KIND, version=POLICY_FORMAT_VERSION)
+        except ValueError as err:
+            # load_npz checks one exact version; retry the older readable ones, and report
+            # the first error (which names the file's version) if none of them matches.
+            if "format version" not in str(err):
+                raise
+            for version in READABLE_POLICY_VERSIONS:
+                if version == POLICY_FORMAT_VERSION:
+                    continue
+                try:
+                    arrays, meta = load_npz(path, kind=_KIND, version=version)
+                    break
+                except ValueError:
+                    continue
+            else:
+                raise ValueError(f"{err} (readable versions: {READABLE_POLICY_VERSIONS})") from None
+        permanent = meta.get("permanent", False)
+        if not isinstance(permanent, bool):
+            raise ValueError(f"{path} is corrupt: permanent must be true or false, got {permanent!r}")
         if "probabilities" not in arrays or "decisions" not in arrays:
             raise ValueError(f"{path} is corrupt: missing probabilities or decisions")
         if arrays["decisions"].dtype != bool:
@@ -119,6 +159,7 @@ class DeferralPolicy:
             method=meta.get("method", "custom"),
             params=meta.get("params", {}),
             arrays=extras,
+            permanent=permanent,
         )
 
     def __eq__(self, other: object) -> bool:
@@ -130,11 +171,16 @@ class DeferralPolicy:
             and self.threshold == other.threshold
             and self.method == other.method
             and self.params == other.params
+            and self.permanent == other.permanent
         )
 
     def __repr__(self) -> str:
         T, S = self.decisions.shape
-        return f"DeferralPolicy(method={self.method!r}, T={T}, S={S}, deferred cells={int(self.decisions.sum())})"
+        hand_over = ", permanent" if self.permanent else ""
+        return (
+            f"DeferralPolicy(method={self.method!r}, T={T}, S={S}, deferred cells={int(self.decisions.sum())}"
+            f"{hand_over})"
+        )
 
     @classmethod
     def never(cls, horizon: int, n_states: int) -> DeferralPolicy:

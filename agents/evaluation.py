@@ -1,8 +1,11 @@
 """Evaluate a composed policy: Monte-Carlo in the env, or exactly on a tabular model.
 
 The composed policy acts with the target unless ``g(s, t)`` says defer, in which case
-the expert acts. Values are the env's own returns, never cost-penalized (as in the
-paper); the deferral frequency is the fraction of all steps that were deferred.
+the expert acts. A *permanent* deferral policy (``deferral_policy.permanent``, e.g. the
+Augmented-MDP baseline) hands over for good: after its first deferral the expert acts for
+the rest of the episode, and those steps count as deferred. Values are the env's own
+returns, never cost-penalized (as in the paper); the deferral frequency is the fraction
+of all steps that were deferred.
 """
 
 from __future__ import annotations
@@ -62,13 +65,23 @@ def _batch_defer(deferral_policy: Any, obs: np.ndarray, t: np.ndarray) -> np.nda
     return np.array([bool(deferral_policy.defer(o, int(k))) for o, k in zip(obs, t, strict=True)])
 
 
+def _is_permanent(deferral_policy: Any) -> bool:
+    """Whether the rule hands over for good (duck-typed, so custom rules may opt in)."""
+    return bool(getattr(deferral_policy, "permanent", False))
+
+
 def _vector_spec(env: gym.Env | str) -> Any:
     spec = gym.spec(env) if isinstance(env, str) else env.spec
     return spec if spec is not None and spec.vector_entry_point is not None else None
 
 
 def _evaluate_vector(
-    spec: Any, target_policy: Any, expert_policy: Any, deferral_policy: Any, n_episodes: int, seed: int | None,
+    spec: Any,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policy: Any,
+    n_episodes: int,
+    seed: int | None,
     batch_size: int,
 ) -> EvalResult:
     """Batched rollouts through the env's native ``VectorEnv`` (``vector_entry_point``).
@@ -87,6 +100,7 @@ def _evaluate_vector(
     deferred_steps = total_steps = 0
     done_episodes = 0
     first_batch = True
+    permanent = _is_permanent(deferral_policy)
     try:
         while done_episodes < n_episodes:
             obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]) if first_batch else None)
@@ -96,8 +110,11 @@ def _evaluate_vector(
             active[n_episodes - done_episodes :] = False  # the last batch may need fewer
             ret = np.zeros(n_envs)
             first = np.full(n_envs, -1)
+            handed_over = np.zeros(n_envs, dtype=bool)  # permanent rules: expert acts for good
             while active.any():
-                defer = _batch_defer(deferral_policy, obs, t) & active
+                defer = (handed_over | _batch_defer(deferral_policy, obs, t)) & active
+                if permanent:
+                    handed_over |= defer
                 p = np.where(defer[:, None], _batch_probs(expert_policy, obs, t), _batch_probs(target_policy, obs, t))
                 cdf = np.cumsum(p, axis=1)
                 a = np.minimum((rng.random(n_envs)[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), p.shape[1] - 1)
@@ -145,7 +162,9 @@ def evaluate(
     Args:
         env: An env or a registered env id.
         target_policy, expert_policy: Objects with ``action_probs(obs, t)``.
-        deferral_policy: Object with ``defer(obs, t) -> bool``.
+        deferral_policy: Object with ``defer(obs, t) -> bool``; when it has a true
+            ``permanent`` attribute, its first deferral hands the episode to the expert
+            for good.
         n_episodes: Episodes to roll out, >= 2 (for a standard error).
         seed: Seed of the env and of the action draws.
         vectorized: Force (``True``) or forbid (``False``) the vector-env path; ``None``
@@ -173,13 +192,15 @@ def evaluate(
     returns = np.zeros(n_episodes)
     deferred_steps = total_steps = 0
     firsts = []
+    permanent = _is_permanent(deferral_policy)
     for ep in range(n_episodes):
         obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
         t = int(info.get("t", 0))
         first = None
         done = False
         while not done:
-            defer = bool(deferral_policy.defer(obs, t))
+            # After a permanent hand-over the rule is not consulted again: the expert acts.
+            defer = (permanent and first is not None) or bool(deferral_policy.defer(obs, t))
             p = _probs(expert_policy if defer else target_policy, obs, t)
             a = start + min(int(np.searchsorted(np.cumsum(p), rng.random(), side="right")), len(p) - 1)
             if defer:
@@ -211,6 +232,8 @@ def exact_value(
     expert_policy: Any,
     deferral_policy: DeferralPolicy | np.ndarray,
     initial_state: int | np.ndarray = 0,
+    *,
+    permanent: bool | None = None,
 ) -> EvalResult:
     """Exact value and expected deferral frequency of the composed policy (no sampling).
 
@@ -221,6 +244,8 @@ def exact_value(
         deferral_policy: A :class:`DeferralPolicy` or a (T, S) array of decisions (or
             deferral probabilities, for a stochastic rule).
         initial_state: A start state index, or an initial distribution of shape (S,).
+        permanent: Whether the first deferral hands over for good; ``None`` (the
+            default) reads ``deferral_policy.permanent`` (``False`` for a bare array).
 
     Returns:
         An :class:`EvalResult` with ``value_se2 = 0``; ``first_deferral`` is the
@@ -246,15 +271,51 @@ def exact_value(
         d0 = np.asarray(initial_state, dtype=np.float64)
         if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
             raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
-    mix = mixture_table(tar, exp, g)
-    _, V = policy_q_values(P, R, mix)
-    occ = state_occupancy(P, mix, d0)[:T]
-    freq = float((occ * g).sum() / T)
-    # First deferral: propagate the mass that has not deferred yet.
+    if permanent is None:
+        permanent = _is_permanent(deferral_policy)
+    if permanent:
+        value, freq = _permanent_value(P, R, tar, exp, g, d0)
+    else:
+        mix = mixture_table(tar, exp, g)
+        _, V = policy_q_values(P, R, mix)
+        occ = state_occupancy(P, mix, d0)[:T]
+        freq = float((occ * g).sum() / T)
+        value = float(d0 @ V[0])
+    # First deferral: propagate the mass that has not deferred yet (the same for a
+    # permanent rule: before its first deferral it follows the target either way).
     alive = d0.copy()
     p_first = np.zeros(T)
     for t in range(T):
         p_first[t] = alive @ g[t]
         alive = np.einsum("s,sa,sax->x", alive * (1 - g[t]), tar[t], P[t])
     first = float(np.arange(T) @ p_first / p_first.sum()) if p_first.sum() > 0 else None
-    return EvalResult(value_mean=float(d0 @ V[0]), value_se2=0.0, defer_frequency=freq, first_deferral=first)
+    return EvalResult(value_mean=value, value_se2=0.0, defer_frequency=freq, first_deferral=first)
+
+
+def _permanent_value(
+    P: np.ndarray, R: np.ndarray, tar: np.ndarray, exp: np.ndarray, g: np.ndarray, d0: np.ndarray
+) -> tuple[float, float]:
+    """Value and deferral frequency of a permanent hand-over rule: a 2-mode DP.
+
+    Mode 0 (not handed over yet) hands over with probability ``g[t, s]``, and the expert
+    then acts from that very step on (mode 1); otherwise the target acts and the mode
+    stays 0. Backward: ``V1`` is the expert's value and
+    ``V0_t = g * Q0_t + (1 - g) * Qtar_t`` with ``Q0_t`` the expert's one-step value
+    into ``V1_{t+1}`` and ``Qtar_t`` the target's into ``V0_{t+1}``. Forward: the mass
+    of each mode, for the expected number of expert steps.
+    """
+    T, S, _ = R.shape
+    _, V1 = policy_q_values(P, R, exp)
+    V0 = np.zeros(S)
+    for t in range(T - 1, -1, -1):
+        q_tar = np.einsum("sa,sa->s", tar[t], R[t] + P[t] @ V0)
+        V0 = g[t] * V1[t] + (1 - g[t]) * q_tar
+    m0, m1 = d0.copy(), np.zeros(S)
+    expert_steps = 0.0
+    for t in range(T):
+        handing = m0 * g[t]
+        m1 = m1 + handing  # the hand-over step is the expert's, and deferred
+        expert_steps += m1.sum()
+        m0 = np.einsum("s,sa,sax->x", m0 - handing, tar[t], P[t])
+        m1 = np.einsum("s,sa,sax->x", m1, exp[t], P[t])
+    return float(d0 @ V0), float(expert_steps / T)

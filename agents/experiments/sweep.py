@@ -6,6 +6,9 @@ Appendix "Hyperparameters and Settings": c in {0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.
 under the true dynamics; for tabular envs with a true model we rank grid points by their
 *exact* value (no Monte-Carlo noise in the selection), then report the chosen policy's
 Monte-Carlo value over 1000 episodes, the paper's protocol.
+
+The baselines (:func:`sweep_baselines`) use the same cost grid; Mozannar et al. also
+sweeps alpha in {0, 0.2, 0.5, 1, 2, 5, 10}.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from agents.baselines import ALPHAS, AugmentedMDP, MadrasDefer, MozannarDefer
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.evaluation import EvalResult, exact_value
@@ -23,6 +27,8 @@ from agents.sltd import SLTD
 
 COSTS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 THRESHOLDS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: The batch-data baselines :func:`sweep_baselines` runs by default.
+BASELINES = ("Augmented-MDP", "Mozannar", "Madras")
 
 
 @dataclass
@@ -57,6 +63,60 @@ def sweep_sltd(
     for (c, tau), policy in grid.items():
         exact = exact_value(*model, target_policy, expert_policy, policy) if model is not None else None
         rows.append(SweepRow(agent.name, {"c": c, "tau": tau}, policy, exact))
+    return rows
+
+
+def sweep_baselines(
+    env: gym.Env,
+    dataset: EpisodeDataset,
+    target_policy: Any,
+    expert_policy: Any,
+    *,
+    methods: Iterable[str] = BASELINES,
+    costs: Iterable[float] = COSTS,
+    alphas: Iterable[float] = ALPHAS,
+) -> list[SweepRow]:
+    """Fit the batch-data baselines on the paper's grids (c for all, alpha for Mozannar).
+
+    Each method's fits share their precomputation (model, myopic costs) across the grid.
+    Rows carry exact values when the env has a true model, so :func:`best_rows` ranks
+    them as it ranks SLTD's.
+
+    Args:
+        env: The env the data came from (for its true model, when it has one).
+        dataset: Batch data.
+        target_policy, expert_policy: Tabular policies.
+        methods: Any of :data:`BASELINES`.
+        costs: The cost grid.
+        alphas: Mozannar's alpha grid.
+
+    Returns:
+        One :class:`SweepRow` per (method, grid point).
+    """
+    methods = list(methods)
+    unknown = sorted(set(methods) - set(BASELINES))
+    if unknown:
+        raise ValueError(f"unknown baselines {unknown}; choose from {BASELINES}")
+    costs = list(costs)
+    u = env.unwrapped
+    model = u.transition_model() if hasattr(u, "transition_model") else None
+    grids: list[tuple[str, dict[Any, DeferralPolicy], Any]] = []
+    if "Augmented-MDP" in methods:
+        grids.append(
+            ("Augmented-MDP", AugmentedMDP().fit_grid(dataset, target_policy, expert_policy, costs), lambda c: {"c": c})
+        )
+    if "Mozannar" in methods:
+        grid = MozannarDefer().fit_grid(dataset, target_policy, expert_policy, costs, list(alphas))
+        grids.append(("Mozannar", grid, lambda key: {"c": key[0], "alpha": key[1]}))
+    if "Madras" in methods:
+        grids.append(
+            ("Madras", MadrasDefer().fit_grid(dataset, target_policy, expert_policy, costs), lambda c: {"c": c})
+        )
+    rows = []
+    for method, grid, params in grids:
+        for key, policy in grid.items():
+            exact = exact_value(*model, target_policy, expert_policy, policy) if model is not None else None
+            rows.append(SweepRow(method, params(key), policy, exact))
     return rows
 
 

@@ -1,4 +1,4 @@
-"""Reproduce the synthetic column of the paper's Table "value_results" (SLTD and variants)."""
+"""Reproduce the synthetic column of the paper's Table "value_results" (SLTD, variants, baselines)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,11 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from agents.baselines import ALPHAS, OnlineDeferral
 from agents.data import EpisodeDataset, collect
 from agents.deferral import DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, exact_value
-from agents.experiments.sweep import COSTS, THRESHOLDS, SweepRow, best_rows, sweep_sltd
+from agents.experiments.sweep import BASELINES, COSTS, THRESHOLDS, SweepRow, best_rows, sweep_baselines, sweep_sltd
 from agents.sltd import SLTD, VARIANTS
 
 #: The paper's Table "value_results", Synthetic column: (value, 2 s.e., deferral frequency).
@@ -76,9 +77,13 @@ def reproduce_synthetic(
     n_eval: int = 1000,
     costs: tuple[float, ...] = COSTS,
     thresholds: tuple[float, ...] = THRESHOLDS,
+    alphas: tuple[float, ...] = ALPHAS,
+    baselines: tuple[str, ...] = BASELINES,
+    online_timesteps: int = 0,
+    online_costs: tuple[float, ...] | None = None,
     seed: int = 0,
 ) -> SyntheticReproduction:
-    """Collect expert batch data, sweep every SLTD variant and its K=1 ablation, evaluate.
+    """Collect expert batch data, sweep every SLTD variant, its K=1 ablation and the baselines, evaluate.
 
     Args:
         n_episodes: Episodes of batch data from the expert (the paper does not say; 1000).
@@ -86,6 +91,11 @@ def reproduce_synthetic(
         n_bootstraps: Bootstraps per fit.
         n_eval: Monte-Carlo evaluation episodes per reported policy.
         costs, thresholds: The sweep grid.
+        alphas: Mozannar's alpha grid.
+        baselines: Batch-data baselines to sweep (any of ``agents.experiments.BASELINES``).
+        online_timesteps: Training steps of the online DQN baseline per cost; 0 (the
+            default) leaves it out (it needs stable-baselines3 and takes a while).
+        online_costs: Its cost grid (default: ``costs``).
         seed: Seed for the data, the fits and the evaluations.
     """
     env = gym.make("sltd/Synthetic-v0")
@@ -113,6 +123,12 @@ def reproduce_synthetic(
             cost=0.0, threshold=0.0, n_samples=n_samples, n_bootstraps=n_bootstraps, variant=variant, seed=seed
         )
         maps[agent.name] = agent.fit(data, tar, exp).probabilities
+    rows += sweep_baselines(env, data, tar, exp, methods=baselines, costs=costs, alphas=alphas)
+    if online_timesteps:
+        for c in costs if online_costs is None else online_costs:
+            online = OnlineDeferral("sltd/Synthetic-v0", cost=c, total_timesteps=online_timesteps, seed=seed)
+            policy = online.fit(data, tar, exp)
+            rows.append(SweepRow(online.name, {"c": c}, policy, exact_value(P, R, tar, exp, policy)))
     results = {}
     for name, row in best_rows(rows).items():
         mc = evaluate(env, tar, exp, row.policy, n_episodes=n_eval, seed=seed + 1)

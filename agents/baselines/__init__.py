@@ -1,0 +1,22 @@
+"""Baseline deferral agents, each with SLTD's ``fit(dataset, target_policy, expert_policy)`` contract.
+
+* :class:`AugmentedMDP`: value iteration with a permanent hand-over action (``augmented_mdp``);
+* :class:`MozannarDefer`: the L_CE^α surrogate of Mozannar & Sontag 2020, myopic (``mozannar``);
+* :class:`MadrasDefer`: a rejector beside the fixed target, Madras et al. 2018, myopic (``madras``);
+* :class:`OnlineDeferral`: a stable-baselines3 model trained online on ``DeferralWrapper`` (``online``).
+"""
+
+from agents.baselines.augmented_mdp import AugmentedMDP, plan_augmented
+from agents.baselines.madras import MadrasDefer
+from agents.baselines.mozannar import ALPHAS, MozannarDefer
+from agents.baselines.online import OnlineDeferral, TargetOrDeferWrapper
+
+__all__ = [
+    "ALPHAS",
+    "AugmentedMDP",
+    "MadrasDefer",
+    "MozannarDefer",
+    "OnlineDeferral",
+    "TargetOrDeferWrapper",
+    "plan_augmented",
+]

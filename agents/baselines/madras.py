@@ -1,0 +1,161 @@
+"""Madras, Pitassi & Zemel (2018) baseline: a rejector beside a fixed predictor, per step.
+
+"Predict Responsibly" learns to defer with a rejector ``r(x) in [0, 1]`` separate from
+the classifier, minimizing ``(1 - r)·ℓ(y, ŷ) + r·ℓ(y, ŷ_D)`` (plus a price for
+deferring). As in the paper, the predictor is the fixed target policy and the decision
+maker is the expert, so only the rejector is learned.
+
+**Sequential, myopic adaptation (our definition).** The rejector is
+``r(s, t) = sigmoid(theta · phi(s, t))`` over features of (state, step). Every logged step
+``i = (t, s, a_i, r_i)`` of the batch data (logged by the expert) contributes
+
+    (1 - r(s, t)) · ℓ_tar,i + r(s, t) · (ℓ_exp,i + c),
+
+with immediate-reward losses ``ℓ_exp,i = -r_i`` (the expert's logged outcome) and
+``ℓ_tar,i = -sum_a pi_tar(a | s, t) r^(t, s, a)`` (the target's expected immediate
+reward; its outcome is counterfactual, so the empirical mean reward ``r^`` of
+:func:`agents.baselines._common.myopic_rewards` stands in). The sum is minimized with a
+small L2 penalty by L-BFGS; the rejector defers where ``r(s, t) > 1/2``. With one-hot
+features each cell's optimum has ``r > 1/2`` exactly when the expert's mean immediate
+loss plus ``c`` is below the target's there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize
+
+from agents.baselines._common import check_cost, check_l2, feature_matrix, logged_steps, myopic_rewards, prepare
+from agents.data import EpisodeDataset
+from agents.deferral import DeferralPolicy
+
+#: The rejector's logit must exceed this to defer (a tie, logit 0, does not).
+LOGIT_TOL = 1e-6
+
+
+def _sigmoid(z: np.ndarray) -> np.ndarray:
+    return 0.5 * (1 + np.tanh(z / 2))  # the logistic function, without overflow
+
+
+def rejector_objective(
+    params: np.ndarray, features: np.ndarray, cell_gain: np.ndarray, cell_base: float, l2: float, n_samples: int
+) -> tuple[float, np.ndarray]:
+    """Mean expected immediate loss of the rejector plus ``l2 / N * ||theta||^2``, and its gradient.
+
+    Args:
+        params: theta, shape (F,).
+        features: (C, F) features of the C cells.
+        cell_gain: (C,) per-cell sums of ``ℓ_exp,i + c - ℓ_tar,i`` (what deferring adds).
+        cell_base: Sum of ``ℓ_tar,i`` over all samples (the loss of never deferring).
+        l2: L2 penalty on the scale of the summed loss.
+        n_samples: N, the number of logged steps.
+    """
+    z = features @ params
+    r = _sigmoid(z)
+    value = (cell_base + r @ cell_gain) / n_samples + l2 / n_samples * params @ params
+    grad = features.T @ (r * (1 - r) * cell_gain) / n_samples + 2 * l2 / n_samples * params
+    return float(value), grad
+
+
+def fit_rejector(
+    features: np.ndarray, cell_gain: np.ndarray, cell_base: float, l2: float, n_samples: int
+) -> np.ndarray:
+    """Minimize :func:`rejector_objective` with L-BFGS from theta = 0; returns the (C,) logits."""
+    res = minimize(
+        rejector_objective,
+        np.zeros(features.shape[1]),
+        args=(features, cell_gain, cell_base, l2, max(n_samples, 1)),
+        jac=True,
+        method="L-BFGS-B",
+        options={"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15},
+    )
+    return features @ res.x
+
+
+class MadrasDefer:
+    """Learning to defer with a separate rejector (Madras et al. 2018), myopic and per step.
+
+    See :mod:`agents.baselines.madras` for the exact losses. The predictor is the fixed
+    target policy; the rejector ``r(s, t)`` is logistic in features of (state, step) and
+    trained on the batch data (numpy/scipy, no torch).
+
+    Args:
+        cost: Deferral cost c >= 0 added to the expert's immediate loss.
+        features: ``"onehot"`` (one indicator per (state, step), the default) or
+            ``"additive"`` (state and step indicators plus a bias).
+        l2: L2 penalty, on the scale of the summed per-sample loss; it keeps the logits
+            finite (the loss is linear in ``r``) and cells without data at ``r = 1/2``,
+            which does not defer.
+
+    The fit has no random draws: it is a deterministic function of the data.
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> from agents import MadrasDefer, collect
+        >>> env = gym.make("sltd/Synthetic-v0")
+        >>> tar, exp = env.unwrapped.target_policy, env.unwrapped.expert_policy
+        >>> data = collect(env, exp, n_episodes=50, seed=0)
+        >>> MadrasDefer(cost=1.0).fit(data, tar, exp).params["cost"]
+        1.0
+    """
+
+    name = "Madras"
+
+    def __init__(self, cost: float = 0.0, *, features: str = "onehot", l2: float = 1e-3) -> None:
+        self.cost = check_cost(cost)
+        feature_matrix(1, 1, features)  # validates the name
+        self.features = features
+        self.l2 = check_l2(l2)
+
+    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
+        """Train the rejector on the batch data.
+
+        Args:
+            dataset: Episodes with Discrete observations, logged by the expert.
+            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
+
+        Returns:
+            A :class:`~agents.DeferralPolicy` with ``probabilities = r(s, t)``.
+
+        Raises:
+            TypeError, ValueError: as :meth:`agents.SLTD.fit` does.
+        """
+        return self.fit_grid(dataset, target_policy, expert_policy, [self.cost])[self.cost]
+
+    def fit_grid(
+        self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, costs: Iterable[float]
+    ) -> dict[float, DeferralPolicy]:
+        """Fit every cost of a grid; the immediate losses are computed once.
+
+        Returns:
+            ``{c: DeferralPolicy}``.
+        """
+        target, _ = prepare(dataset, target_policy, expert_policy, self.name)
+        costs = [check_cost(c, "costs") for c in costs]
+        T, S = dataset.horizon, dataset.n_states
+        r_hat = myopic_rewards(dataset)
+        d = logged_steps(dataset)
+        loss_tar = -np.einsum("tsa,tsa->ts", target, r_hat)[d["t"], d["s"]]
+        loss_exp = -d["r"]
+        cell = d["t"] * S + d["s"]
+        counts = np.bincount(cell, minlength=T * S).astype(np.float64)
+        gain0 = np.bincount(cell, weights=loss_exp - loss_tar, minlength=T * S)
+        phi = feature_matrix(T, S, self.features)
+        out = {}
+        for c in costs:
+            z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
+            out[c] = DeferralPolicy(
+                _sigmoid(z),
+                z > LOGIT_TOL,
+                threshold=0.5,
+                method=self.name,
+                params={"cost": c, "features": self.features, "l2": self.l2},
+                arrays={"logit": z},
+            )
+        return out
+
+    def __repr__(self) -> str:
+        return f"MadrasDefer(cost={self.cost}, features={self.features!r}, l2={self.l2})"
