@@ -104,12 +104,12 @@ def plot_trajectories(runs: dict[str, dict[str, np.ndarray]], path: str | os.Pat
 
 
 def plot_uncertainty(decomps: dict[str, Any], path: str | os.PathLike) -> Path:
-    """Stacked bars of epistemic and aleatoric variance at the first deferral, per env."""
+    """Stacked bars of aleatoric and epistemic variance at the first deferral, one bar per entry."""
     plt = _plt()
     names = list(decomps)
     epi = np.array([decomps[n].epistemic for n in names])
     ale = np.array([decomps[n].aleatoric for n in names])
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(names), 4))
+    fig, ax = plt.subplots(figsize=(2.5 + 2.0 * len(names), 4.2))
     x = np.arange(len(names))
     ax.bar(x, ale, label="aleatoric", color="tab:blue")
     ax.bar(x, epi, bottom=ale, label="epistemic (modeling)", color="tab:orange")
@@ -117,14 +117,15 @@ def plot_uncertainty(decomps: dict[str, Any], path: str | os.PathLike) -> Path:
         d = decomps[n]
         ax.text(
             i,
-            ale[i] + epi[i],
-            f"t={d.t}, s={d.state}\n{d.epistemic_fraction:.1%} epistemic",
+            0.5 * (ale[i] + epi[i]),
+            f"t={d.t}, s={d.state}\n{d.epistemic_fraction:.1%}\nepistemic",
             ha="center",
-            va="bottom",
-            fontsize=7,
+            va="center",
+            fontsize=8,
+            color="white",
         )
-    ax.set_xticks(x, names)
+    ax.set_xticks(x, names, fontsize=8)
     ax.set_ylabel("variance of the outcome")
-    ax.set_title("uncertainty at SLTD's first deferral")
-    ax.legend(fontsize=8)
+    ax.set_title("uncertainty at SLTD's first deferral", pad=12)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     return _save(fig, path)

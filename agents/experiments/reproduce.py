@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from agents.data import collect
 from agents.experiments import plots
 from agents.experiments.report import format_table, summarize
@@ -96,9 +98,17 @@ def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, 
         "SLTD": rollouts(e, tar, exp, g, n_episodes=300, seed=1),
     }
     paths.append(plots.plot_trajectories(runs, folder / f"{env}_trajectories.png", title=env))
-    try:
-        dec = decompose_uncertainty(e, data, tar, exp, g, agent=agent, n_models=200, n_trajectories=50, seed=0)
-        paths.append(plots.plot_uncertainty({env: dec}, folder / f"{env}_uncertainty.png"))
-    except ValueError:  # the best policy never defers: nothing to decompose
-        pass
+    # As the paper's Table "interpret_decomp": the batch data of the sweep, and a low-data
+    # regime in which modeling (epistemic) uncertainty is visible.
+    decomps = {}
+    for label, d in (("all data", data), ("1/20 of the data", data.select(np.arange(max(2, data.n_episodes // 20))))):
+        try:
+            fit = agent.fit(d, tar, exp)
+            decomps[f"{env}, {label}\n({d.n_episodes} episodes)"] = decompose_uncertainty(
+                e, d, tar, exp, fit, agent=agent, n_models=200, n_trajectories=50, seed=0
+            )
+        except ValueError:  # that fit never defers: nothing to decompose
+            continue
+    if decomps:
+        paths.append(plots.plot_uncertainty(decomps, folder / f"{env}_uncertainty.png"))
     return paths
