@@ -17,7 +17,7 @@ def test_exactly_two_setup_commands_and_ci_runs_the_test_one():
     bash = [b.strip() for b in code_blocks("bash")]
     assert len(bash) == 2, "the README has exactly two set-up commands"
     main_cmd, test_cmd = bash
-    assert main_cmd.startswith("pip install") and "examples/" in main_cmd
+    assert main_cmd.startswith("pip install") and "sltd reproduce --env synthetic" in main_cmd
     assert "pytest" in test_cmd
     assert test_cmd.index("torch==2.13.0") < test_cmd.index(".[test]"), "pin torch before the SB3 extra"
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
@@ -26,6 +26,7 @@ def test_exactly_two_setup_commands_and_ci_runs_the_test_one():
 
 def test_python_blocks_run(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     blocks = code_blocks("python")
     assert blocks
     for block in blocks:
