@@ -1,8 +1,9 @@
-"""Reproduce the paper's synthetic results for SLTD, its variants and the K=1 ablations.
+"""Reproduce the paper's synthetic results: SLTD, its variants, the K=1 ablations and the baselines.
 
 Collects batch data with the expert on sltd/Synthetic-v0, sweeps c and tau over the
-paper's grids for every SLTD variant (K = 200 and K = 1, 5 bootstraps), picks each
-method's best parameters by exact value, and prints value ± 2 s.e. over 1000 Monte-Carlo
+paper's grids for every SLTD variant (K = 200 and K = 1, 5 bootstraps) and the baselines
+(Augmented-MDP, Mozannar with its alpha grid, Madras), picks each method's best
+parameters by exact value, and prints value ± 2 s.e. over 1000 Monte-Carlo
 episodes and the deferral frequency beside the paper's Table "value_results". It also
 prints the deferral-probability maps g~(s, t) at c = 0 (the paper's Figure
 "def_policy_plot") and the uncertainty decomposition at SLTD's first deferral.

@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 import sltd_envs
+from agents.baselines import ALPHAS
 from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.evaluation import evaluate, exact_value
@@ -49,7 +50,6 @@ ENV_KWARGS: dict[str, dict[str, Any]] = {"hiv1": {"observation": "grid"}, "hiv2"
 #: exists; Monte-Carlo screening otherwise).
 MLE_SCREEN = {"hiv1", "hiv2"}
 
-ALPHAS = (0.0, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 RESULTS_FORMAT_VERSION = 1
 
 

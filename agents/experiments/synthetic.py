@@ -11,23 +11,12 @@ from agents.baselines import ALPHAS, OnlineDeferral
 from agents.data import EpisodeDataset, collect
 from agents.deferral import DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, exact_value
+from agents.experiments.paper import PAPER
 from agents.experiments.sweep import BASELINES, COSTS, THRESHOLDS, SweepRow, best_rows, sweep_baselines, sweep_sltd
 from agents.sltd import SLTD, VARIANTS
 
 #: The paper's Table "value_results", Synthetic column: (value, 2 s.e., deferral frequency).
-PAPER_SYNTHETIC = {
-    "SLTD": (8.029, 0.039, 0.509),
-    "SLTD-stationary": (5.588, 0.048, 1.000),
-    "SLTD-one_step": (5.578, 0.050, 1.000),
-    "SLTD (K=1)": (8.011, 0.025, 0.511),
-    "SLTD-stationary (K=1)": (5.575, 0.036, 1.000),
-    "SLTD-one_step (K=1)": (5.595, 0.038, 1.000),
-    "Augmented-MDP": (3.044, 0.023, 0.512),
-    "Mozannar": (6.369, 2.226, 0.468),
-    "Madras": (5.731, 0.223, 1.000),
-    "target": (-1.80, 0.071, None),
-    "expert": (5.485, 0.035, None),
-}
+PAPER_SYNTHETIC = PAPER["synthetic"]
 
 
 @dataclass
