@@ -188,6 +188,11 @@ def decompose_uncertainty(
         env = gym.make(env)
     if n_models < 2 or n_trajectories < 2:
         raise ValueError("n_models and n_trajectories must both be >= 2")
+    if getattr(deferral_policy, "permanent", False):
+        raise ValueError(
+            "decompose_uncertainty follows a per-step deferral rule (SLTD's mixture); "
+            "a permanent hand-over policy is not supported"
+        )
     agent = agent or SLTD()
     tar = policy_table(target_policy, "target_policy")
     exp = policy_table(expert_policy, "expert_policy")

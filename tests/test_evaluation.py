@@ -127,3 +127,6 @@ def test_decomposition_bad_input(setup):
         decompose_uncertainty(env, data, tar, exp, DeferralPolicy.never(15, 8))
     with pytest.raises(ValueError, match="outside"):
         decompose_uncertainty(env, data, tar, exp, policy, start=(20, 0))
+    permanent = DeferralPolicy(policy.probabilities, policy.decisions, permanent=True)
+    with pytest.raises(ValueError, match="permanent"):
+        decompose_uncertainty(env, data, tar, exp, permanent)
