@@ -12,6 +12,10 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 TINY_ARGS = {
     "synthetic_quickstart.py": ["--episodes", "3"],
+    "hiv_sltd.py": [
+        *("--cases", "I", "--grid", "small", "--samples", "4", "--bootstraps", "1", "--episodes", "4"),
+        *("--model-episodes", "20", "--eval-episodes", "10", "--variants", "full"),
+    ],
     "hiv_policies.py": ["--patients", "4", "--rounds", "1", "--out", "hiv_data", "--eval-episodes", "4"],
     "online_deferral.py": ["--timesteps", "1000", "--episodes", "50", "--eval-episodes", "20"],
     # --out is relative to the test's tmp_path cwd: never overwrite the shipped files.

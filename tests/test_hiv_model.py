@@ -224,7 +224,10 @@ def test_regimens_are_the_papers_table():
     e1, e2 = efficacy_table()
     assert e1.shape == e2.shape == (25, 4)
     assert np.all((e1 >= 0) & (e1 <= 1) & (e2 >= 0) & (e2 <= 1))
-    assert np.all(e1[:, 1:] <= e1[:, :1] + 1e-15) and np.all(e2[:, 1:] <= e2[:, :1] + 1e-15)
+    # Resistance never raises efficacy, with one documented exception: M184V (lumped into
+    # the RT allele) makes the virus hypersusceptible to AZT (drugs.SUSCEPTIBILITY).
+    azt = np.array(["AZT" in reg for reg in REGIMENS])
+    assert np.all(e1[~azt, 1:] <= e1[~azt, :1] + 1e-15) and np.all(e2[:, 1:] <= e2[:, :1] + 1e-15)
     # Bliss: TDF (0.75) and FTC (0.70) alone give 1 - 0.25 * 0.30.
     assert e1[12, 0] == pytest.approx(1 - 0.25 * 0.30)
 

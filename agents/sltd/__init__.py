@@ -1,7 +1,21 @@
 """SLTD: posterior (``posterior``) ▸ planner (``planner``) ▸ agent (``agent``)."""
 
 from agents.sltd.agent import SLTD
+from agents.sltd.continuous import BoxGrid, ContinuousSampler, ContinuousSLTD, DiscretizedDeferralPolicy
 from agents.sltd.planner import VARIANTS, plan, plan_loop
 from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
 
-__all__ = ["SLTD", "VARIANTS", "MeanSampler", "NumbaSampler", "NumpySampler", "TabularPosterior", "plan", "plan_loop"]
+__all__ = [
+    "SLTD",
+    "BoxGrid",
+    "ContinuousSLTD",
+    "ContinuousSampler",
+    "DiscretizedDeferralPolicy",
+    "VARIANTS",
+    "MeanSampler",
+    "NumbaSampler",
+    "NumpySampler",
+    "TabularPosterior",
+    "plan",
+    "plan_loop",
+]

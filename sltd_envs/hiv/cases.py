@@ -113,8 +113,11 @@ class GridDiscretizer:
 
     ``state = vl_bin * len(cd4 bins) + cd4_bin`` with the bins defined by the inner edges
     (a value equal to an edge goes to the upper bin). The default 10 × 10 grid has 100
-    states; viral-load bin 0 is "below 50 copies/mL", bins 0–2 are "not failing"
-    (< 1000 copies/mL).
+    states; viral-load bin 0 is "suppressed" (below 1.85 log10 ≈ 70 copies/mL, so the
+    assay floor 1.699 = log10 50 sits well inside it rather than 0.001 below an edge,
+    which matters to models that spread a Normal next-state distribution over the
+    grid, :mod:`agents.sltd.continuous`), bins 0–2 are "not failing" (< 1000 copies/mL).
+    :attr:`edges` and :attr:`features` describe the grid to such models.
 
     Example:
         >>> import numpy as np
@@ -125,8 +128,18 @@ class GridDiscretizer:
         [61, 90]
     """
 
-    log10_vl_edges: tuple[float, ...] = (1.70, 2.30, 3.00, 3.50, 4.00, 4.50, 5.00, 5.50, 6.00)
+    log10_vl_edges: tuple[float, ...] = (1.85, 2.30, 3.00, 3.50, 4.00, 4.50, 5.00, 5.50, 6.00)
     cd4_edges: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 750.0, 900.0, 1100.0)
+
+    @property
+    def edges(self) -> tuple[tuple[float, ...], ...]:
+        """Inner bin edges per gridded feature: (log10 viral load, CD4)."""
+        return (self.log10_vl_edges, self.cd4_edges)
+
+    @property
+    def features(self) -> tuple[int, ...]:
+        """Observation columns the grid reads: 0 = log10 viral load, 1 = CD4."""
+        return (0, 1)
 
     @property
     def shape(self) -> tuple[int, int]:

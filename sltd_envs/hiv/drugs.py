@@ -40,7 +40,9 @@ DRUGS: dict[str, tuple[str, float, float]] = {
     "NVP": ("rti", 0.75, 0.06),
     "DTG": ("rti", 0.85, 0.03),
     "ATV/r": ("pi", 0.70, 0.05),
-    "LPV/r": ("pi", 0.70, 0.08),
+    # Boosted lopinavir: potency 0.85 (a high genetic barrier; the guideline second line
+    # must suppress the first line's RT-resistant virus, see SUSCEPTIBILITY["RT"]["AZT"]).
+    "LPV/r": ("pi", 0.85, 0.08),
     "DRV/r": ("pi", 0.80, 0.05),
     "NFV": ("pi", 0.45, 0.06),
     "SQV/r": ("pi", 0.60, 0.08),
@@ -83,9 +85,12 @@ LOCI: tuple[str, ...] = ("RT", "PR")
 #: Residual susceptibility φ of each drug to the resistant allele of each locus:
 #: "RT" lumps the NNRTI mutation K103N with the 3TC/FTC mutation M184V (they are
 #: selected together on failing NNRTI first lines); "PR" lumps major protease mutations
-#: (boosted darunavir keeps most of its activity). Unlisted drugs keep φ = 1.
+#: (boosted darunavir keeps most of its activity). Unlisted drugs keep φ = 1. M184V
+#: makes the virus *hypersusceptible* to zidovudine (AZT), a well-documented effect and
+#: the reason 3TC+AZT+LPV/r is the WHO second line after TDF/FTC/EFV: φ = 1.5 (the AZT
+#: potency 0.6 rises to 0.9), so the second line suppresses the RT-resistant strain.
 SUSCEPTIBILITY: dict[str, dict[str, float]] = {
-    "RT": {"EFV": 0.05, "NVP": 0.05, "3TC": 0.1, "FTC": 0.1},
+    "RT": {"EFV": 0.05, "NVP": 0.05, "3TC": 0.1, "FTC": 0.1, "AZT": 1.5},
     "PR": {"ATV/r": 0.3, "LPV/r": 0.3, "NFV": 0.2, "SQV/r": 0.3, "IDV/r": 0.3, "DRV/r": 0.7},
 }
 

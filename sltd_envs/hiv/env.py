@@ -61,7 +61,7 @@ class HIVEnv(gym.Env):
     when the viral load is below 1000 copies/mL (the test does not amplify).
 
     `observation="grid"`: `Discrete(100)`, the `GridDiscretizer` cell
-    `10·vl_bin + cd4_bin` of the Box observation (viral-load edges 1.7, 2.3, 3, 3.5, 4,
+    `10·vl_bin + cd4_bin` of the Box observation (viral-load edges 1.85, 2.3, 3, 3.5, 4,
     4.5, 5, 5.5, 6 log10 copies/mL; CD4 edges 100, 200, 300, 400, 500, 600, 750, 900,
     1100 cells/µL). `env.unwrapped.discretizer` maps Box observations to cells in both
     variants.
@@ -99,12 +99,33 @@ class HIVEnv(gym.Env):
 
     ## Non-stationarity
 
-    Resistant strains, rare at the start, take over under the drugs they escape (for
-    TDF+FTC+EFV within the first 180-day visit, when the RT strain escapes EFV and FTC), so the
-    transition kernel over the observed cells drifts with the treatment history. In
-    Case II a hidden subtype changes drug susceptibility (subtype B: lopinavir and
-    atazanavir less active) and mutation rates (subtype C: NNRTI resistance 10 times
-    faster).
+    Resistant strains, present at mutation–selection balance at the start, take over
+    under the drugs they escape, so the transition kernel over the observed cells drifts
+    with the treatment history. Under TDF+FTC+EFV the RT strain (K103N+M184V, lumped)
+    reaches its set point within the first 180-day visit: in this deterministic ODE a
+    strain that can grow at all grows at rates of order 0.1/day, and a slower one has a
+    set point below the 1000 copies/mL failure threshold, so virologic failure arrives at
+    the first follow-up visit, not after several (a known limit of the design: a delay of
+    years would need stochastic emergence or a two-step mutational path). The floor
+    influx of 1e-12 per mL per day (`sltd_envs.hiv.model.FLOOR_INFLUX`) seeds every
+    compartment, but it is 10 orders of magnitude below the mutation supply (μ = 3e-5 per
+    infection) and does not set the timing. In Case II a hidden subtype changes drug
+    susceptibility (subtype B: lopinavir and atazanavir less active) and mutation rates
+    (subtype C: NNRTI resistance 10 times faster).
+
+    ## Case design (target vs expert)
+
+    Case I: the guideline second line 3TC+AZT+LPV/r *does* suppress the evolved RT
+    strain (M184V re-sensitizes to AZT, `drugs.SUSCEPTIBILITY`; boosted LPV potency
+    0.85), so the expert (first line, second line in failing cells) is better than the
+    resistance-blind target where resistance matters (failing cells after visit 0),
+    while the target, which prefers boosted-PI regimens that the RT strain does not
+    escape, is better in suppressed cells, where the memoryless expert returns to the
+    failing first line. Neither dominates: Monte-Carlo returns over 1000 episodes (grid
+    variant, seed-dependent) are target 2.56 ± 0.21, expert 0.18 ± 0.20, and "expert in failing cells, target
+    elsewhere" ≈ 5 (150 patients; see `agents.experiments.hiv`). Case II: target −0.94 ± 0.23, expert
+    15.49 ± 0.23; the subtype-C first line TDF+FTC+DRV/r also suits subtype B (B polymorphisms
+    spare darunavir), so the expert dominates the target there.
 
     ## Units
 

@@ -7,7 +7,11 @@ policy is ε-soft (:data:`POLICY_EPSILON`), so an SLTD agent sees every action.
 * Case I target: Q-learned on patients whose virus cannot mutate (blind to
   resistance); shipped as ``data/case1_target.npz``, written by ``examples/hiv_policies.py``.
 * Case I expert: guideline first line TDF+FTC+EFV; second line 3TC+AZT+LPV/r in cells
-  with viral load ≥ 1000 copies/mL (virologic failure).
+  with viral load ≥ 1000 copies/mL (virologic failure). The second line suppresses the
+  strain that escapes the first line (AZT hypersusceptibility under M184V and boosted
+  LPV, :mod:`sltd_envs.hiv.drugs`), so the expert is better than the target in failing
+  cells and worse in suppressed ones (it returns to the failing first line there): with
+  1000 episodes, target 2.56 ± 0.21 and expert 0.18 ± 0.20 (see the env docstring).
 * Case II target: the first line suited to subtype B, TDF+FTC+EFV (B polymorphisms
   weaken lopinavir and atazanavir); DTG+3TC+TDF on failure.
 * Case II expert: the rule-based first line for subtype C, TDF+FTC+DRV/r (NNRTI

@@ -1,0 +1,114 @@
+"""Reproduction of the paper's HIV columns (issue 6, item 6): agents.experiments.hiv.
+
+The fast version runs Case I in the paper's low-data regime (50 batch patients) with a
+reduced budget (K=10, one bootstrap, a 3 x 2 (c, tau) grid, a 150-rollout MLE model,
+50 evaluation episodes) and checks the claims on the MLE model's exact values, which
+carry no Monte-Carlo noise. The full protocol (both cases, the paper's grid, 1000
+episodes, Monte-Carlo claims) is marked slow. Claims that did not hold when measured
+are xfail with the measured numbers, not tuned away.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from agents.experiments.hiv import DEFAULT_BATCH, ablation_gap, mle_model, reproduce_hiv
+
+
+@pytest.fixture(scope="module")
+def small():
+    return reproduce_hiv(
+        "I",
+        n_samples=10,
+        n_bootstraps=1,
+        n_model=150,
+        n_eval=50,
+        costs=(0.0, 0.2, 1.0),
+        thresholds=(0.4, 1.0),
+        variants=("full",),
+        seed=0,
+    )
+
+
+def test_small_reproduction_prints_the_table(small):
+    assert small.dataset.n_episodes == DEFAULT_BATCH
+    table = small.table()
+    for name in ("SLTD", "SLTD (K=1)", "target", "expert"):
+        assert name in small.results and name in table
+    assert "14.792" in table  # the paper's SLTD value sits beside ours
+    assert len(small.screened["SLTD"]) == 6  # every grid point was screened
+
+
+def test_mle_model_is_a_distribution():
+    P, R, d0 = mle_model("II", 20, seed=3)
+    assert P.shape == (28, 100, 25, 100) and R.shape == (28, 100, 25)
+    np.testing.assert_allclose(P.sum(axis=-1), 1.0)
+    assert d0.sum() == pytest.approx(1.0)
+
+
+def test_sltd_beats_target_and_expert_under_the_mle_model(small):
+    res = small.results
+    assert res["SLTD"].mle.value_mean > max(res["target"].mle.value_mean, res["expert"].mle.value_mean)
+    # Neither base policy dominates in the redesigned Case I: the target is better overall.
+    assert res["target"].mle.value_mean > res["expert"].mle.value_mean
+
+
+@pytest.mark.xfail(
+    strict=False,
+    reason="measured: in Case I the K=1 ablation is not worse than SLTD under the MLE model at reduced "
+    "budgets (4.42 vs 3.81 at K=10, 4.12 vs 3.68 at K=50 with 3 bootstraps); see the issue-6 report",
+)
+def test_k1_ablation_not_better_under_the_mle_model(small):
+    res = small.results
+    assert res["SLTD"].mle.value_mean >= res["SLTD (K=1)"].mle.value_mean
+
+
+@functools.cache
+def full(case: str):
+    """The full protocol (the paper's grid, K=50, 3 bootstraps, 1000 episodes), once per case."""
+    return reproduce_hiv(case, seed=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "case",
+    [
+        "I",
+        pytest.param(
+            "II",
+            marks=pytest.mark.xfail(
+                strict=False,
+                reason="measured: in Case II the expert dominates the target (its first line also suits "
+                "subtype B), so SLTD can match the expert but not beat it",
+            ),
+        ),
+    ],
+)
+def test_full_protocol_sltd_beats_target_and_expert(case):
+    res = full(case).results
+    sltd = res["SLTD"].mc
+    for other in ("target", "expert"):
+        o = res[other].mc
+        assert sltd.value_mean - o.value_mean > np.hypot(sltd.value_se2, o.value_se2), other
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param(
+            "I",
+            marks=pytest.mark.xfail(
+                strict=False,
+                reason="measured: Case I, SLTD - SLTD (K=1) = -0.158 +- 0.265 (2 s.e.) over 1000 episodes",
+            ),
+        ),
+        "II",
+    ],
+)
+def test_full_protocol_k1_ablation_clearly_worse(case):
+    gap, se2 = ablation_gap(full(case))
+    assert gap > se2  # K=1 clearly worse in the low-data regime

@@ -1,0 +1,208 @@
+"""SLTD for continuous states (issue 6, item 5): agents.sltd.continuous."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from agents import SLTD, DeferralPolicy, EpisodeDataset
+from agents.sltd import BoxGrid, ContinuousSampler, ContinuousSLTD, DiscretizedDeferralPolicy, plan, plan_loop
+from agents.sltd.continuous import ContinuousPosterior, NormalGammaPrior, as_box_grid, normal_gamma_update
+from agents.sltd.posterior import MeanSampler
+from sltd_envs.hiv import GridDiscretizer
+
+T, A = 3, 2
+GRID = BoxGrid(edges=((0.0,), (-0.5, 0.5)))  # 2 x 3 = 6 cells over two features
+
+
+def box_dataset(n_episodes: int = 40, seed: int = 0, dim: int = 3) -> EpisodeDataset:
+    """A drifting 2-d random walk (plus an unused third column) with action-dependent drift."""
+    rng = np.random.default_rng(seed)
+    obs, acts, rews, ts = [], [], [], []
+    for _ in range(n_episodes):
+        x = rng.normal(size=dim) * 0.5
+        obs.append(x.copy())
+        for t in range(T):
+            a = int(rng.integers(A))
+            x = 0.8 * x + (0.3 * t if a else -0.2) + 0.3 * rng.normal(size=dim)
+            x = np.clip(x, -5, 5)
+            obs.append(x.copy())
+            acts.append(a)
+            rews.append(float(-abs(x[0]) + 0.1 * rng.normal()))
+            ts.append(t)
+    n = len(acts)
+    return EpisodeDataset(
+        observations=np.array(obs),
+        actions=np.array(acts),
+        rewards=np.array(rews),
+        timesteps=np.array(ts),
+        terminations=np.zeros(n, bool),
+        truncations=np.tile([False] * (T - 1) + [True], n_episodes),
+        episode_lengths=np.full(n_episodes, T),
+        observation_space=spaces.Box(-5.0, 5.0, (dim,), dtype=np.float64),
+        action_space=spaces.Discrete(A),
+        horizon=T,
+    )
+
+
+def tables(seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    tar = rng.dirichlet(np.ones(A), size=(T, GRID.n_states))
+    exp = rng.dirichlet(np.ones(A), size=(T, GRID.n_states))
+    return tar, exp
+
+
+def test_grid_mass_sums_to_one_and_matches_monte_carlo():
+    grid = as_box_grid(GridDiscretizer())
+    assert grid.n_states == 100 and grid.features == (0, 1)
+    mean = np.array([[3.1, 420.0], [1.8, 150.0]])
+    sd = np.array([[0.6, 180.0], [0.05, 30.0]])
+    p = grid.cell_probabilities(mean, sd)
+    assert p.shape == (2, 100)
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
+    rng = np.random.default_rng(7)
+    n = 200_000
+    for i in range(2):
+        draws = mean[i] + sd[i] * rng.standard_normal((n, 2))
+        freq = np.bincount(grid.transform(draws), minlength=100) / n
+        # Binomial s.e. is at most 0.0011 here; 0.005 is > 4 s.e.
+        np.testing.assert_allclose(freq, p[i], atol=0.005)
+    # Cell order agrees with the env's discretizer.
+    obs = np.array([[1.69897, 950.0, 0, 0], [4.8, 175.0, 0, 0], [6.5, 50.0, 0, 0]])
+    np.testing.assert_array_equal(grid.transform(obs), GridDiscretizer().transform(obs))
+
+
+def test_normal_gamma_matches_closed_form_and_sequential_updates():
+    rng = np.random.default_rng(3)
+    x = rng.normal(2.0, 1.5, size=(9, 2))
+    group = np.array([0, 0, 0, 1, 1, 1, 1, 1, 0])
+    prior = NormalGammaPrior(mu0=np.array([0.5, -1.0]), kappa0=2.0, alpha0=1.5, beta0=np.array([0.7, 1.3]))
+    mu, kappa, alpha, beta = normal_gamma_update(x, group, 3, prior)
+    for g in range(2):
+        xs = x[group == g]
+        n, xbar = len(xs), xs.mean(axis=0)
+        np.testing.assert_allclose(kappa[g], prior.kappa0 + n)
+        np.testing.assert_allclose(mu[g], (prior.kappa0 * prior.mu0 + n * xbar) / (prior.kappa0 + n))
+        np.testing.assert_allclose(alpha[g], prior.alpha0 + n / 2)
+        ss = ((xs - xbar) ** 2).sum(axis=0)
+        shrink = prior.kappa0 * n * (xbar - prior.mu0) ** 2 / (2 * (prior.kappa0 + n))
+        np.testing.assert_allclose(beta[g], prior.beta0 + ss / 2 + shrink)
+        # Independent oracle: one observation at a time (Bayes' rule applied n times).
+        m, k, a, b = prior.mu0.copy(), prior.kappa0, prior.alpha0, prior.beta0.copy()
+        for xi in xs:
+            b = b + k * (xi - m) ** 2 / (2 * (k + 1))
+            m = (k * m + xi) / (k + 1)
+            k, a = k + 1, a + 0.5
+        np.testing.assert_allclose([mu[g], beta[g]], [m, b])
+    # An empty group keeps the prior.
+    np.testing.assert_allclose(mu[2], prior.mu0)
+    np.testing.assert_allclose(beta[2], prior.beta0)
+
+
+def test_empirical_prior_is_pooled_mean_and_variance():
+    data = box_dataset()
+    post = ContinuousPosterior.from_dataset(data, GRID)
+    x2 = data.transitions()["next_obs"][:, :2]
+    np.testing.assert_allclose(post.prior.mu0, x2.mean(axis=0))
+    np.testing.assert_allclose(post.prior.beta0, x2.var(axis=0))
+    assert post.prior.kappa0 == 1.0 and post.prior.alpha0 == 1.0
+    P = post.mean_transitions(0)
+    assert P.shape == (6, A, 6)
+    np.testing.assert_allclose(P.sum(axis=-1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("variant", ["full", "stationary", "one_step"])
+def test_continuous_sampler_through_plan_agrees_with_plan_loop(variant):
+    data = box_dataset()
+    tar, exp = tables()
+    posts = [
+        ContinuousPosterior.from_dataset(d, GRID, stationary=variant == "stationary")
+        for d in (data, data.bootstrap(np.random.default_rng(11)))
+    ]
+    samplers = [ContinuousSampler(p, 6, np.random.SeedSequence(5, spawn_key=(b,))) for b, p in enumerate(posts)]
+    costs, taus = np.array([0.0, 0.05, 0.3]), np.array([0.2, 0.5, 0.0])
+    res = plan(samplers, tar, exp, costs, taus, variant=variant)
+    trans = [[sp.transitions(t) for t in range(T)] for sp in samplers]
+    rews = [[sp.rewards(t) for t in range(T)] for sp in samplers]
+    for sp_trans in trans:
+        for P in sp_trans:
+            np.testing.assert_allclose(P.sum(axis=-1), 1.0, atol=1e-12)
+    for g in range(3):
+        g_tilde, dec = plan_loop(trans, rews, tar, exp, costs[g], taus[g], variant=variant)
+        np.testing.assert_allclose(res.probabilities[g], g_tilde)
+        np.testing.assert_array_equal(res.decisions[g], dec)
+
+
+def test_sampler_draws_follow_the_posterior():
+    post = ContinuousPosterior.from_dataset(box_dataset(), GRID)
+    sp = ContinuousSampler(post, 4000, np.random.SeedSequence(9))
+    mean, sd = sp._params(1)
+    # E[mu] = mu', E[tau] = alpha'/beta' for every (cell, action, feature).
+    np.testing.assert_allclose(mean.mean(axis=0), post.mu[1], atol=0.15 * np.sqrt(post.beta[1] / post.alpha[1]).max())
+    tau = 1 / sd**2
+    np.testing.assert_allclose(tau.mean(axis=0), post.alpha[1] / post.beta[1], rtol=0.15)
+    np.testing.assert_array_equal(sp.transitions(1), sp.transitions(1))  # reproducible per step
+
+
+def test_continuous_sltd_fits_saves_and_defers_on_observations(tmp_path):
+    data = box_dataset()
+    tar, exp = tables()
+    agent = ContinuousSLTD(discretizer=GRID, cost=0.01, threshold=0.3, n_samples=8, n_bootstraps=2, seed=4)
+    g = agent.fit(data, tar, exp)
+    assert isinstance(g, DiscretizedDeferralPolicy) and g.probabilities.shape == (T, 6)
+    assert g == agent.fit(data, tar, exp)  # deterministic for a seed
+    obs = data.observations[:5]
+    cells = GRID.transform(obs)
+    assert [g.defer(o, 1) for o in obs] == [bool(g.decisions[1, c]) for c in cells]
+    np.testing.assert_array_equal(g.defer_batch(obs, np.ones(5, int)), g.decisions[1, cells])
+    assert g.defer(int(cells[0]), 1) == bool(g.decisions[1, cells[0]])
+    path = g.save(tmp_path / "g")
+    back = DiscretizedDeferralPolicy.load(path)
+    assert back == g and back.grid == GRID
+    assert isinstance(DeferralPolicy.load(path), DeferralPolicy)  # plain readers still work
+    # K=1 ablation: the posterior-mean model.
+    k1 = ContinuousSLTD(discretizer=GRID, n_samples=1, n_bootstraps=1, seed=0)
+    assert k1.name == "SLTD (K=1)"
+    assert isinstance(k1._sampler(ContinuousPosterior.from_dataset(data, GRID), 0, None), MeanSampler)
+    assert k1.fit(data, tar, exp).probabilities.shape == (T, 6)
+
+
+def test_bad_input_raises_clear_errors(tmp_path):
+    data = box_dataset()
+    tar, exp = tables()
+    with pytest.raises(ValueError, match="ContinuousSLTD"):
+        SLTD(n_samples=2, n_bootstraps=1).fit(data, tar, exp)
+    with pytest.raises(TypeError, match="needs a discretizer"):
+        ContinuousSLTD(n_samples=2)
+    with pytest.raises(TypeError, match="edges"):
+        ContinuousSLTD(discretizer=lambda obs: 0)
+    with pytest.raises(ValueError, match="columns"):
+        ContinuousSLTD(discretizer=BoxGrid(((0.0,), (1.0,)), features=(0, 7))).fit(data, tar, exp)
+    with pytest.raises(ValueError, match="state count"):
+        ContinuousSLTD(discretizer=BoxGrid(((0.0,),))).fit(data, tar, exp)
+    with pytest.raises(ValueError, match="sampler"):
+        ContinuousSLTD(discretizer=GRID, sampler="numba")
+    with pytest.raises(ValueError, match="strictly increasing"):
+        BoxGrid(((1.0, 0.0),))
+    with pytest.raises(ValueError, match="shape"):
+        GRID.transform(np.zeros((3, 1)))
+    discrete = EpisodeDataset(
+        observations=np.zeros(2, int),
+        actions=np.zeros(1, int),
+        rewards=np.zeros(1),
+        timesteps=np.zeros(1, int),
+        terminations=np.zeros(1, bool),
+        truncations=np.ones(1, bool),
+        episode_lengths=np.ones(1, int),
+        observation_space=spaces.Discrete(6),
+        action_space=spaces.Discrete(A),
+        horizon=1,
+    )
+    with pytest.raises(ValueError, match="Box observations"):
+        ContinuousSLTD(discretizer=GRID).fit(discrete, tar[:1], exp[:1])
+    with pytest.raises(ValueError, match="cells"):
+        DiscretizedDeferralPolicy(GRID, np.zeros((T, 5)))
+    plain = DeferralPolicy(np.zeros((T, 6))).save(tmp_path / "plain")
+    with pytest.raises(ValueError, match="no discretizer"):
+        DiscretizedDeferralPolicy.load(plain)
