@@ -38,11 +38,14 @@ _register(
 
 # --- glucose ---------------------------------------------------------------
 # The entry points load lazily: importing sltd_envs never needs simglucose.
+# The paper's study fixes the original patient (the one the target policy is learned on)
+# and drifts it into another adolescent drawn per episode.
 _register(
     "sltd/DiabetesDrift-v0",
     entry_point="sltd_envs.glucose.env:DiabetesDriftEnv",
     vector_entry_point="sltd_envs.glucose.vector_env:DiabetesDriftVectorEnv",
     max_episode_steps=96,
+    kwargs={"original_patient": "adolescent#001"},
 )
 
 # --- hiv -------------------------------------------------------------------

@@ -22,7 +22,7 @@ TINY_ARGS = {
     "glucose_policies.py": ["--episodes", "30", "--eval-episodes", "4", "--out", "policies"],
     "glucose_sltd.py": [
         *("--grid", "small", "--samples", "5", "--bootstraps", "2", "--screen", "10"),
-        *("--finalists", "1", "--eval-episodes", "20", "--no-baselines"),
+        *("--finalists", "1", "--eval-episodes", "20", "--no-baselines", "--no-ablations", "--variants", "full"),
     ],
     "synthetic_sltd.py": ["--episodes", "100", "--samples", "8", "--bootstraps", "2", "--eval-episodes", "20"],
 }

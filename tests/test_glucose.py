@@ -12,7 +12,7 @@ from gymnasium.vector import AutoresetMode
 
 import sltd_envs  # noqa: F401
 from sltd_envs.glucose import devices, model, params, task
-from sltd_envs.glucose.env import DiabetesDriftEnv
+from sltd_envs.glucose.env import DiabetesDriftEnv, check_original
 from sltd_envs.glucose.simulator import BatchSimulator, drift_weight
 from sltd_envs.glucose.vector_env import DiabetesDriftVectorEnv
 
@@ -237,6 +237,51 @@ def test_drawn_pairs_are_distinct_and_seeded():
     assert len(pairs) > 10
 
 
+def test_registered_env_fixes_the_original_patient():
+    """The study's env: a is always adolescent#001, b is drawn (seeded) from the nine others."""
+    env = gym.make(ENV_ID)
+    assert env.spec.kwargs["original_patient"] == A
+    assert env.unwrapped.original_patient == A
+    drawn = []
+    for seed in range(40):
+        _, info = env.reset(seed=seed)
+        assert info["patient_a"] == 0
+        drawn.append(info["patient_b"])
+    assert 0 not in drawn and len(set(drawn)) >= 7
+    again = [env.reset(seed=seed)[1]["patient_b"] for seed in range(40)]
+    assert again == drawn
+    # Without drift the registered env is the original patient all day (the target's setting).
+    env.reset(seed=0, options={"drift": False})
+    assert env.unwrapped._episode[0] == A and not env.unwrapped._episode[3]
+    # An explicit pair still overrides it, for one episode.
+    _, info = env.reset(seed=0, options={"patients": ("adolescent#003", "adolescent#004")})
+    assert (info["patient_a"], info["patient_b"]) == (2, 3)
+    assert env.reset(seed=1)[1]["patient_a"] == 0
+
+
+def test_original_patient_none_and_other_choices():
+    env = gym.make(ENV_ID, original_patient=None)
+    assert len({env.reset(seed=s)[1]["patient_a"] for s in range(30)}) > 3
+    env = gym.make(ENV_ID, original_patient="adolescent#004", patients=("adolescent#004", B))
+    for seed in range(5):
+        _, info = env.reset(seed=seed)
+        assert (info["patient_a"], info["patient_b"]) == (3, 6)
+    # The original patient need not be in the pool: b is drawn from the pool.
+    env = gym.make(ENV_ID, patients=("adolescent#002", "adolescent#003"))
+    assert {env.reset(seed=s)[1]["patient_b"] for s in range(20)} == {1, 2}
+
+
+def test_vector_env_fixes_the_original_patient():
+    envs = gym.make_vec(ENV_ID, num_envs=64, vectorization_mode="vector_entry_point")
+    assert envs.unwrapped.original_patient == A
+    _, info = envs.reset(seed=0)
+    assert np.all(info["patient_a"] == 0)
+    assert 0 not in info["patient_b"] and len(set(info["patient_b"].tolist())) == 9
+    free = gym.make_vec(ENV_ID, num_envs=64, vectorization_mode="vector_entry_point", original_patient=None)
+    _, info = free.reset(seed=0)
+    assert len(set(info["patient_a"].tolist())) > 3 and np.all(info["patient_a"] != info["patient_b"])
+
+
 def test_policies_are_tabular():
     env = gym.make(ENV_ID).unwrapped
     for pol in (env.target_policy, env.expert_policy):
@@ -264,6 +309,14 @@ def test_bad_input_raises_clear_errors():
         gym.make(ENV_ID, reward="time-in-range")
     with pytest.raises(ValueError, match="at least two distinct"):
         gym.make(ENV_ID, patients=(A, A))
+    with pytest.raises(ValueError, match="unknown original_patient 'adult#001'"):
+        gym.make(ENV_ID, original_patient="adult#001")
+    with pytest.raises(TypeError, match="original_patient must be a patient name or None"):
+        gym.make(ENV_ID, original_patient=1)
+    with pytest.raises(ValueError, match="no patient other than original_patient"):
+        check_original(A, (A,))  # the env's pool check (two distinct names) comes first
+    with pytest.raises(ValueError, match="unknown original_patient"):
+        DiabetesDriftVectorEnv(num_envs=2, original_patient="nobody")
     env = gym.make(ENV_ID).unwrapped
     with pytest.raises(ValueError, match="unknown patient 'nobody'"):
         env.reset(options={"patients": ("nobody", A)})

@@ -40,6 +40,38 @@ def check_pool(patients: Sequence[str]) -> tuple[str, ...]:
     return pool
 
 
+def check_original(original_patient: str | None, pool: tuple[str, ...]) -> tuple[int | None, np.ndarray]:
+    """Validate ``original_patient`` against the pool and return its row and patient b's candidate rows.
+
+    Args:
+        original_patient: The fixed patient a, or None to draw a from ``pool`` too.
+        pool: Validated pool of patient names (:func:`check_pool`).
+
+    Returns:
+        The original patient's row in the patient table (None when not fixed) and the
+        rows patient b is drawn from: ``pool`` without the original patient.
+
+    Raises:
+        ValueError: for an unknown name, or when the pool holds no other patient.
+        TypeError: for something that is not a string or None.
+    """
+    pool_rows = patient_indices(pool)
+    if original_patient is None:
+        return None, pool_rows
+    if not isinstance(original_patient, str):
+        raise TypeError(f"original_patient must be a patient name or None, got {original_patient!r}")
+    try:
+        row = int(patient_indices([original_patient])[0])
+    except ValueError:
+        raise ValueError(
+            f"unknown original_patient {original_patient!r}; choose from {', '.join(ADOLESCENTS)}"
+        ) from None
+    others = np.unique(pool_rows[pool_rows != row])
+    if others.size == 0:
+        raise ValueError(f"patients {pool} hold no patient other than original_patient {original_patient!r}")
+    return row, others
+
+
 def pair_from_option(value: Any) -> tuple[str, str]:
     """``options["patients"]``: a pair of names (a, b), or one name for a patient without drift."""
     if isinstance(value, str):
@@ -102,8 +134,11 @@ class DiabetesDriftEnv(gym.Env):
     ## Starting State
 
     Midnight, patient a's initial state from `vpatient_params.csv` (stomach empty,
-    steady state under its basal). The patient pair (a, b) is drawn uniformly among
-    distinct members of `patients`; meals follow simglucose's `RandomScenario` (six
+    steady state under its basal). With `original_patient` set (the registered
+    `sltd/DiabetesDrift-v0` sets `"adolescent#001"`), a is that patient and b is drawn
+    uniformly from the other members of `patients`; with `original_patient=None` (the
+    bare class's default) the pair (a, b) is drawn uniformly among distinct members of
+    `patients`; meals follow simglucose's `RandomScenario` (six
     meals with probabilities .95/.3/.95/.3/.95/.3 around 7:00, 9:30, 12:00, 15:00, 18:00
     and 21:30), drawn from the env's `np_random`.
 
@@ -135,6 +170,15 @@ class DiabetesDriftEnv(gym.Env):
     `reset(options={"drift": False})` keeps patient a all day (the target policy's
     training setting).
 
+    The paper drifts "the adolescent patient properties to an alternative patient" and
+    learns the target "on the dynamics of the original patient". The registered env
+    therefore fixes the original patient a = `adolescent#001` (simglucose's own default
+    patient, `T1DSimEnv(patient_name=None)`), so every episode starts as the patient the
+    target policy was learned on and drifts towards one of the nine others, drawn per
+    episode. Drawing a at random as well (`original_patient=None`) makes the population
+    at every hour the same with and without drift, so a target learned on random
+    stationary patients would not be hurt by the drift.
+
     ## Units
 
     Glucose in mg/dL, insulin in U/min, carbohydrate in g, time in minutes (decision
@@ -147,6 +191,7 @@ class DiabetesDriftEnv(gym.Env):
     import sltd_envs
     env = gym.make("sltd/DiabetesDrift-v0")
     env = gym.make("sltd/DiabetesDrift-v0", speed=10.0, reward="risk", render_mode="rgb_array")
+    env = gym.make("sltd/DiabetesDrift-v0", original_patient="adolescent#004")
     obs, info = env.reset(seed=0, options={"patients": ("adolescent#001", "adolescent#007")})
     obs, info = env.reset(options={"patients": "adolescent#003", "drift": False})
     envs = gym.make_vec("sltd/DiabetesDrift-v0", num_envs=1000, vectorization_mode="vector_entry_point")
@@ -155,9 +200,15 @@ class DiabetesDriftEnv(gym.Env):
     * `speed` (default 5): drift speed, finite and >= 0.
     * `reward`: `"risk_diff"` (default) or `"risk"`.
     * `patients`: the names pairs are drawn from (default the ten adolescents).
+    * `original_patient`: patient a of every episode, one of the ten adolescents, or
+      None to draw a from `patients` too. The bare class defaults to None; the
+      registered `sltd/DiabetesDrift-v0` passes `"adolescent#001"`
+      (`gym.make("sltd/DiabetesDrift-v0", original_patient=None)` restores random pairs).
+      Patient b is drawn from `patients` without the original patient.
     * `drift` (default True): False keeps patient a all day.
     * `reset(options=...)`: `patients` (a pair of names, or one name), `speed` and
-      `drift` override the constructor's values for that episode only.
+      `drift` override the constructor's values for that episode only (an explicit
+      `patients` pair overrides `original_patient` too).
 
     The parameter files come from the installed simglucose package
     (`pip install --no-deps simglucose==0.2.11`); simglucose itself is never imported.
@@ -176,6 +227,7 @@ class DiabetesDriftEnv(gym.Env):
         reward: str = "risk_diff",
         patients: Sequence[str] = ADOLESCENTS,
         drift: bool = True,
+        original_patient: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -192,6 +244,8 @@ class DiabetesDriftEnv(gym.Env):
         self.target_policy = policies.target_policy()
         self.expert_policy = policies.expert_policy()
         self._sim = BatchSimulator(1)
+        self.original_patient = original_patient
+        self._original_row, self._b_rows = check_original(original_patient, self.patients)
         self._pool_rows = patient_indices(self.patients)
         self._t = 0
         self._cgm = 0.0  # step-mean CGM of the last observation [mg/dL]
@@ -213,6 +267,8 @@ class DiabetesDriftEnv(gym.Env):
         if "patients" in options:
             a, b = pair_from_option(options["patients"])
             rows = patient_indices([a, b])
+        elif self._original_row is not None:
+            rows = np.array([self._original_row, self.np_random.choice(self._b_rows)])
         else:
             rows = self.np_random.choice(self._pool_rows, size=2, replace=False)
         self._sim.reset(self.np_random, rows[None, :], speed, drift)

@@ -18,7 +18,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sltd_envs.glucose import policies, task
-from sltd_envs.glucose.env import DEFAULT_SPEED, RESET_OPTIONS, check_pool, check_speed, pair_from_option
+from sltd_envs.glucose.env import (
+    DEFAULT_SPEED,
+    RESET_OPTIONS,
+    check_original,
+    check_pool,
+    check_speed,
+    pair_from_option,
+)
 from sltd_envs.glucose.params import ADOLESCENTS
 from sltd_envs.glucose.simulator import BatchSimulator, patient_indices
 
@@ -33,7 +40,8 @@ class DiabetesDriftVectorEnv(VectorEnv):
         max_episode_steps: Truncation horizon, at most 96 (``make_vec`` passes the
             registered 96).
         render_mode: Only ``None``; render single envs instead.
-        speed, reward, patients, drift: As for ``DiabetesDriftEnv``.
+        speed, reward, patients, drift, original_patient: As for ``DiabetesDriftEnv``
+            (``make_vec`` passes the registered ``original_patient="adolescent#001"``).
         autoreset_mode: ``AutoresetMode.NEXT_STEP`` (Gymnasium's default: a finished
             sub-env resets on the next call, ignoring that call's action) or
             ``AutoresetMode.SAME_STEP`` (it resets at once; ``info["final_obs"]`` and
@@ -61,6 +69,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
         reward: str = "risk_diff",
         patients: Sequence[str] = ADOLESCENTS,
         drift: bool = True,
+        original_patient: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
         if int(num_envs) != num_envs or num_envs < 1:
@@ -91,6 +100,8 @@ class DiabetesDriftVectorEnv(VectorEnv):
         self.target_policy = policies.target_policy()
         self.expert_policy = policies.expert_policy()
         self._sim = BatchSimulator(self.num_envs)
+        self.original_patient = original_patient
+        self._original_row, self._b_rows = check_original(original_patient, self.patients)
         self._pool_rows = patient_indices(self.patients)
         n = self.num_envs
         self._t = np.zeros(n, dtype=np.int64)
@@ -178,7 +189,11 @@ class DiabetesDriftVectorEnv(VectorEnv):
     # --- helpers -----------------------------------------------------------------
     def _reset_rows(self, mask: np.ndarray, rows: np.ndarray | None) -> None:
         k = int(mask.sum())
-        if rows is None:
+        if rows is None and self._original_row is not None:
+            # The original patient a, and b drawn from the others.
+            second = self._b_rows[self.np_random.integers(0, len(self._b_rows), size=k)]
+            rows = np.stack([np.full(k, self._original_row), second], axis=1)
+        elif rows is None:
             # Distinct pairs from the pool: draw a, then b among the others.
             m = len(self._pool_rows)
             first = self.np_random.integers(0, m, size=k)

@@ -1,0 +1,62 @@
+"""Reproduction of the paper's Diabetes column (agents.experiments.diabetes).
+
+The env is the registered ``sltd/DiabetesDrift-v0``: the original patient
+(adolescent#001), on which the target was learned without drift, drifts into another
+adolescent every day; the expert is the epsilon-greedy (0.05) policy learned on drifting
+days. The fast test uses a reduced grid and budget; the full protocol is ``slow``.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.experiments.diabetes import PAPER_DIABETES, reproduce_diabetes
+
+
+@pytest.fixture(scope="module")
+def small():
+    return reproduce_diabetes(
+        n_samples=10,
+        n_bootstraps=2,
+        n_screen=50,
+        n_finalists=1,
+        n_eval=200,
+        costs=(0.0, 0.1),
+        thresholds=(0.0, 0.4),
+        variants=("full",),
+        ablations=False,
+        baselines=False,
+        seed=0,
+    )
+
+
+def test_small_reproduction_runs_and_prints(small):
+    assert small.dataset.n_episodes == 10  # the paper's batch size
+    table = small.table()
+    for name in ("SLTD", "target", "expert"):
+        assert name in small.results
+        assert name in table
+    assert "36.931" in table  # the paper's SLTD value sits beside ours
+
+
+def test_sltd_is_at_least_as_good_as_the_expert(small):
+    """SLTD can always fall back on deferring everywhere, so its best grid point is not worse."""
+    sltd, exp = small.results["SLTD"].mc, small.results["expert"].mc
+    assert sltd.value_mean >= exp.value_mean - exp.value_se2
+
+
+def test_drift_hurts_the_target_more_than_the_expert(small):
+    """The paper's premise: on drifting days the expert is clearly better than the target."""
+    tar, exp = small.results["target"].mc, small.results["expert"].mc
+    assert exp.value_mean - exp.value_se2 > tar.value_mean + tar.value_se2
+
+
+@pytest.mark.slow
+def test_full_protocol():
+    rep = reproduce_diabetes(seed=0)
+    assert not rep.failed and not rep.missing_baselines
+    assert set(PAPER_DIABETES) <= set(rep.results)
+    tar, exp = rep.results["target"].mc, rep.results["expert"].mc
+    best = max(r.mc.value_mean for n, r in rep.results.items() if n.startswith("SLTD"))
+    assert exp.value_mean > tar.value_mean
+    assert best >= exp.value_mean
