@@ -2,10 +2,12 @@
 
 Both simulate Case I patients (4 strains, 28 visits of 180 days) under uniformly random
 regimens. The batched side is the envs' ``vector_entry_point``
-(``gym.make_vec(..., vectorization_mode="vector_entry_point")``: one adaptive Rosenbrock
-2(3) integration with an analytic Jacobian for all patients); the reference integrates
-each patient's visits with ``scipy.integrate.solve_ivp`` (LSODA, log space, rtol 1e-6)
-one patient at a time.
+(``gym.make_vec(..., vectorization_mode="vector_entry_point")``: adaptive Rosenbrock
+2(3) with an analytic Jacobian), run with each engine of
+:func:`sltd_envs.hiv.integrate.advance`: the compiled per-patient loop (numba, the
+default when installed; compiled once before timing) and the batched numpy arrays. The
+reference integrates each patient's visits with ``scipy.integrate.solve_ivp`` (LSODA,
+log space, rtol 1e-6) one patient at a time.
 
 Run:
     python benchmarks/bench_hiv.py --episodes 1000 --reference-episodes 3
@@ -20,13 +22,15 @@ import gymnasium as gym
 import numpy as np
 
 import sltd_envs  # noqa: F401  (registers the envs)
+from sltd_envs.hiv import integrate
 from sltd_envs.hiv.cases import CASES, HORIZON, VISIT_DAYS
 from sltd_envs.hiv.drugs import N_REGIMENS, efficacy_table
 from sltd_envs.hiv.resistance import ResistanceModel
 
 
-def batched(n_episodes: int, seed: int) -> float:
+def batched(n_episodes: int, seed: int, engine: str) -> float:
     """Seconds for ``n_episodes`` whole episodes through the native vector env."""
+    integrate.ENGINE = engine  # the default engine of every advance() call
     rng = np.random.default_rng(seed)
     envs = gym.make_vec("sltd/HIV-CaseI-v0", num_envs=n_episodes, vectorization_mode="vector_entry_point")
     t0 = time.perf_counter()
@@ -55,12 +59,18 @@ def main() -> None:
     parser.add_argument("--reference-episodes", type=int, default=3)
     args = parser.parse_args()
     t_ref = one_patient_loop(args.reference_episodes, seed=0)
-    t_batch = batched(args.episodes, seed=1)
     ref_eps = args.reference_episodes / t_ref
-    batch_eps = args.episodes / t_batch
-    print(f"one-patient solve_ivp loop : {ref_eps:8.3f} episodes/s ({args.reference_episodes} episodes)")
-    print(f"vector env (batched Ros23) : {batch_eps:8.3f} episodes/s ({args.episodes} episodes, {t_batch:.1f} s)")
-    print(f"speed-up                   : {batch_eps / ref_eps:8.1f}x")
+    print(f"one-patient solve_ivp loop   : {ref_eps:8.3f} episodes/s ({args.reference_episodes} episodes)")
+    engines = [e for e in integrate.ENGINES if e != "numba" or integrate._numba_engine.HAVE_NUMBA]
+    for engine in engines:
+        if engine == "numba":
+            batched(2, seed=2, engine=engine)  # compile (or load the on-disk cache) before timing
+        t_batch = batched(args.episodes, seed=1, engine=engine)
+        eps = args.episodes / t_batch
+        print(
+            f"vector env, {engine:<5} engine : {eps:8.3f} episodes/s ({args.episodes} episodes, {t_batch:.1f} s)"
+            f"  speed-up {eps / ref_eps:7.1f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -125,7 +125,10 @@ def test_resistance_emerges_under_drug_pressure_only():
     assert rt_fraction(untreated) < 1e-2
 
 
-def _batched_vs_reference(model: ResistanceModel, actions: list[int]) -> tuple[float, float]:
+ENGINES = [e for e in integ.ENGINES if e != "numba" or integ._numba_engine.HAVE_NUMBA]
+
+
+def _batched_vs_reference(model: ResistanceModel, actions: list[int], engine: str) -> tuple[float, float]:
     e1, e2 = efficacy_table()
     x = model.initial_state(UNHEALTHY_STATE)
     y = np.log(x)[None]
@@ -135,7 +138,7 @@ def _batched_vs_reference(model: ResistanceModel, actions: list[int]) -> tuple[f
     err_vl, err_cd4 = 0.0, 0.0
     for a in actions:
         x = model.simulate(x, e1[a], e2[a], days=180.0, rtol=1e-9, atol=1e-9)
-        y, _ = integ.advance(y, p, e1[a][None], e2[a][None], Q, w, 180.0)
+        y, _ = integ.advance(y, p, e1[a][None], e2[a][None], Q, w, 180.0, engine=engine)
         z = np.exp(y[0])
         vl = lambda s: np.log10(s[2 + 2 * S : 2 + 3 * S].sum())  # noqa: E731
         cd4 = lambda s: s[0] + s[2 : 2 + S].sum()  # noqa: E731
@@ -144,18 +147,58 @@ def _batched_vs_reference(model: ResistanceModel, actions: list[int]) -> tuple[f
     return err_vl, err_cd4
 
 
-def test_batched_integrator_matches_reference():
-    err_vl, err_cd4 = _batched_vs_reference(ResistanceModel(), [0, 2])
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batched_integrator_matches_reference(engine):
+    err_vl, err_cd4 = _batched_vs_reference(ResistanceModel(), [0, 2], engine)
     assert err_vl < 0.05  # log10 copies/mL
     assert err_cd4 < 0.01  # relative
 
 
 @pytest.mark.slow
-def test_batched_integrator_matches_reference_full_episode():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batched_integrator_matches_reference_full_episode(engine):
     actions = list(np.random.default_rng(104).integers(0, N_REGIMENS, 28))
-    err_vl, err_cd4 = _batched_vs_reference(ResistanceModel(), actions)
+    err_vl, err_cd4 = _batched_vs_reference(ResistanceModel(), actions, engine)
     assert err_vl < 0.1  # log10 copies/mL
     assert err_cd4 < 0.03  # relative
+
+
+@pytest.mark.skipif(not integ._numba_engine.HAVE_NUMBA, reason="numba (sltd[fast]) not installed")
+def test_numba_engine_matches_numpy_engine():
+    # Same method, controller and quadrature: only round-off differs (LU solves instead of
+    # an explicit inverse), so trajectories, visit means and step counts agree closely,
+    # including a patient whose virus is driven to the floor and one at the ceiling guard.
+    model = ResistanceModel()
+    e1, e2 = efficacy_table()
+    rng = np.random.default_rng(106)
+    n = 40
+    x = model.initial_state(UNHEALTHY_STATE) * np.exp(rng.normal(0, 0.3, (n, 15)))
+    p = integ.ParamArrays(model.base, {"k1": np.exp(rng.normal(0, 0.1, n)), "bE": np.exp(rng.normal(0, 0.1, n))})
+    Q, w = np.repeat(model.mutation_matrix()[None], n, 0), np.repeat(model.fitness()[None], n, 0)
+    ys = {e: np.log(x) for e in ("numba", "numpy")}
+    for a in rng.integers(0, N_REGIMENS, (4, n)):
+        eps1, eps2 = e1[a], e2[a]
+        eps1[0], eps2[0] = 1.0, 1.0  # full suppression: populations reach the floor
+        out = {e: integ.advance(ys[e], p, eps1, eps2, Q, w, 180.0, engine=e) for e in ys}
+        (ya, sa), (yb, sb) = out["numba"], out["numpy"]
+        np.testing.assert_allclose(ya, yb, rtol=0, atol=1e-9)
+        for field in ("mean_viral_load", "mean_cd4", "mean_effectors"):
+            np.testing.assert_allclose(getattr(sa, field), getattr(sb, field), rtol=1e-9)
+        assert np.mean(sa.n_steps == sb.n_steps) > 0.95
+        ys = {"numba": ya, "numpy": yb}
+    # Without mutation (Q None) as well.
+    y1 = np.log(UNHEALTHY_STATE)[None]
+    p1 = integ.ParamArrays(Adams2004(), n=1)
+    args = (p1, np.full((1, 1), 0.5), np.full((1, 1), 0.2), None, np.ones((1, 1)), 180.0)
+    np.testing.assert_allclose(
+        integ.advance(y1, *args, engine="numba")[0], integ.advance(y1, *args, engine="numpy")[0], atol=1e-9
+    )
+
+
+def test_unknown_engine_raises():
+    p, y = integ.ParamArrays(Adams2004(), n=1), np.log(UNHEALTHY_STATE)[None]
+    with pytest.raises(ValueError, match="engine must be one of"):
+        integ.advance(y, p, np.zeros((1, 1)), np.zeros((1, 1)), None, np.ones((1, 1)), 1.0, engine="fortran")
 
 
 def test_analytic_jacobian_matches_finite_differences():

@@ -30,6 +30,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from sltd_envs.hiv import _numba_engine
 from sltd_envs.hiv.model import FLOOR_INFLUX, MIN_POPULATION, Adams2004
 from sltd_envs.hiv.resistance import multistrain_rhs
 
@@ -37,6 +38,9 @@ TOL = 1e-2  #: local error tolerance per step [log units, i.e. relative]
 MAX_STEP_DAYS = 20.0  #: largest step [day]; also bounds the quadrature of the visit means
 FIRST_STEP_DAYS = 1.0 / 32  #: first step after a change of regimen [day]
 MAX_STEPS = 5000  #: safety bound on steps per patient and visit [-]
+ENGINES = ("numba", "numpy")
+#: Default engine of :func:`advance`: the compiled loop when numba is installed.
+ENGINE = "numba" if _numba_engine.HAVE_NUMBA else "numpy"
 _D = 1.0 / (2.0 + np.sqrt(2.0))
 _E32 = 6.0 + np.sqrt(2.0)
 _LOG_FLOOR = float(np.log(MIN_POPULATION))
@@ -259,6 +263,35 @@ def _totals(y: np.ndarray, S: int) -> np.ndarray:
     return np.stack([x[:, 2 + 2 * S : 2 + 3 * S].sum(axis=1), x[:, 0] + x[:, 2 : 2 + S].sum(axis=1), x[:, -1]], 1)
 
 
+def _advance_numba(y, p, eps1, eps2, Q, w, days, tol, max_step, first_step) -> tuple[np.ndarray, VisitSummary]:
+    N, D = y.shape
+    S = (D - 3) // 3
+    # Writable C-contiguous float64 everywhere: numba compiles one specialization per
+    # array type, and read-only broadcast views would be another type.
+    as_float = lambda a, shape: np.require(np.broadcast_to(np.asarray(a, np.float64), shape), None, "CW")  # noqa: E731
+    Qm = np.broadcast_to(np.eye(S), (N, S, S)) if Q is None else Q
+    acc = np.zeros((N, 3))
+    n_steps = np.zeros(N, dtype=np.int64)
+    failed = _numba_engine.advance_kernel(
+        y,
+        np.ascontiguousarray(p.as_matrix()),
+        as_float(eps1, (N, S)),
+        as_float(eps2, (N, S)),
+        as_float(Qm, (N, S, S)),
+        as_float(w, (N, S)),
+        days,
+        float(tol),
+        float(max_step),
+        float(first_step),
+        MAX_STEPS,
+        acc,
+        n_steps,
+    )
+    if failed:
+        raise RuntimeError(f"the HIV integrator needed more than {MAX_STEPS} steps for one visit")
+    return y, VisitSummary(acc[:, 0], acc[:, 1], acc[:, 2], n_steps)
+
+
 def advance(
     y: np.ndarray,
     p: ParamArrays,
@@ -271,6 +304,7 @@ def advance(
     tol: float = TOL,
     max_step: float = MAX_STEP_DAYS,
     first_step: float = FIRST_STEP_DAYS,
+    engine: str | None = None,
 ) -> tuple[np.ndarray, VisitSummary]:
     """Advance ``N`` patients by ``days`` days at constant per-strain efficacies.
 
@@ -284,12 +318,15 @@ def advance(
         tol: Local error tolerance per step [log units].
         max_step: Largest step [day].
         first_step: First step of the interval [day].
+        engine: ``"numba"`` (the compiled per-patient loop of
+            :mod:`sltd_envs.hiv._numba_engine`, about ten times faster), ``"numpy"``
+            (batched arrays), or ``None`` for :data:`ENGINE` (numba when installed).
 
     Returns:
         ``(y_new, summary)``; ``y_new`` is clipped to the population floor and ceiling.
 
     Raises:
-        ValueError: for a non-positive ``days`` or ``tol``.
+        ValueError: for a non-positive ``days`` or ``tol``, or an unknown ``engine``.
         RuntimeError: if a patient needs more than :data:`MAX_STEPS` steps.
     """
     days = float(days)
@@ -297,9 +334,16 @@ def advance(
         raise ValueError(f"days must be a positive number, got {days!r}")
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol!r}")
+    engine = ENGINE if engine is None else engine
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if engine == "numba" and not _numba_engine.HAVE_NUMBA:
+        raise ValueError("engine='numba' needs numba: pip install 'sltd[fast]'")
     y = np.clip(np.array(y, dtype=np.float64), _LOG_FLOOR, _LOG_CEIL)
     N, D = y.shape
     S = (D - 3) // 3
+    if engine == "numba":
+        return _advance_numba(y, p, eps1, eps2, Q, w, days, tol, max_step, first_step)
     t = np.zeros(N)
     h = np.full(N, min(first_step, days))
     acc = np.zeros((N, 3))
