@@ -148,3 +148,34 @@ def test_streams_do_not_depend_on_threads():
     np.testing.assert_array_equal(one, many)
     other = NumbaSampler(post, 64, 12, 0).expected_next(0, values)
     assert not np.array_equal(one, other)
+
+
+@pytest.mark.parametrize("sampler_kind", ["numba", "numpy", "mean"])
+def test_policy_expected_next_matches_the_per_action_contraction(sampler_kind):
+    # What the planner uses (policy-averaged, summed over actions before the G value
+    # vectors) against the per-action contraction written out: sum_a pi(a|s) E_theta[V].
+    from agents.sltd.posterior import MeanSampler, NumbaSampler, policy_expected_next
+
+    if sampler_kind == "numba" and not K.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(17)
+    alpha_rows = np.vstack([ALPHA_ROWS, 1.0 + rng.integers(0, 5, (2, 4))])
+    post = make_posterior(alpha_rows, n_actions=3, T=2)
+    S, A, J = 6, 3, 4
+    sp = {
+        "numba": lambda: NumbaSampler(post, 7, 99, 0),
+        "numpy": lambda: NumpySampler(post, 7, np.random.SeedSequence(99)),
+        "mean": lambda: MeanSampler(post),
+    }[sampler_kind]()
+    n_k = sp.n_samples
+    values = rng.normal(size=(5, n_k, J))
+    pols = rng.dirichlet(np.ones(A), size=(2, S))
+    pols[1, 0] = [0.0, 1.0, 0.0]  # a deterministic row (zero weights are skipped)
+    got = policy_expected_next(sp, 1, values, pols)
+    rows = sp.transitions(1)  # (K, S, A, J), the same draws
+    want = np.einsum("psa,ksaj,gkj->pgks", pols, rows, values)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    # The generic fallbacks (materialized rows; per-action expected_next) agree too.
+    np.testing.assert_allclose(
+        np.einsum("gksa,psa->pgks", sp.expected_next(1, values), pols), want, rtol=1e-12, atol=1e-12
+    )

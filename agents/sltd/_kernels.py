@@ -253,6 +253,40 @@ if HAVE_NUMBA:
                         out[k, s, a, j] /= tot
 
     @njit(parallel=True, cache=True)
+    def dirichlet_policy_rows(alpha, policies, seeds, out, ke, we, fe):
+        """``out[k, p, s, :] = sum_a policies[p, s, a] * theta_k(. | s, a)``, rows from the same streams.
+
+        The draws are those of :func:`dirichlet_rows` (same streams, same order); each
+        row is folded into the policy mixtures as soon as it is drawn, so only
+        (K, P, S, J) is stored instead of (K, S, A, J).
+        """
+        n_k = out.shape[0]
+        n_p = policies.shape[0]
+        n_s, n_a, n_next = alpha.shape
+        for k in prange(n_k):
+            st = seeds[k]
+            buf = np.empty(n_next)
+            for p in range(n_p):
+                for s in range(n_s):
+                    for j in range(n_next):
+                        out[k, p, s, j] = 0.0
+            for s in range(n_s):
+                for a in range(n_a):
+                    tot = 0.0
+                    while tot == 0.0:
+                        tot = 0.0
+                        for j in range(n_next):
+                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                            buf[j] = g
+                            tot += g
+                    inv = 1.0 / tot
+                    for p in range(n_p):
+                        w = policies[p, s, a] * inv
+                        if w != 0.0:
+                            for j in range(n_next):
+                                out[k, p, s, j] += w * buf[j]
+
+    @njit(parallel=True, cache=True)
     def normal_gamma_means(mu, kappa, shape, rate, seeds, out, ke, we, fe):
         """``out[k, s, a] = mu_k`` with ``tau ~ Gamma(shape, rate)``, ``mu_k ~ N(mu, 1 / (kappa tau))``."""
         n_k = out.shape[0]

@@ -68,6 +68,7 @@ from agents.sltd.posterior import (
     MeanSampler,
     NormalGammaRewards,
     NumpySampler,
+    _contract_mixtures,
     _normal_gamma,
 )
 
@@ -433,6 +434,20 @@ class ContinuousSampler(NumpySampler):
             # One BLAS matmul per sample: (S·A, J) @ (J, G).
             res = P.reshape(kc, S * A, J) @ values[:, k0 : k0 + CHUNK].transpose(1, 2, 0)
             out[:, k0 : k0 + CHUNK] = res.transpose(2, 0, 1).reshape(G, kc, S, A)
+        if not self.posterior.stationary:
+            self._cache.pop(("theta", self.posterior.model_step(t)), None)  # one step at a time
+        return out
+
+    def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
+        """``(P, G, K, S)`` policy-averaged expected next values, in chunks of samples."""
+        mean, sd = self._params(t)
+        K, S, A, _ = mean.shape
+        G = values.shape[0]
+        out = np.empty((policies.shape[0], G, K, S))
+        for k0 in range(0, K, CHUNK):
+            P = self.posterior.grid.cell_probabilities(mean[k0 : k0 + CHUNK], sd[k0 : k0 + CHUNK], normalize=False)
+            mixed = np.einsum("ksaj,psa->kpsj", P, policies)
+            out[:, :, k0 : k0 + CHUNK] = _contract_mixtures(mixed, values[:, k0 : k0 + CHUNK])
         if not self.posterior.stationary:
             self._cache.pop(("theta", self.posterior.model_step(t)), None)  # one step at a time
         return out

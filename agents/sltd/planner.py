@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.sltd.posterior import policy_expected_next
+
 VARIANTS = ("full", "stationary", "one_step")
 #: Relative tolerance under which V_tar and V_0 - c count as tied (no deferral).
 TIE_TOL = 1e-9
@@ -59,7 +61,9 @@ def plan(
 
     Args:
         samplers: One sampler per bootstrap (see :mod:`agents.sltd.posterior`); each
-            supplies ``rewards(t) -> (K, S, A)`` and ``expected_next(t, V) -> (G, K, S, A)``.
+            supplies ``rewards(t) -> (K, S, A)`` and ``expected_next(t, V) -> (G, K, S, A)``
+            (or the policy-averaged ``policy_expected_next(t, V, pi) -> (P, G, K, S)``,
+            which is much cheaper on a whole grid).
         target, expert: Policy tables (T, S, A).
         costs, thresholds: The (c, tau) grid, each of shape (G,).
         variant: ``"full"``/``"stationary"`` compare long-term values (the stationarity is
@@ -85,12 +89,15 @@ def plan(
         q_tar, q_exp, defer_counts = [], [], np.zeros((G, S))
         for b, sp in enumerate(samplers):
             R = sp.rewards(t)  # (K, S, A)
-            Q = R[None] + sp.expected_next(t, v_next[b])  # (G, K, S, A)
-            vt = np.einsum("gksa,sa->gks", Q, target[t])
-            v0 = np.einsum("gksa,sa->gks", Q, expert[t])
+            # Sum over actions before contracting with the G value vectors:
+            # V_pi = sum_a pi(a|s) (R + P V) = R_pi + P_pi V, so no (G, K, S, A) array.
+            pols = np.stack([target[t], expert[t]])  # (2, S, A)
+            r_pi = np.einsum("ksa,psa->pks", R, pols)  # (2, K, S)
+            ev = policy_expected_next(sp, t, v_next[b], pols)  # (2, G, K, S)
+            vt = r_pi[0][None] + ev[0]
+            v0 = r_pi[1][None] + ev[1]
             if variant == "one_step":  # decide on the immediate outcome only
-                dt = np.einsum("ksa,sa->ks", R, target[t])[None]
-                d0 = np.einsum("ksa,sa->ks", R, expert[t])[None]
+                dt, d0 = r_pi[0][None], r_pi[1][None]
             else:
                 dt, d0 = vt, v0
             rhs = d0 - costs[:, None, None]

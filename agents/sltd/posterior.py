@@ -25,6 +25,7 @@ for K sampled models. Three samplers share one interface:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -273,6 +274,41 @@ class NumpySampler:
         return np.einsum("ksaj,gkj->gksa", self.transitions(t), values)
 
 
+def _contract_mixtures(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``out[p, g, k, s] = sum_j mixed[k, p, s, j] * values[g, k, j]`` (batched BLAS).
+
+    Args:
+        mixed: Policy-mixed transition rows, shape (K, P, S, J).
+        values: Next-state values, shape (G, K, J).
+    """
+    K, P, S, J = mixed.shape
+    prod = np.matmul(mixed.reshape(K, P * S, J), np.transpose(values, (1, 2, 0)))  # (K, P·S, G)
+    return np.transpose(prod.reshape(K, P, S, -1), (1, 3, 0, 2))
+
+
+def policy_expected_next(sampler: Any, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
+    """``(P, G, K, S)`` policy-averaged expected next values of any sampler.
+
+    ``out[p, g, k, s] = sum_a policies[p, s, a] * sum_j theta_k(j | s, a) * values[g, k, j]``:
+    what the planner needs (the values of following each policy for one step), computed
+    by the sampler's own ``policy_expected_next`` when it has one, else from its
+    ``transitions`` (materialized rows), else from ``expected_next``.
+
+    Args:
+        sampler: A sampler (see the module docstring).
+        t: Step.
+        values: Next-state values, shape (G, K, S_next).
+        policies: Action probabilities, shape (P, S, A).
+    """
+    fast = getattr(sampler, "policy_expected_next", None)
+    if fast is not None:
+        return fast(t, values, policies)
+    if hasattr(sampler, "transitions"):
+        mixed = np.einsum("ksaj,psa->kpsj", sampler.transitions(t), policies)
+        return _contract_mixtures(mixed, values)
+    return np.einsum("gksa,psa->pgks", sampler.expected_next(t, values), policies)
+
+
 class NumbaSampler:
     """The same posterior draws as :class:`NumpySampler` in distribution, from fused kernels.
 
@@ -307,6 +343,22 @@ class NumbaSampler:
         vals = np.ascontiguousarray(values, dtype=np.float64)
         _kernels.dirichlet_expectations(alpha, vals, self._seeds(0, m), out, _kernels.KE, _kernels.WE, _kernels.FE)
         return out
+
+    def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
+        """``(P, G, K, S)``: :func:`policy_expected_next` from the same draws, fused.
+
+        Each drawn row is folded into the P policy mixtures as it is drawn
+        (:func:`_kernels.dirichlet_policy_rows`), then one batched matrix product
+        contracts the mixtures with all G value vectors: the work no longer scales with
+        G·A, which is what makes a whole (c, tau) grid cheap.
+        """
+        m = self.posterior.model_step(t)
+        alpha = self.posterior.alpha[m]
+        S, _, J = alpha.shape
+        pol = np.ascontiguousarray(policies, dtype=np.float64)
+        mixed = np.empty((self.n_samples, pol.shape[0], S, J))
+        _kernels.dirichlet_policy_rows(alpha, pol, self._seeds(0, m), mixed, _kernels.KE, _kernels.WE, _kernels.FE)
+        return _contract_mixtures(mixed, values)
 
     def rewards(self, t: int) -> np.ndarray:
         """(K, S, A) expected-reward draws for step ``t``."""
