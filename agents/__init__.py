@@ -3,7 +3,7 @@
 from agents.baselines import AugmentedMDP, MadrasDefer, MozannarDefer, OnlineDeferral
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
-from agents.evaluation import EvalResult, evaluate, exact_value
+from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.sltd import SLTD
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "OnlineDeferral",
     "collect",
     "evaluate",
+    "evaluate_many",
     "exact_value",
 ]
 

@@ -10,6 +10,7 @@ of all steps that were deferred.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -223,6 +224,143 @@ def evaluate(
         first_deferral=float(np.mean(firsts)) if firsts else None,
         returns=returns,
     )
+
+
+def evaluate_many(
+    env: gym.Env | str,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policies: Sequence[Any],
+    n_episodes: int = 1000,
+    seed: int | None = 0,
+    *,
+    max_envs: int = 20_000,
+) -> list[EvalResult]:
+    """Evaluate several deferral policies on common random numbers, in few large batches.
+
+    ``evaluate_many(...)[j]`` is exactly ``evaluate(env, target_policy, expert_policy,
+    deferral_policies[j], n_episodes, seed)``: every policy meets the same patients, days
+    and action draws. Where the env's native vector env accepts the ``replicas`` reset
+    option (``sltd/DiabetesDrift-v0``), up to ``max_envs // n_episodes`` policies share
+    one vector env, each in its own block of ``n_episodes`` sub-envs living the same
+    replicated days, so one batched rollout serves them all (the cost of a screening
+    sweep is then set by the simulator, not by per-batch overhead). Otherwise, and when
+    ``n_episodes`` exceeds one batch of :func:`evaluate` (1000), it calls
+    :func:`evaluate` per policy. Policies with identical decisions are rolled out once.
+
+    Args:
+        env: An env or a registered env id.
+        target_policy, expert_policy: As for :func:`evaluate`.
+        deferral_policies: Objects with ``defer(obs, t)`` (``DeferralPolicy`` tables are
+            looked up for all blocks at once).
+        n_episodes: Episodes per policy, in [2, 1000] for the batched path.
+        seed: Seed of the env and of the action draws (shared by all policies).
+        max_envs: Most sub-envs in one vector env (memory: about 30 kB per diabetes
+            patient).
+
+    Returns:
+        One :class:`EvalResult` per policy, in order.
+    """
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 2:
+        raise ValueError(f"n_episodes must be an integer >= 2, got {n_episodes!r}")
+    if isinstance(max_envs, bool) or not isinstance(max_envs, (int, np.integer)) or max_envs < 1:
+        raise ValueError(f"max_envs must be a positive integer, got {max_envs!r}")
+    policies = list(deferral_policies)
+    for pol in policies:
+        if not callable(getattr(pol, "defer", None)):
+            raise TypeError("every deferral policy must have a defer(obs, t) method")
+    # Identical tables give identical rollouts: evaluate each distinct one once.
+    keys, distinct, index = {}, [], []
+    for pol in policies:
+        dec = getattr(pol, "decisions", None)
+        key = (dec.tobytes(), dec.shape, _is_permanent(pol)) if isinstance(dec, np.ndarray) else id(pol)
+        if key not in keys:
+            keys[key] = len(distinct)
+            distinct.append(pol)
+        index.append(keys[key])
+    spec = _vector_spec(env)
+    per_batch = max(1, int(max_envs) // int(n_episodes))
+    results: list[EvalResult] = []
+    if spec is None or n_episodes > 1000 or not _supports_replicas(spec):
+        results = [evaluate(env, target_policy, expert_policy, pol, n_episodes, seed) for pol in distinct]
+    else:
+        for j0 in range(0, len(distinct), per_batch):
+            chunk = distinct[j0 : j0 + per_batch]
+            results += _evaluate_replicated(spec, target_policy, expert_policy, chunk, int(n_episodes), seed)
+    return [results[i] for i in index]
+
+
+def _supports_replicas(spec: Any) -> bool:
+    envs = gym.make_vec(spec, num_envs=1, vectorization_mode="vector_entry_point")
+    try:
+        return "replicas" in getattr(envs.unwrapped, "reset_options", ())
+    finally:
+        envs.close()
+
+
+def _evaluate_replicated(
+    spec: Any, target_policy: Any, expert_policy: Any, policies: list[Any], n: int, seed: int | None
+) -> list[EvalResult]:
+    """:func:`_evaluate_vector` for P policies at once, block ``j`` of ``n`` sub-envs per policy."""
+    P = len(policies)
+    envs = gym.make_vec(spec, num_envs=P * n, vectorization_mode="vector_entry_point")
+    # The same streams as evaluate(): block j sees exactly what a lone evaluation sees.
+    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
+    rng = np.random.default_rng(act_seq)
+    start = int(envs.single_action_space.start)
+    block = np.repeat(np.arange(P), n)
+    permanent = np.array([_is_permanent(p) for p in policies])[block]
+    tables = [getattr(p, "decisions", None) for p in policies]
+    stacked = None
+    if all(isinstance(d, np.ndarray) and d.shape == tables[0].shape for d in tables):
+        stacked = np.stack(tables)  # (P, T, S): one fancy index for every block
+    try:
+        obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]), options={"replicas": P})
+        t = np.asarray(info.get("t", np.zeros(P * n, dtype=np.int64)), dtype=np.int64)
+        active = np.ones(P * n, dtype=bool)
+        ret = np.zeros(P * n)
+        first = np.full(P * n, -1)
+        handed_over = np.zeros(P * n, dtype=bool)
+        deferred = np.zeros(P, dtype=np.int64)
+        steps = np.zeros(P, dtype=np.int64)
+        while active.any():
+            if stacked is not None and obs.ndim == 1:
+                asked = stacked[block, np.minimum(t, stacked.shape[1] - 1), obs]
+            else:
+                parts = [
+                    _batch_defer(pol, obs[j * n : (j + 1) * n], t[j * n : (j + 1) * n])
+                    for j, pol in enumerate(policies)
+                ]
+                asked = np.concatenate(parts)
+            defer = (handed_over | asked) & active
+            handed_over |= defer & permanent
+            p = np.where(defer[:, None], _batch_probs(expert_policy, obs, t), _batch_probs(target_policy, obs, t))
+            cdf = np.cumsum(p, axis=1)
+            u = np.tile(rng.random(n), P)  # each block draws what a lone evaluation draws
+            a = np.minimum((u[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), p.shape[1] - 1)
+            first = np.where(defer & (first < 0), t, first)
+            deferred += np.bincount(block, weights=defer, minlength=P).astype(np.int64)
+            steps += np.bincount(block, weights=active, minlength=P).astype(np.int64)
+            obs, r, terminated, truncated, info = envs.step(start + a)
+            ret += np.where(active, r, 0.0)
+            t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
+            active &= ~(terminated | truncated)
+    finally:
+        envs.close()
+    out = []
+    for j in range(P):
+        rj, fj = ret[j * n : (j + 1) * n], first[j * n : (j + 1) * n]
+        out.append(
+            EvalResult(
+                value_mean=float(rj.mean()),
+                value_se2=float(2.0 * rj.std(ddof=1) / np.sqrt(n)),
+                defer_frequency=int(deferred[j]) / int(steps[j]),
+                n_episodes=n,
+                first_deferral=float(fj[fj >= 0].mean()) if (fj >= 0).any() else None,
+                returns=rj.copy(),
+            )
+        )
+    return out
 
 
 def exact_value(

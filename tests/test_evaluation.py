@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from agents import SLTD, DeferralPolicy, collect, decompose_uncertainty, evaluate, exact_value
+from agents import SLTD, DeferralPolicy, collect, decompose_uncertainty, evaluate, evaluate_many, exact_value
 from agents.sltd import NumpySampler, TabularPosterior
 from agents.uncertainty import _reward_moments, exact_moments
 from sltd_envs.core.tabular import mixture_table
@@ -130,3 +130,58 @@ def test_decomposition_bad_input(setup):
     permanent = DeferralPolicy(policy.probabilities, policy.decisions, permanent=True)
     with pytest.raises(ValueError, match="permanent"):
         decompose_uncertainty(env, data, tar, exp, permanent)
+
+
+class _RuleOnly:
+    """A deferral rule with only ``defer(obs, t)`` (no table to stack)."""
+
+    def __init__(self, table: np.ndarray) -> None:
+        self.table = table
+
+    def defer(self, obs, t) -> bool:
+        return bool(self.table[min(t, len(self.table) - 1), obs])
+
+
+def _random_policies(rng, T, S, n):
+    pols = [DeferralPolicy.never(T, S), DeferralPolicy.always(T, S)]
+    for i in range(n):
+        probs = rng.random((T, S))
+        pols.append(DeferralPolicy(probs, probs < 0.3, permanent=i == n - 1))
+    return [*pols, pols[2]]  # a duplicate is evaluated once and reported twice
+
+
+@pytest.mark.parametrize("env_id", ["sltd/DiabetesDrift-v0", "sltd/Synthetic-v0"])
+def test_evaluate_many_is_exactly_evaluate_per_policy(env_id):
+    # Diabetes: one replicated vector env for all policies (max_envs forces two chunks);
+    # synthetic (no replicas option): the per-policy fallback. Both must equal evaluate().
+    env = gym.make(env_id)
+    u = env.unwrapped
+    T, S = u.horizon if hasattr(u, "horizon") else 96, env.observation_space.n
+    pols = _random_policies(np.random.default_rng(3), T, S, 3)
+    many = evaluate_many(env, u.target_policy, u.expert_policy, pols, n_episodes=12, seed=4, max_envs=40)
+    assert len(many) == len(pols)
+    # A rule without a table goes through its own defer() per block.
+    mixed = evaluate_many(env, u.target_policy, u.expert_policy, [pols[2], _RuleOnly(pols[3].decisions)], 12, 4)
+    np.testing.assert_array_equal(mixed[0].returns, many[2].returns)
+    np.testing.assert_array_equal(mixed[1].returns, many[3].returns)
+    for pol, got in zip(pols, many, strict=True):
+        want = evaluate(env, u.target_policy, u.expert_policy, pol, n_episodes=12, seed=4)
+        np.testing.assert_array_equal(got.returns, want.returns)
+        assert (got.defer_frequency, got.first_deferral, got.value_se2) == (
+            want.defer_frequency,
+            want.first_deferral,
+            want.value_se2,
+        )
+    assert many[1].defer_frequency == 1.0 and many[0].defer_frequency == 0.0
+    other = evaluate_many(env, u.target_policy, u.expert_policy, pols[:2], n_episodes=12, seed=5)
+    assert not np.array_equal(other[0].returns, many[0].returns)
+
+
+def test_evaluate_many_bad_input(setup):
+    env, tar, exp, *_ = setup
+    with pytest.raises(ValueError, match="n_episodes must be an integer >= 2"):
+        evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8)], n_episodes=1)
+    with pytest.raises(ValueError, match="max_envs must be a positive integer"):
+        evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8)], max_envs=0)
+    with pytest.raises(TypeError, match="defer"):
+        evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8), object()])

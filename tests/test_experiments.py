@@ -231,7 +231,6 @@ def test_rollouts_match_exact_value(vector):
 
     from agents import DeferralPolicy, exact_value
     from agents.experiments.trajectories import rollouts
-
     from sltd_envs.synthetic import SyntheticEnv
 
     env = gym.make("sltd/Synthetic-v0") if vector else SyntheticEnv()

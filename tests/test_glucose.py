@@ -382,6 +382,29 @@ def test_vector_env_same_step_autoreset_and_termination():
     assert info["t"][:2].tolist() == [0, 0]
 
 
+def test_vector_env_replicas_repeat_a_lone_reset():
+    # Block j of a replicated reset lives exactly the day of a lone reset with that seed.
+    lone = DiabetesDriftVectorEnv(num_envs=3)
+    rep = DiabetesDriftVectorEnv(num_envs=9)
+    o1, i1 = lone.reset(seed=21)
+    o3, i3 = rep.reset(seed=21, options={"replicas": 3})
+    np.testing.assert_array_equal(np.tile(o1, 3), o3)
+    np.testing.assert_array_equal(np.tile(i1["patient_b"], 3), i3["patient_b"])
+    actions = np.random.default_rng(22).choice([0, 1, 5, 6], (40, 3))  # moderate doses: patients live
+    alive = np.ones(3, dtype=bool)
+    for a in actions:
+        r1, r3 = lone.step(a), rep.step(np.tile(a, 3))
+        for j in range(3):
+            blk = slice(3 * j, 3 * j + 3)
+            np.testing.assert_array_equal(r1[0][alive], r3[0][blk][alive])
+            np.testing.assert_array_equal(r1[1][alive], r3[1][blk][alive])
+            np.testing.assert_array_equal(r1[4]["bg"][alive], r3[4]["bg"][blk][alive])
+        alive &= ~(r1[2] | r1[3])
+    assert alive.any()  # the comparison covered live patients
+    _, i_no = rep.reset(seed=21)  # without replicas the nine days differ
+    assert not np.array_equal(i_no["cgm"][:3], i_no["cgm"][3:6])
+
+
 def test_vector_env_bad_arguments():
     with pytest.raises(ValueError, match="max_episode_steps"):
         DiabetesDriftVectorEnv(num_envs=2, max_episode_steps=200)
@@ -392,3 +415,6 @@ def test_vector_env_bad_arguments():
         envs.reset(options={"patients": [(A, B), (A, "x")]})
     with pytest.raises(ValueError, match="speed must be finite"):
         envs.reset(options={"speed": [1.0, -1.0]})
+    for bad in (3, 0, 1.5, True):
+        with pytest.raises(ValueError, match=r"options\['replicas'\] must be a positive integer dividing"):
+            envs.reset(options={"replicas": bad})

@@ -41,7 +41,7 @@ import numpy as np
 
 from agents.data import EpisodeDataset, collect
 from agents.deferral import DeferralPolicy
-from agents.evaluation import EvalResult, evaluate
+from agents.evaluation import EvalResult, evaluate, evaluate_many
 from agents.experiments.sweep import COSTS, THRESHOLDS, SweepRow, sweep_sltd
 from agents.sltd import VARIANTS
 
@@ -144,9 +144,11 @@ def rank_by_evaluation(
             cache[key] = evaluate(env, target_policy, expert_policy, policy, n_episodes=n, seed=s)
         return cache[key]
 
+    # The whole screen in few batched rollouts, every grid point on the same days.
+    screens = evaluate_many(env, target_policy, expert_policy, [r.policy for r in rows], n_screen, screen_seed)
     by_method: dict[str, list[tuple[SweepRow, EvalResult]]] = {}
-    for row in rows:
-        by_method.setdefault(row.method, []).append((row, run(row.policy, n_screen, screen_seed)))
+    for row, scr in zip(rows, screens, strict=True):
+        by_method.setdefault(row.method, []).append((row, scr))
     best = {}
     for method, scored in by_method.items():
         scored.sort(key=lambda rs: (rs[1].value_mean, -rs[1].defer_frequency), reverse=True)

@@ -3,7 +3,9 @@
 A *task* is one (env, seed, method). Inside it the batch data for (env, seed) is
 collected, the method is fitted on its whole parameter grid at once (SLTD reuses one set
 of posterior draws for every (c, tau)), every grid point is scored (exactly on tabular
-envs, by a short Monte-Carlo screen otherwise), and the best one is evaluated with
+envs, on a fitted model for HIV, and otherwise by a short Monte-Carlo screen of the whole
+grid in one batched rollout on common random numbers, :func:`agents.evaluate_many`), and
+the best one is evaluated with
 ``n_eval`` episodes. Tasks are seeded by their own (env, seed) only, so every backend
 gives identical results.
 
@@ -31,7 +33,7 @@ import sltd_envs
 from agents.baselines import ALPHAS
 from agents.data import collect
 from agents.deferral import DeferralPolicy
-from agents.evaluation import evaluate, exact_value
+from agents.evaluation import evaluate, evaluate_many, exact_value
 from agents.experiments.sweep import COSTS, THRESHOLDS
 from agents.sltd import SLTD
 
@@ -253,9 +255,11 @@ def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     eval_seed = task.seed + 10_000
     rows: list[dict[str, Any]] = []
     scores = []
-    for params, policy in fitted:
+    if screen == "mc":  # one batched rollout on common random numbers for the whole grid
+        mc_scores = evaluate_many(env, tar, exp, [pol for _, pol in fitted], n_episodes=cfg["n_screen"], seed=eval_seed)
+    for i, (params, policy) in enumerate(fitted):
         if screen == "mc":
-            score = evaluate(env, tar, exp, policy, n_episodes=cfg["n_screen"], seed=eval_seed)
+            score = mc_scores[i]
         else:
             score = exact_value(P, R, tar, exp, policy, initial_state=d0)
         scores.append(score.value_mean)

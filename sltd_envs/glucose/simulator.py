@@ -142,6 +142,7 @@ class BatchSimulator:
         drift: np.ndarray | bool,
         mask: np.ndarray | None = None,
         meals: np.ndarray | None = None,
+        replicas: int = 1,
     ) -> None:
         """Start new days for the patients in ``mask`` (all by default).
 
@@ -153,6 +154,11 @@ class BatchSimulator:
             mask: Boolean (N,) mask of the patients to reset.
             meals: Optional (n_reset, 1440) announced carbohydrate [g] per minute,
                 replacing the random scenario (used by the reference tests).
+            replicas: Draw the meals and the sensor noise for ``n_reset / replicas``
+                patients and repeat them block-wise (row ``i`` shares the draws of row
+                ``i mod (n_reset / replicas)``): common random numbers for comparing
+                policies. The draws of the first block are exactly those of a reset
+                of ``n_reset / replicas`` patients.
         """
         mask = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         k = int(mask.sum())
@@ -174,13 +180,16 @@ class BatchSimulator:
         self.last_cho[mask] = 0.0
         self.last_qsto[mask] = self.x[0, mask] + self.x[1, mask]
         self.last_food[mask] = 0.0
+        if replicas < 1 or k % replicas:
+            raise ValueError(f"replicas must be a positive divisor of the {k} patients reset, got {replicas!r}")
+        m = k // replicas
         if meals is None:
-            times, amounts = devices.random_meals(rng, k)
-            self.meals[mask] = devices.meal_schedule(times, amounts)
+            times, amounts = devices.random_meals(rng, m)
+            self.meals[mask] = np.tile(devices.meal_schedule(times, amounts), (replicas, 1))
         else:
             self.meals[mask] = np.asarray(meals, dtype=np.float64).reshape(k, EPISODE_MINUTES)
-        z = rng.standard_normal((k, self._n_innov))
-        self.noise[mask] = devices.cgm_noise(z, self.sensor, EPISODE_MINUTES + 1)
+        z = rng.standard_normal((m, self._n_innov))
+        self.noise[mask] = np.tile(devices.cgm_noise(z, self.sensor, EPISODE_MINUTES + 1), (replicas, 1))
         w = self.weights()[mask]
         vg = self.p_b[model.BASE][model.VG, mask] + w * self.p_diff[model.BASE][model.VG, mask]
         self.bg[mask] = self.x[model.GS, mask] / vg

@@ -29,6 +29,8 @@ from sltd_envs.glucose.env import (
 from sltd_envs.glucose.params import ADOLESCENTS
 from sltd_envs.glucose.simulator import BatchSimulator, patient_indices
 
+#: Reset options of the vector env: the single env's, plus ``replicas``.
+VECTOR_RESET_OPTIONS = (*RESET_OPTIONS, "replicas")
 _INFO_KEYS = ("t", "cgm", "bg", "risk", "drift_weight", "insulin", "cho", "patient_a", "patient_b")
 
 
@@ -48,7 +50,13 @@ class DiabetesDriftVectorEnv(VectorEnv):
             ``info["final_info"]`` hold the last observation and info).
 
     ``reset(options=...)`` takes ``patients`` as one pair for all sub-envs or an (N, 2)
-    array of names, ``speed`` and ``drift`` as scalars or (N,) arrays.
+    array of names, ``speed`` and ``drift`` as scalars or (N,) arrays, and ``replicas``
+    (an integer r dividing N, default 1): the patient pairs, meals and sensor noise are
+    drawn for N / r sub-envs and repeated block-wise, so sub-envs ``i`` and
+    ``i + j·N/r`` live the same day (common random numbers for comparing r policies on
+    the same patients; :func:`agents.evaluate_many` uses it). With a seed, block 0 is
+    exactly the day of a reset of N / r sub-envs with that seed. Only this reset is
+    replicated; sub-envs that autoreset later draw independent days.
 
     Example:
         >>> import gymnasium as gym, sltd_envs
@@ -59,6 +67,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": [], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    reset_options = VECTOR_RESET_OPTIONS  #: what ``reset(options=...)`` accepts
 
     def __init__(
         self,
@@ -118,10 +127,13 @@ class DiabetesDriftVectorEnv(VectorEnv):
         """Reset every sub-env (a seeded reset fixes all of them)."""
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - set(RESET_OPTIONS)
+        unknown = set(options) - set(VECTOR_RESET_OPTIONS)
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(RESET_OPTIONS)}")
+            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(VECTOR_RESET_OPTIONS)}")
         n = self.num_envs
+        replicas = options.get("replicas", 1)
+        if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or replicas < 1 or n % replicas:
+            raise ValueError(f"options['replicas'] must be a positive integer dividing num_envs={n}, got {replicas!r}")
         speed = np.broadcast_to(np.asarray(options.get("speed", self.speed), dtype=object), (n,))
         self._episode_speed = np.array([check_speed(s) for s in speed])
         self._episode_drift = np.broadcast_to(np.asarray(options.get("drift", self.drift), dtype=bool), (n,)).copy()
@@ -134,7 +146,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
             rows = patient_indices([pair_from_option(tuple(p) if not isinstance(p, str) else p) for p in pairs_in])
         else:
             rows = None
-        self._reset_rows(np.ones(n, dtype=bool), rows)
+        self._reset_rows(np.ones(n, dtype=bool), rows, replicas=int(replicas))
         self._prev_done[:] = False
         self._reset_called = True
         return self._obs(), self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
@@ -187,21 +199,26 @@ class DiabetesDriftVectorEnv(VectorEnv):
         """Nothing to release: the simulator is plain numpy."""
 
     # --- helpers -----------------------------------------------------------------
-    def _reset_rows(self, mask: np.ndarray, rows: np.ndarray | None) -> None:
-        k = int(mask.sum())
-        if rows is None and self._original_row is not None:
+    def _reset_rows(self, mask: np.ndarray, rows: np.ndarray | None, replicas: int = 1) -> None:
+        n_all = int(mask.sum())
+        k = n_all // replicas  # pairs are drawn for one block, then repeated
+        if rows is not None:
+            rows = rows[mask]
+        elif self._original_row is not None:
             # The original patient a, and b drawn from the others.
             second = self._b_rows[self.np_random.integers(0, len(self._b_rows), size=k)]
             rows = np.stack([np.full(k, self._original_row), second], axis=1)
-        elif rows is None:
+        else:
             # Distinct pairs from the pool: draw a, then b among the others.
             m = len(self._pool_rows)
             first = self.np_random.integers(0, m, size=k)
             second = (first + self.np_random.integers(1, m, size=k)) % m
             rows = np.stack([self._pool_rows[first], self._pool_rows[second]], axis=1)
-        else:
-            rows = rows[mask]
-        self._sim.reset(self.np_random, rows, self._episode_speed[mask], self._episode_drift[mask], mask=mask)
+        if len(rows) != n_all:
+            rows = np.tile(rows, (replicas, 1))
+        self._sim.reset(
+            self.np_random, rows, self._episode_speed[mask], self._episode_drift[mask], mask=mask, replicas=replicas
+        )
         self._cgm[mask] = self._sim.cgm[mask]
         self._t[mask] = 0
 
