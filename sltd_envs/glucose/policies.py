@@ -216,6 +216,20 @@ def local_exploration(greedy: np.ndarray, explore: float) -> Callable:
     return choose
 
 
+def _returns_to_go(data: Rollouts, absorb: bool) -> np.ndarray:
+    """(T + 1, N) returns-to-go ``sum_{k >= t} r_k`` (row T and padding steps add zero)."""
+    T = HORIZON
+    rewards = data.rewards.copy()
+    ends = np.flatnonzero(data.terminated.any(axis=0))
+    if absorb and ends.size:
+        # With reward="risk" a terminated day keeps its last reward to the end of the day.
+        last = data.lengths[ends] - 1
+        rewards[last, ends] *= T - last
+    to_go = np.zeros((T + 1, rewards.shape[1]))
+    to_go[:T] = np.cumsum(rewards[::-1], axis=0)[::-1]
+    return to_go
+
+
 def monte_carlo_q(
     data: Rollouts, *, window: int = 1, min_count: int = 30, penalty: float = 1.0, absorb: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -231,12 +245,7 @@ def monte_carlo_q(
             (with ``reward="risk"``, dying early must not look like escaping risk).
     """
     T, S, A = HORIZON, N_BINS, N_ACTIONS
-    rewards = data.rewards.copy()
-    ends = np.flatnonzero(data.terminated.any(axis=0))
-    if absorb and ends.size:
-        last = data.lengths[ends] - 1
-        rewards[last, ends] *= T - last
-    to_go = np.cumsum(rewards[::-1], axis=0)[::-1]
+    to_go = _returns_to_go(data, absorb)
     n, s1, s2 = np.zeros((3, T, S * A))
     for t in range(T):
         m = t < data.lengths
@@ -253,9 +262,95 @@ def monte_carlo_q(
     return q.reshape(T, S, A), n.reshape(T, S, A)
 
 
-def learn_greedy(
+def n_step_q(
+    data: Rollouts,
+    *,
+    n_step: int,
+    window: int = 1,
+    min_count: int = 30,
+    penalty: float = 1.0,
+    absorb: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batch n-step Q-learning: lower-confidence ``Q[t, s, a]`` and sample counts.
+
+    Each collected step ``(t, s_t, a_t)`` of an episode of length ``L`` gets the target
+
+        ``G = r_t + ... + r_{t+n-1} + max_a' Q(t + n, s_{t+n}, a')``  if ``t + n < L``,
+        ``G = r_t + ... + r_{L-1}`` (the plain return-to-go)          otherwise,
+
+    so a severe-glucose termination or the end of the day ends the sum. ``Q(t, s, a)`` is
+    the mean of the targets of the steps at ``(s, a)`` within ``window`` steps of ``t``,
+    minus ``penalty`` standard errors, for cells with at least ``min_count`` samples
+    (``-inf`` otherwise); the ``max`` runs over those supported cells. Where
+    ``(t + n, s_{t+n})`` has no supported action, the step's own return-to-go stands in
+    (the Monte-Carlo target) rather than dropping the sample. The table is computed
+    backward over ``t`` in one pass: ``Q(t + n)`` is final before any target that needs it,
+    which requires ``window < n_step``. The n rewards are the behaviour policy's
+    (uncorrected n-step Q-learning, no importance weights): with local exploration they
+    are near-greedy.
+
+    ``n_step = 1`` is ordinary (Watkins) Q-learning on the batch, converged;
+    ``n_step >= HORIZON`` is :func:`monte_carlo_q`.
+
+    Args:
+        data: Rollouts to learn from.
+        n_step: Bootstrap horizon n, in steps (>= 1).
+        window: Steps ``t'`` with ``|t' - t| <= window`` share their samples with ``t``.
+        min_count: Cells with fewer samples get ``-inf``.
+        penalty: Standard errors subtracted from each mean (pessimism against picking,
+            and bootstrapping from, the luckiest of 25 noisy estimates).
+        absorb: A terminated episode keeps its last reward for the remaining steps.
+
+    Returns:
+        ``Q`` and the per-cell sample counts, each of shape (T, S, A).
+
+    Raises:
+        ValueError: If ``n_step < 1``, ``window < 0`` or ``window >= n_step``.
+    """
+    if n_step < 1:
+        raise ValueError(f"n_step must be at least 1, got {n_step}")
+    if not 0 <= window < n_step:
+        raise ValueError(f"window must lie in [0, n_step), got window={window}, n_step={n_step}")
+    T, S, A = HORIZON, N_BINS, N_ACTIONS
+    to_go = _returns_to_go(data, absorb)
+    lengths = data.lengths
+    n, s1, s2 = np.zeros((3, T, S * A))
+    q = np.full((T, S * A), -np.inf)
+    v = np.full((T + 1, S), -np.inf)  # max_a Q(t, s, a) over supported cells
+
+    def finalize(t: int) -> None:
+        mean = s1[t] / np.maximum(n[t], 1)
+        se = np.sqrt(np.maximum(s2[t] / np.maximum(n[t], 1) - mean**2, 0.0) / np.maximum(n[t], 1))
+        q[t] = np.where(n[t] >= min_count, mean - penalty * se, -np.inf)
+        v[t] = q[t].reshape(S, A).max(axis=1)
+
+    for u in range(T - 1, -1, -1):
+        idx = np.flatnonzero(u < lengths)
+        y = to_go[u, idx]
+        k = u + n_step
+        if k < T:
+            boot = k < lengths[idx]
+            j = idx[boot]
+            tail = v[k, data.states[k, j]]  # final: Q(k) got its last samples at step k - window > u
+            y = y.copy()
+            y[boot] = np.where(np.isfinite(tail), to_go[u, j] - to_go[k, j] + tail, to_go[u, j])
+        cell = data.states[u, idx] * A + data.actions[u, idx]
+        c0, c1, c2 = (np.bincount(cell, w, minlength=S * A) for w in (None, y, y * y))
+        lo, hi = max(u - window, 0), min(u + window + 1, T)
+        n[lo:hi] += c0
+        s1[lo:hi] += c1
+        s2[lo:hi] += c2
+        if u + window < T:  # step u was the last contributor to Q(u + window)
+            finalize(u + window)
+    for t in range(min(window, T)):  # their windows are clipped at step 0
+        finalize(t)
+    return q.reshape(T, S, A), n.reshape(T, S, A)
+
+
+def learn_q(
     *,
     drift: bool,
+    n_step: int = 16,
     n_episodes: int = 4000,
     rounds: int = 1,
     explore: float = 0.5,
@@ -266,33 +361,45 @@ def learn_greedy(
     seed: int = 0,
     start: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Learn (T, S) greedy actions by batch policy iteration (see the module docstring).
+    """Learn (T, S) greedy actions by batch n-step Q-learning (see the module docstring).
 
     Args:
         drift: Learn on drifting days (expert) or on the original patient without
             drift (target).
+        n_step: Bootstrap horizon of :func:`n_step_q` (``HORIZON``: Monte-Carlo).
         n_episodes: Patient-days collected per round.
-        rounds: Rounds of collection and improvement.
+        rounds: Rounds of collection (with the current greedy policy, explored) and
+            re-learning.
         explore: Per-step probability of the one-level dose perturbation.
-        window, min_count, penalty: As for :func:`monte_carlo_q`.
+        window, min_count, penalty: As for :func:`n_step_q`.
         reward: The env reward learned on.
         seed: Seed of round 0; round ``k`` uses the ``k``-th child of its seed sequence.
         start: (T, S) greedy actions to start from (default :func:`baseline_greedy`).
 
     Returns:
         The greedy actions and JSON-ready metadata describing how they were learned.
+
+    Raises:
+        ValueError: If ``n_step < 1`` or ``window`` is not in ``[0, n_step)``.
     """
+    if n_step < 1:
+        raise ValueError(f"n_step must be at least 1, got {n_step}")
+    if not 0 <= window < n_step:
+        raise ValueError(f"window must lie in [0, n_step), got window={window}, n_step={n_step}")
     greedy = baseline_greedy() if start is None else np.asarray(start, dtype=np.int64).copy()
     original = None
     round_seeds = np.random.SeedSequence(seed).generate_state(max(rounds, 1))
     for k in range(rounds):
         data = rollout(local_exploration(greedy, explore), n_episodes, int(round_seeds[k]), drift=drift, reward=reward)
         original = data.original_patient
-        q, _ = monte_carlo_q(data, window=window, min_count=min_count, penalty=penalty, absorb=reward == "risk")
+        q, _ = n_step_q(
+            data, n_step=n_step, window=window, min_count=min_count, penalty=penalty, absorb=reward == "risk"
+        )
         supported = np.isfinite(q).any(axis=2)
-        greedy = np.where(supported, np.argmax(np.where(np.isfinite(q), q, -np.inf), axis=2), greedy)
+        greedy = np.where(supported, np.argmax(q, axis=2), greedy)
     meta = {
-        "method": "batch policy iteration: Monte-Carlo Q(t, s, a) (lower confidence) + greedy improvement",
+        "method": f"n-step Q-learning (batch, tabular, n={n_step}): lower-confidence Q(t, s, a) + greedy",
+        "n_step": int(n_step),
         "drift": bool(drift),
         "original_patient": original,
         "n_episodes": int(n_episodes),
