@@ -1,28 +1,33 @@
 """Regenerate the target and expert policies shipped with sltd/DiabetesDrift-v0.
 
-* target: greedy policy learned on the original patient (the registered env's
+* target: greedy policy Q-learned on the original patient (the registered env's
   ``original_patient``, adolescent#001) without drift (``drift=False``);
 * expert: the epsilon-greedy version (``--epsilon``, default
   :data:`sltd_envs.glucose.policies.EXPERT_EPSILON` = 0.05, fixed a priori as about one
-  arbitrary dose in twenty decisions) of the greedy policy learned on drifting days
+  arbitrary dose in twenty decisions) of the greedy policy Q-learned on drifting days
   (adolescent#001 drifting into another adolescent).
 
-Both come from :func:`sltd_envs.glucose.policies.learn_greedy` (tabular over 96 steps x
-13 CGM bins x 25 actions; Monte-Carlo Q-values with a lower confidence bound and a greedy
-improvement step, rolled out through the native vector env; the module docstring says
-why not bootstrapped Q-learning, which the paper uses). The script is deterministic for a seed: same seed,
-same arrays. It writes ``target_policy.npz`` and ``expert_policy.npz`` (npz + JSON) into
-``--out`` (default: the package's ``sltd_envs/glucose/data/``) and prints their values
-(never deferring, risk_diff return) on drifting days and on the original patient without
-drift. Measured for the shipped files (seed 0, 1000 episodes, ± 2 s.e.):
+Both come from :func:`sltd_envs.glucose.policies.learn_q`: batch n-step Q-learning
+(``--n-step``, default 48 steps = 12 h, the duration of insulin action in the model;
+tabular over 96 steps x 13 CGM bins x 25 actions, lower-confidence cell means, one greedy
+step, data rolled out through the native vector env). ``--n-step 1`` is one-step
+Q-learning, ``--n-step 96`` the Monte-Carlo limit; the module docstring of
+:mod:`sltd_envs.glucose.policies` says why 48 and tabulates the measured comparison. The
+script is deterministic for a seed: same seed, same arrays. It writes
+``target_policy.npz`` and ``expert_policy.npz`` (npz + JSON) into ``--out`` (default: the
+package's ``sltd_envs/glucose/data/``) and prints their values (never deferring,
+risk_diff return, ± 2 s.e.) on drifting days and on the original patient without drift,
+and the fraction of those days that end in severe glucose. Measured for the shipped files
+(defaults: seed 0, n = 48, 4000 days per learner, 1000 evaluation days):
 
-    target_policy  drifting      -9.989 ± 0.957
-    target_policy  stationary     1.760 ± 0.154
-    expert_policy  drifting      -5.278 ± 0.774
-    expert_policy  stationary     0.588 ± 0.222
+    target_policy  drifting     -10.240 ± 0.948   severe 0.002
+    target_policy  stationary     1.796 ± 0.148   severe 0.000
+    expert_policy  drifting      -5.585 ± 0.808   severe 0.008
+    expert_policy  stationary     0.509 ± 0.237   severe 0.000
 
 Run:
-    python examples/glucose_policies.py                    # the shipped files (about 20 s)
+    python examples/glucose_policies.py                    # the shipped files (about 25 s)
+    python examples/glucose_policies.py --n-step 16 --out /tmp/pol   # another bootstrap horizon
     python examples/glucose_policies.py --episodes 50 --out /tmp/pol --eval-episodes 20
 """
 
@@ -46,6 +51,8 @@ DATA_DIR = Path(policies.__file__).resolve().parent / "data"
 @dataclass
 class Args:
     episodes: int = 4000  #: patient-days collected per learning round
+    n_step: int = 48  #: bootstrap horizon of n-step Q-learning, in 15-minute steps (12 h)
+    window: int = 1  #: neighbouring steps pooled per Q cell (must be < n_step)
     rounds: int = 1  #: rounds of collection and greedy improvement
     explore: float = 0.5  #: per-step probability of a one-level dose perturbation
     epsilon: float = policies.EXPERT_EPSILON  #: the expert's epsilon
@@ -57,6 +64,8 @@ class Args:
 def parse_args(argv: list[str] | None = None) -> Args:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=Args.episodes)
+    p.add_argument("--n-step", type=int, default=Args.n_step, help="bootstrap horizon n (96: Monte-Carlo)")
+    p.add_argument("--window", type=int, default=Args.window, help="steps pooled each side (< n-step)")
     p.add_argument("--rounds", type=int, default=Args.rounds)
     p.add_argument("--explore", type=float, default=Args.explore)
     p.add_argument("--epsilon", type=float, default=Args.epsilon)
@@ -70,9 +79,10 @@ def learn(args: Args) -> dict[str, tuple[np.ndarray, dict]]:
     """The two policy tables and their metadata (deterministic for ``args.seed``)."""
     # Distinct children for the two learners: never one integer for two streams.
     target_seed, expert_seed = (int(s) for s in np.random.SeedSequence(args.seed).generate_state(2))
-    common = {"n_episodes": args.episodes, "rounds": args.rounds, "explore": args.explore}
-    g_tar, m_tar = policies.learn_greedy(drift=False, seed=target_seed, **common)
-    g_exp, m_exp = policies.learn_greedy(drift=True, seed=expert_seed, **common)
+    common = {"n_step": args.n_step, "window": args.window, "n_episodes": args.episodes}
+    common |= {"rounds": args.rounds, "explore": args.explore}
+    g_tar, m_tar = policies.learn_q(drift=False, seed=target_seed, **common)
+    g_exp, m_exp = policies.learn_q(drift=True, seed=expert_seed, **common)
     return {
         "target_policy": (policies.epsilon_greedy(g_tar), {"name": "target", "epsilon": 0.0, **m_tar}),
         "expert_policy": (
@@ -80,6 +90,16 @@ def learn(args: Args) -> dict[str, tuple[np.ndarray, dict]]:
             {"name": "expert", "epsilon": args.epsilon, **m_exp},
         ),
     }
+
+
+def severe_fraction(table: np.ndarray, n_episodes: int, seed: int, *, drift: bool) -> float:
+    """Fraction of days that ``table`` ends in severe glucose (early termination)."""
+
+    def choose(obs: np.ndarray, t: int, rng: np.random.Generator) -> np.ndarray:
+        cdf = np.cumsum(table[t, obs], axis=1)
+        return np.minimum((rng.random((len(obs), 1)) > cdf).sum(axis=1), table.shape[2] - 1)
+
+    return float(policies.rollout(choose, n_episodes, seed, drift=drift).terminated.any(axis=0).mean())
 
 
 def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
@@ -96,7 +116,8 @@ def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
                 env = gym.make("sltd/DiabetesDrift-v0", drift=drift)
                 res = evaluate(env, pol, pol, never, n_episodes=args.eval_episodes, seed=args.seed + 1)
                 patients = "drifting" if drift else "stationary"  # stationary: the original patient
-                print(f"{name:<14} {patients:<11} {res.value_mean:8.3f} ± {res.value_se2:.3f}")
+                severe = severe_fraction(table, args.eval_episodes, args.seed + 1, drift=drift)
+                print(f"{name:<14} {patients:<11} {res.value_mean:8.3f} ± {res.value_se2:.3f}   severe {severe:.3f}")
     return {name: table for name, (table, _) in learned.items()}
 
 

@@ -2,49 +2,83 @@
 
 The shipped policies live in ``sltd_envs/glucose/data/target_policy.npz`` and
 ``expert_policy.npz`` (npz + JSON, :func:`agents._io.save_npz`), written by
-``examples/glucose_policies.py`` with :func:`learn_greedy` on the registered env, whose
-original patient a is ``adolescent#001`` (see ``DiabetesDriftEnv``, Non-stationarity):
+``examples/glucose_policies.py`` with :func:`learn_q` (batch n-step Q-learning, n = 48)
+on the registered env, whose original patient a is ``adolescent#001`` (see
+``DiabetesDriftEnv``, Non-stationarity):
 
-* **target** ``pi_tar(a | s, t)``: the greedy policy learned on the *original patient
+* **target** ``pi_tar(a | s, t)``: the greedy policy Q-learned on the *original patient
   without drift* (``reset(options={"drift": False})``: adolescent#001 all day), the
   paper's "target policy which is learned on the dynamics of the original patient";
 * **expert** ``pi_0``: the epsilon-greedy (:data:`EXPERT_EPSILON`) version of the greedy
-  policy learned the same way on *drifting* days (adolescent#001 drifting into one of
+  policy Q-learned the same way on *drifting* days (adolescent#001 drifting into one of
   the nine other adolescents, drawn per day), i.e. under the non-stationary dynamics
-  (the paper's clinician). The paper learns this policy by Q-learning under dynamics
-  estimated from data; here it is learned model-free from drifting rollouts of the
-  simulator itself, with the time step ``t`` in the table standing in for the drift.
+  (the paper's clinician). The paper Q-learns this policy under dynamics estimated from
+  data; here it is Q-learned model-free from drifting rollouts of the simulator itself,
+  with the time step ``t`` in the table standing in for the drift.
 
-The paper uses Q-learning for both; :func:`learn_greedy` is not Q-learning but one step
-of batch Monte-Carlo policy iteration (below), because bootstrapped Q-learning fails on
-these aliased bins.
-
-How :func:`learn_greedy` learns (batch, tabular over (t, s, a): 96 x 13 x 25):
+How :func:`learn_q` learns (batch, finite-horizon, tabular over (t, s, a): 96 x 13 x 25):
 
 1. Roll out ``n_episodes`` patients through the native vector env with the current
-   greedy policy, perturbing each step's action with probability ``explore`` by one
-   dose level up or down (bolus and basal independently). Exploration stays local
-   because uniform random doses (mean 0.09 U/min, four to eight times an adolescent's
-   basal) drive most patients into severe hypoglycemia within hours, so the data would
-   cover only dying patients.
-2. Estimate ``Q(t, s, a)`` as the mean Monte-Carlo return-to-go of the collected steps
-   at ``(s, a)`` within ``window`` steps of ``t`` (pooling neighbouring 15-minute steps),
-   minus one standard error, for cells with at least ``min_count`` samples.
+   greedy policy (:func:`baseline_greedy` in round 0), perturbing each step's action with
+   probability ``explore`` by one dose level up or down (bolus and basal independently,
+   :func:`local_exploration`). Exploration stays local because uniform random doses
+   (mean 0.09 U/min, four to eight times an adolescent's basal) drive most patients into
+   severe hypoglycemia within hours, so the data would cover only dying patients.
+2. :func:`n_step_q`: every collected step gets the n-step target
+   ``r_t + ... + r_{t+n-1} + max_a' Q(t+n, s_{t+n}, a')`` (the plain return-to-go when
+   the day ends first; a severe-glucose termination ends it), computed backward over
+   ``t`` in one pass. ``Q(t, s, a)`` is the mean target of the steps at ``(s, a)`` within
+   ``window`` steps of ``t``, minus one standard error, for cells with at least
+   ``min_count`` samples; the ``max`` runs over those cells.
 3. Take the greedy action where some action is supported, else keep the previous one.
 
-This is fitted Q evaluation with Monte-Carlo targets followed by a greedy improvement
-step (one step of batch policy iteration per round). Bootstrapped Q-learning / fitted Q
-iteration (targets ``r + max_a' Q(t+1, s', a')``) was tried and fails here: the 13 CGM
-bins alias insulin on board and food in the gut, so ``max`` over aliased next states
-rewards doses that kill later (its greedy policies ended 90% of days in severe
-hypoglycemia). Repeated rounds of improvement overshoot for the same reason, so the
-shipped policies use a single round; see ``examples/glucose_policies.py``.
+``n_step = 1`` is ordinary (Watkins) Q-learning on the batch and ``n_step >= 96`` is
+Monte-Carlo evaluation of the behaviour policy plus one greedy step (:func:`monte_carlo_q`,
+the method of the previous shipped files); the tests check both limits against plain loops.
+
+Why n = 48 steps (12 h). The 13 CGM bins alias insulin on board, insulin action and food
+in the gut, so a bootstrapped ``max_a' Q(t+n, s_{t+n}, a')`` is right only if the dose
+taken at ``t`` no longer acts at ``t+n``: otherwise the bin's value, learned mostly from
+steps that did not take that dose, is credited to it. Rapid insulin is usually said to
+act for about 4 h (n = 16), but in this model (simglucose's UVa/Padova, adolescent#001,
+no meals, basal 0.005 U/min) the glucose lowered by one 15-minute step of 0.02 U/min
+bottoms out at 4 h (step 16), is still at 48% of that dip at 8 h and at 12% at 12 h, when
+the slowest insulin state (``XL``, insulin action on hepatic glucose production) has
+delivered 95% of its action (the remote action ``X`` does so at 6.5 h). So n = 48 is where
+a dose has acted; that impulse response of the model, not the policy values, fixes it
+(the recommended 4 h was tried first; it bootstraps at the very peak of the dose's effect).
+Measured comparison (``examples/glucose_policies.py --n-step N``, one round of 4000 days
+per learner; values of target/expert on drifting (d) and stationary (s) days, 1000
+evaluation days each, 2 s.e. 0.13 to 1.0; mean over learning seeds 0 to 4, whose spread is
+larger than the 2 s.e.: the target's stationary value ranges over about 1.5 across seeds):
+
+=====  ========  ========  ========  ========  ==============
+n      target d  target s  expert d  expert s  expert - tar d
+=====  ========  ========  ========  ========  ==============
+1      -7.93     1.39      -9.07     0.79      -1.14
+16     -9.12     0.60      -6.04     0.27       3.08
+32     -8.94     1.69      -6.12     0.23       2.83
+48     -9.92     1.52      -5.92     0.14       4.00
+64     -9.70     1.51      -6.09     0.26       3.61
+96     -9.70     1.55      -5.86     0.23       3.84
+=====  ========  ========  ========  ========  ==============
+
+One-step Q-learning (window 0) learns a good stationary target, but its drift expert is
+*worse* than the target on drifting days (negative gap for every seed), which the study
+cannot use. With n = 16 the target loses most of its stationary value (-0.76 for seed 0).
+From n = 32 on the values agree within the seed spread; n = 48 keeps the largest expert
+advantage on drifting days. With seed 0 (the shipped files) n = 48 gives target
+-10.24 ± 0.95 (d) / 1.80 ± 0.15 (s) and expert -5.59 ± 0.81 (d) / 0.51 ± 0.24 (s). No
+one-round learner above ends more than 1.4% of days in severe glucose. Repeated rounds of
+collection and re-learning overshoot (n = 16 and 32, 3 rounds: targets -4.1 and -3.4 on
+stationary days, up to 13.5% severe drifting days), so the shipped policies use one round.
 
 Learning uses the env's default reward, ``"risk_diff"``, the one every method is
-evaluated on. ``reward="risk"`` (minus the risk index every step; a severe episode end
-then keeps its last risk for the rest of the day, so that dying early does not look like
-escaping risk) is available; measured on ``risk_diff`` it learned worse policies than
-the baseline it started from.
+evaluated on (it telescopes: a day's return is its first risk minus its last).
+``reward="risk"`` (minus the risk index every step; a severe episode end then keeps its
+last risk for the rest of the day, so that dying early does not look like escaping risk)
+is available; measured on ``risk_diff`` it learned worse policies than the baseline it
+started from.
 
 Fallback: when the files are absent (or ``agents``, which holds the file format, is not
 installed), :func:`target_policy` and :func:`expert_policy` return :func:`baseline_greedy`
@@ -350,7 +384,7 @@ def n_step_q(
 def learn_q(
     *,
     drift: bool,
-    n_step: int = 16,
+    n_step: int = 48,
     n_episodes: int = 4000,
     rounds: int = 1,
     explore: float = 0.5,
