@@ -203,3 +203,23 @@ def test_shipped_policies_are_n_step_q_learning():
         _, meta = load_npz(DATA / f"{name}.npz", kind=policies.POLICY_KIND, version=policies.POLICY_FORMAT_VERSION)
         assert meta["method"].startswith("n-step Q-learning")
         assert 1 <= meta["n_step"] < HORIZON  # genuinely bootstrapped, not the Monte-Carlo limit
+
+
+def test_n_step_q_falls_back_on_the_return_where_the_bootstrap_is_unsupported():
+    """A bootstrapped state with no cell of min_count samples gives the plain return-to-go."""
+    T = HORIZON
+    states = np.zeros((T + 1, 3), dtype=np.int64)
+    states[5, 2] = 1  # only episode 2 visits state 1 at step 5: one sample, below min_count
+    rewards = np.zeros((T, 3))
+    rewards[7, 2] = -4.0
+    data = policies.Rollouts(
+        states=states,
+        actions=np.zeros((T, 3), dtype=np.int64),
+        rewards=rewards,
+        terminated=np.zeros((T, 3), dtype=bool),
+        lengths=np.array([T, T, T]),
+    )
+    q, counts = policies.n_step_q(data, n_step=5, window=0, min_count=2, penalty=0.0, absorb=False)
+    assert counts[5, 1, 0] == 1 and np.isneginf(q[5, 1, 0])
+    # Step 0 of episode 2 bootstraps on the unsupported (5, 1): its target is its return, -4.
+    assert q[0, 0, 0] == pytest.approx(-4.0 / 3)
