@@ -320,8 +320,9 @@ def n_step_q(
     (the Monte-Carlo target) rather than dropping the sample. The table is computed
     backward over ``t`` in one pass: ``Q(t + n)`` is final before any target that needs it,
     which requires ``window < n_step``. The n rewards are the behaviour policy's
-    (uncorrected n-step Q-learning, no importance weights): with local exploration they
-    are near-greedy.
+    (uncorrected n-step Q-learning, no importance weights); local exploration keeps them
+    within one dose level of the greedy policy's, so ``Q`` is the value of about n steps
+    of that policy followed by the greedy one.
 
     ``n_step = 1`` is ordinary (Watkins) Q-learning on the batch, converged;
     ``n_step >= HORIZON`` is :func:`monte_carlo_q`.
