@@ -8,6 +8,7 @@ days. The fast test uses a reduced grid and budget; the full protocol is ``slow`
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from agents.experiments.diabetes import PAPER_DIABETES, reproduce_diabetes
@@ -46,9 +47,16 @@ def test_sltd_is_at_least_as_good_as_the_expert(small):
 
 
 def test_drift_hurts_the_target_more_than_the_expert(small):
-    """The paper's premise: on drifting days the expert is clearly better than the target."""
+    """The paper's premise: on drifting days the expert is clearly better than the target.
+
+    Both are evaluated on the same days (one evaluation seed: same patients, meals and
+    sensor noise), so the comparison is paired: the day-by-day difference must exceed
+    two of its standard errors, which is far tighter than comparing two unpaired
+    intervals (day-to-day variation is shared by both policies).
+    """
     tar, exp = small.results["target"].mc, small.results["expert"].mc
-    assert exp.value_mean - exp.value_se2 > tar.value_mean + tar.value_se2
+    diff = exp.returns - tar.returns
+    assert diff.mean() - 2.0 * diff.std(ddof=1) / np.sqrt(len(diff)) > 0.0
 
 
 @pytest.mark.slow
