@@ -236,6 +236,29 @@ def test_ce_alpha_minimizer_matches_direct_solves(tiny_problem):
     np.testing.assert_allclose(z, phi @ direct.x.reshape(-1, A + 1), atol=1e-3)
 
 
+@pytest.mark.parametrize("l2", [1e-3, 0.5])
+def test_per_cell_newton_matches_lbfgs_on_onehot_features(tiny_problem, l2):
+    # The one-hot objective separates per cell; the vectorized Newton solver must land
+    # on the joint L-BFGS minimizer (and be at a stationary point of the joint objective).
+    rng, T, S, A, _, cells, costs, m = tiny_problem
+    phi = np.eye(T * S)
+    w = ce_alpha_weights(costs * 40.0, m, 0.1, 2.0)  # large weights: the rounding-limited regime
+    cell_w = np.zeros((T * S, A + 1))
+    np.add.at(cell_w, cells, w)
+    cell_w[0] = 0.0  # a cell without data stays at 0
+    newton = fit_softmax(phi, cell_w, l2, len(cells), method="newton")
+    lbfgs = fit_softmax(phi, cell_w, l2, len(cells), method="lbfgs")
+    np.testing.assert_allclose(newton, lbfgs, atol=1e-5)
+    assert np.all(newton[0] == 0.0)
+    _, grad = ce_alpha_objective(newton.ravel(), phi, cell_w, l2, len(cells))
+    assert np.abs(grad).max() < 1e-9
+    np.testing.assert_array_equal(fit_softmax(phi, cell_w, l2, len(cells)), newton)  # "auto" picks Newton
+    with pytest.raises(ValueError, match="method must be"):
+        fit_softmax(phi, cell_w, l2, len(cells), method="sgd")
+    with pytest.raises(ValueError, match="one-hot features"):
+        fit_softmax(feature_matrix(T, S, "additive"), cell_w, l2, len(cells), method="newton")
+
+
 def _with_action_rewards(data: EpisodeDataset, bonus: dict[tuple[int, int, int], float]) -> EpisodeDataset:
     """A copy of ``data`` whose logged rewards get ``bonus[(t, s, a)]`` (an action effect)."""
     tr = data.transitions()

@@ -104,8 +104,29 @@ def ce_alpha_objective(
     return float(value), grad.ravel()
 
 
-def fit_softmax(features: np.ndarray, cell_weights: np.ndarray, l2: float, n_samples: int) -> np.ndarray:
-    """Minimize :func:`ce_alpha_objective` with L-BFGS from zero; returns the (C, A + 1) logits."""
+def fit_softmax(
+    features: np.ndarray, cell_weights: np.ndarray, l2: float, n_samples: int, *, method: str = "auto"
+) -> np.ndarray:
+    """Minimize :func:`ce_alpha_objective`; returns the (C, A + 1) logits.
+
+    With one-hot features (``features`` is the identity, the default ``"onehot"``
+    model) the objective separates into one small strictly convex problem per cell,
+    solved to machine precision by :func:`fit_softmax_per_cell` (vectorized Newton; a
+    diabetes-sized fit takes 0.05 s instead of about a minute of L-BFGS on the joint
+    problem). Shared features use L-BFGS from zero on the joint problem.
+
+    Args:
+        features, cell_weights, l2, n_samples: As for :func:`ce_alpha_objective`.
+        method: ``"auto"`` (Newton per cell when the features are one-hot and
+            ``l2 > 0``, else L-BFGS), ``"newton"`` or ``"lbfgs"``.
+    """
+    if method not in ("auto", "newton", "lbfgs"):
+        raise ValueError(f"method must be 'auto', 'newton' or 'lbfgs', got {method!r}")
+    onehot = features.shape[0] == features.shape[1] and np.array_equal(features, np.eye(features.shape[0]))
+    if method == "newton" and not (onehot and l2 > 0):
+        raise ValueError("method='newton' needs one-hot features and l2 > 0")
+    if method == "newton" or (method == "auto" and onehot and l2 > 0):
+        return fit_softmax_per_cell(cell_weights, l2)
     F, K1 = features.shape[1], cell_weights.shape[1]
     res = minimize(
         ce_alpha_objective,
@@ -116,6 +137,68 @@ def fit_softmax(features: np.ndarray, cell_weights: np.ndarray, l2: float, n_sam
         options={"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15},
     )
     return features @ res.x.reshape(F, K1)
+
+
+def fit_softmax_per_cell(cell_weights: np.ndarray, l2: float, *, tol: float = 1e-10, max_iter: int = 500) -> np.ndarray:
+    """Per-cell minimizers of ``-sum_k w_k log softmax(z)_k + l2 ||z||^2`` (one-hot L_CE^α).
+
+    For one-hot features :func:`ce_alpha_objective` is, up to the factor 1/N, a sum of
+    these independent problems, one per (t, s) cell. Each is strictly convex (``l2 >
+    0``), so damped Newton steps (gradient ``W p - w + 2 l2 z``, Hessian
+    ``W (diag p - p p^T) + 2 l2 I`` with ``W = sum_k w_k``, Armijo backtracking) reach
+    the unique minimizer; all cells are iterated at once. Cells without data stay at 0,
+    their exact minimizer.
+
+    Args:
+        cell_weights: (C, K) non-negative per-cell weights.
+        l2: The L2 penalty, > 0.
+        tol: Stop when every gradient entry is below ``tol · max(1, W)``.
+        max_iter: Newton iterations at most.
+
+    Returns:
+        (C, K) logits.
+
+    Raises:
+        RuntimeError: if some cell has not converged after ``max_iter`` iterations.
+    """
+    w = np.asarray(cell_weights, dtype=np.float64)
+    C, K = w.shape
+    z = np.zeros((C, K))
+    total = w.sum(axis=1)
+    live = np.flatnonzero(total > 0)
+    eye = np.eye(K)
+
+    def objective(zz: np.ndarray, ww: np.ndarray) -> np.ndarray:
+        m = zz.max(axis=1, keepdims=True)
+        lse = m[:, 0] + np.log(np.exp(zz - m).sum(axis=1))
+        return -(ww * zz).sum(axis=1) + ww.sum(axis=1) * lse + l2 * (zz * zz).sum(axis=1)
+
+    for _ in range(max_iter):
+        if live.size == 0:
+            return z
+        zz, ww, W = z[live], w[live], total[live, None]
+        p = np.exp(zz - zz.max(axis=1, keepdims=True))
+        p /= p.sum(axis=1, keepdims=True)
+        g = W * p - ww + 2 * l2 * zz
+        done = np.abs(g).max(axis=1) <= tol * np.maximum(1.0, W[:, 0])
+        if done.all():
+            return z
+        H = W[:, :, None] * (p[:, :, None] * eye - p[:, :, None] * p[:, None, :]) + 2 * l2 * eye
+        d = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
+        f0, slope = objective(zz, ww), (g * d).sum(axis=1)
+        step = np.ones(len(live))
+        # Armijo backtracking per cell; the last term forgives rounding in f, so that
+        # near the minimizer, where f no longer resolves the decrease, full Newton
+        # steps (quadratic convergence) are taken instead of stalling.
+        slack = 1e-13 * np.maximum(np.abs(f0), 1.0)
+        for _ in range(60):
+            bad = objective(zz + step[:, None] * d, ww) > f0 + 1e-4 * step * slope + slack
+            if not bad.any():
+                break
+            step[bad] *= 0.5
+        z[live] = zz + step[:, None] * d
+        live = live[~done]
+    raise RuntimeError(f"the per-cell softmax fit did not converge in {max_iter} Newton iterations")
 
 
 class MozannarDefer:
