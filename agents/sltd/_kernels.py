@@ -287,6 +287,26 @@ if HAVE_NUMBA:
                                 out[k, p, s, j] += w * buf[j]
 
     @njit(parallel=True, cache=True)
+    def batched_matmul(a, b, out):
+        """``out[k] = a[k] @ b[k]`` for (K, R, J) and (K, J, G) arrays, one sample per thread.
+
+        Many small products: OpenBLAS's threads cost more than the arithmetic here and
+        collapse when the cores are shared (measured 50x slower than one thread under
+        load), so the products run as plain loops, inner loop contiguous over G.
+        """
+        n_k, n_r, n_j = a.shape
+        n_g = b.shape[2]
+        for k in prange(n_k):
+            for r in range(n_r):
+                for g in range(n_g):
+                    out[k, r, g] = 0.0
+                for j in range(n_j):
+                    x = a[k, r, j]
+                    if x != 0.0:
+                        for g in range(n_g):
+                            out[k, r, g] += x * b[k, j, g]
+
+    @njit(parallel=True, cache=True)
     def normal_gamma_means(mu, kappa, shape, rate, seeds, out, ke, we, fe):
         """``out[k, s, a] = mu_k`` with ``tau ~ Gamma(shape, rate)``, ``mu_k ~ N(mu, 1 / (kappa tau))``."""
         n_k = out.shape[0]

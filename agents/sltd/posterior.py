@@ -282,7 +282,13 @@ def _contract_mixtures(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
         values: Next-state values, shape (G, K, J).
     """
     K, P, S, J = mixed.shape
-    prod = np.matmul(mixed.reshape(K, P * S, J), np.transpose(values, (1, 2, 0)))  # (K, P·S, G)
+    a = np.ascontiguousarray(mixed.reshape(K, P * S, J), dtype=np.float64)
+    b = np.ascontiguousarray(np.transpose(values, (1, 2, 0)), dtype=np.float64)  # (K, J, G)
+    if _kernels.HAVE_NUMBA:
+        prod = np.empty((K, P * S, b.shape[2]))
+        _kernels.batched_matmul(a, b, prod)
+    else:
+        prod = np.matmul(a, b)  # (K, P·S, G)
     return np.transpose(prod.reshape(K, P, S, -1), (1, 3, 0, 2))
 
 
