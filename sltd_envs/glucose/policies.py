@@ -14,7 +14,11 @@ on the registered env, whose original patient a is ``adolescent#001`` (see
   the nine other adolescents, drawn per day), i.e. under the non-stationary dynamics
   (the paper's clinician). The paper Q-learns this policy under dynamics estimated from
   data; here it is Q-learned model-free from drifting rollouts of the simulator itself,
-  with the time step ``t`` in the table standing in for the drift.
+  with the time step ``t`` in the table standing in for the drift. Why not a tabular
+  model estimated from those rollouts: planning on the maximum-likelihood (t, s, a) -> s'
+  model of the 13 bins is what batch one-step Q-learning converges to (certainty
+  equivalence), i.e. the ``n = 1`` row below, whose drift expert is worse than the target;
+  the n-step learner uses the same data without assuming the bins are Markov.
 
 How :func:`learn_q` learns (batch, finite-horizon, tabular over (t, s, a): 96 x 13 x 25):
 
