@@ -52,19 +52,38 @@ class RewardWeights:
 
 @dataclass(frozen=True)
 class Subtype:
-    """A viral subtype: baseline drug susceptibility and mutation-rate multipliers."""
+    """A viral subtype: baseline drug susceptibility, resistance pathways and mutation-rate multipliers.
+
+    Attributes:
+        name: Subtype label.
+        susceptibility: Baseline susceptibility ``{drug: φ}`` of every strain (polymorphisms).
+        mutation_multiplier: Per-locus multipliers of the case's mutation rates.
+        resistance: Extra residual susceptibility ``{locus: {drug: φ}}`` of the subtype's
+            resistant alleles (see :func:`sltd_envs.hiv.drugs.efficacy_table`).
+    """
 
     name: str
     susceptibility: dict[str, float] = field(default_factory=dict)
     mutation_multiplier: tuple[float, ...] = (1.0, 1.0)
+    resistance: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-#: Subtype B (the commonest non-C subtype in European cohorts; the paper's "subtype M"
-#: patients): polymorphisms lower the activity of lopinavir and atazanavir (illustrative).
+#: Subtype B (the commonest subtype in European cohorts; the paper's "subtype M"
+#: patients): protease polymorphisms lower the activity of lopinavir and atazanavir
+#: (illustrative); darunavir, developed against subtype B, keeps its full activity, so the
+#: B first line TDF+FTC+DRV/r suppresses every strain.
 SUBTYPE_B = Subtype("B", {"LPV/r": 0.35, "ATV/r": 0.5}, (1.0, 1.0))
-#: Subtype C: NNRTI resistance emerges about 10 times faster (V106M needs one
-#: transition instead of two), protease mutations somewhat faster (illustrative).
-SUBTYPE_C = Subtype("C", {}, (10.0, 2.0))
+#: Subtype C: the RT resistance allele also carries K65R, which subtype C selects fast under
+#: tenofovir (template-dependent pausing at codons 64-66) and which lowers tenofovir and
+#: abacavir (illustrative φ); NNRTI resistance emerges about 10 times faster (V106M needs one
+#: transition instead of two), protease mutations somewhat faster. TDF-based regimens
+#: therefore fail in C, and the C first line is the TDF-sparing 3TC+AZT+LPV/r (AZT stays
+#: active, hypersusceptible under M184V).
+SUBTYPE_C = Subtype("C", {}, (10.0, 2.0), {"RT": {"TDF": 0.3, "ABC": 0.6}})
+#: Share of subtype B in Case II: the majority of a European cohort, C the largest non-B
+#: subtype. Chosen from the per-subtype diagnostics (env docstring): with half and half the
+#: rule "target, expert in failing cells" only ties the expert.
+CASE2_SUBTYPE_B_SHARE = 0.6
 #: The reference virus of Case I.
 SUBTYPE_REF = Subtype("ref", {}, (1.0, 1.0))
 
@@ -90,7 +109,7 @@ class Case:
 
 CASES: dict[str, Case] = {
     "I": Case("I", ((SUBTYPE_REF, 1.0),)),
-    "II": Case("II", ((SUBTYPE_B, 0.5), (SUBTYPE_C, 0.5))),
+    "II": Case("II", ((SUBTYPE_B, CASE2_SUBTYPE_B_SHARE), (SUBTYPE_C, 1.0 - CASE2_SUBTYPE_B_SHARE))),
 }
 
 
@@ -179,7 +198,7 @@ class GridDiscretizer:
 
 def regimen_tables(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-subtype efficacies ``(eps1, eps2)`` of shape (n_subtypes, 25, S) and toxicities (25,)."""
-    e1, e2 = zip(*(efficacy_table(sub.susceptibility) for sub, _ in case.subtypes), strict=True)
+    e1, e2 = zip(*(efficacy_table(sub.susceptibility, sub.resistance) for sub, _ in case.subtypes), strict=True)
     return np.stack(e1), np.stack(e2), regimen_toxicity()
 
 

@@ -105,21 +105,31 @@ def regimen_toxicity() -> np.ndarray:
     return np.array([sum(DRUGS[d][2] for d in reg) for reg in REGIMENS])
 
 
-def efficacy_table(subtype_susceptibility: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def efficacy_table(
+    subtype_susceptibility: dict[str, float] | None = None,
+    subtype_resistance: dict[str, dict[str, float]] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-regimen, per-strain efficacies by Bliss independence.
 
     Args:
         subtype_susceptibility: Optional baseline susceptibility multipliers of the
-            patient's viral subtype, ``{drug: φ}`` (default: 1 for every drug).
+            patient's viral subtype, ``{drug: φ}`` (default: 1 for every drug); they act
+            on every strain.
+        subtype_resistance: Optional extra residual susceptibilities of the subtype's
+            resistant alleles, ``{locus: {drug: φ}}``, multiplying :data:`SUSCEPTIBILITY`
+            (a subtype whose resistance pathway at a locus also hits other drugs).
 
     Returns:
         ``(eps1, eps2)``, each of shape (25, S) with ``S = 2**len(LOCI)`` strains
         (bit ``l`` of the strain index marks the resistant allele at ``LOCI[l]``).
     """
     base = subtype_susceptibility or {}
-    unknown = set(base) - set(DRUGS)
+    extra = subtype_resistance or {}
+    unknown = set(base).union(*(set(v) for v in extra.values())) - set(DRUGS)
     if unknown:
-        raise ValueError(f"unknown drugs in subtype_susceptibility: {sorted(unknown)}")
+        raise ValueError(f"unknown drugs in the subtype's susceptibilities: {sorted(unknown)}")
+    if set(extra) - set(LOCI):
+        raise ValueError(f"unknown loci in subtype_resistance: {sorted(set(extra) - set(LOCI))}; expected {LOCI}")
     n_strains = 2 ** len(LOCI)
     eps = {"rti": np.zeros((N_REGIMENS, n_strains)), "pi": np.zeros((N_REGIMENS, n_strains))}
     for a, regimen in enumerate(REGIMENS):
@@ -130,7 +140,7 @@ def efficacy_table(subtype_susceptibility: dict[str, float] | None = None) -> tu
                 phi = base.get(drug, 1.0)
                 for bit, locus in enumerate(LOCI):
                     if (s >> bit) & 1:
-                        phi *= SUSCEPTIBILITY[locus].get(drug, 1.0)
+                        phi *= SUSCEPTIBILITY[locus].get(drug, 1.0) * extra.get(locus, {}).get(drug, 1.0)
                 escape[channel] *= 1.0 - potency * phi
             eps["rti"][a, s] = 1.0 - escape["rti"]
             eps["pi"][a, s] = 1.0 - escape["pi"]

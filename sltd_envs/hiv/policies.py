@@ -56,6 +56,11 @@ def soft_table(greedy: np.ndarray, epsilon: float = POLICY_EPSILON) -> np.ndarra
     return table
 
 
+def first_line(action: int, discretizer: GridDiscretizer | None = None) -> np.ndarray:
+    """Greedy (T, S) actions: regimen ``action`` at every visit and in every cell."""
+    return np.full((HORIZON, (discretizer or GridDiscretizer()).n_states), int(action))
+
+
 def switch_rule(first: int, second: int, discretizer: GridDiscretizer | None = None) -> np.ndarray:
     """Greedy (T, S) actions: ``first`` in non-failing cells, ``second`` where viral load ≥ 1000."""
     failing = (discretizer or GridDiscretizer()).failing()
@@ -80,8 +85,8 @@ def tabular_policies(case: str) -> tuple[TabularPolicy, TabularPolicy]:
         target = TabularPolicy(_case1_target_table(), name="hiv-I-target-qlearning")
         expert = TabularPolicy(soft_table(switch_rule(FIRST_LINE_NNRTI, SECOND_LINE_PI)), name="hiv-I-expert-guideline")
     elif case == "II":
-        target = TabularPolicy(soft_table(switch_rule(FIRST_LINE_NNRTI, DTG_TRIPLE)), name="hiv-II-target-subtypeB")
-        expert = TabularPolicy(soft_table(switch_rule(FIRST_LINE_DRV, DTG_TRIPLE)), name="hiv-II-expert-subtypeC")
+        target = TabularPolicy(soft_table(first_line(FIRST_LINE_DRV)), name="hiv-II-target-subtypeB")
+        expert = TabularPolicy(soft_table(first_line(SECOND_LINE_PI)), name="hiv-II-expert-subtypeC")
     else:
         raise ValueError(f"unknown case {case!r}; expected one of ['I', 'II']")
     return target, expert
