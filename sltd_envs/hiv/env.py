@@ -109,9 +109,13 @@ class HIVEnv(gym.Env):
     years would need stochastic emergence or a two-step mutational path). The floor
     influx of 1e-12 per mL per day (`sltd_envs.hiv.model.FLOOR_INFLUX`) seeds every
     compartment, but it is 10 orders of magnitude below the mutation supply (μ = 3e-5 per
-    infection) and does not set the timing. In Case II a hidden subtype changes drug
-    susceptibility (subtype B: lopinavir and atazanavir less active) and mutation rates
-    (subtype C: NNRTI resistance 10 times faster).
+    infection) and does not set the timing. For the same reason mutation rates barely
+    matter here; what a subtype changes is which strains a regimen can suppress (its
+    genetic barrier). In Case II a hidden subtype, 60% B and 40% C
+    (`cases.CASE2_SUBTYPE_B_SHARE`), changes drug susceptibility: subtype-B protease
+    polymorphisms lower lopinavir (φ 0.35) and atazanavir (0.5); in subtype C the RT
+    resistance allele also carries K65R (tenofovir φ 0.3, abacavir 0.6), and its NNRTI
+    and protease mutation rates are 10 and 2 times higher (`cases.SUBTYPE_B`, `SUBTYPE_C`).
 
     ## Case design (target vs expert)
 
@@ -123,9 +127,31 @@ class HIVEnv(gym.Env):
     escape, is better in suppressed cells, where the memoryless expert returns to the
     failing first line. Neither dominates: Monte-Carlo returns over 1000 episodes (grid
     variant, seed-dependent) are target 2.56 ± 0.21, expert 0.18 ± 0.20, and "expert in failing cells, target
-    elsewhere" ≈ 5 (150 patients; see `agents.experiments.hiv`). Case II: target −0.94 ± 0.23, expert
-    15.49 ± 0.23; the subtype-C first line TDF+FTC+DRV/r also suits subtype B (B polymorphisms
-    spare darunavir), so the expert dominates the target there.
+    elsewhere" ≈ 5 (150 patients; see `agents.experiments.hiv`).
+
+    Case II is a deferral problem between two first lines, each suited to one subtype.
+    The target, the B first line TDF+FTC+DRV/r at every visit, suppresses every strain
+    of subtype B, but in subtype C tenofovir selects the K65R strain, which the regimen
+    does not suppress: the viral load rebounds from visit 2 on. The expert, the
+    TDF-sparing C first line 3TC+AZT+LPV/r, controls subtype C (AZT stays active,
+    hypersusceptible under M184V) but leaves subtype B, whose polymorphisms weaken
+    lopinavir, viremic. The subtype is hidden; the response reveals it (a subtype-C
+    patient on the target lands in failing cells, a subtype-B patient does not).
+    Monte-Carlo returns over 1000 episodes (grid variant, seed 0,
+    `python examples/hiv_case2_diagnostics.py`; value ± 2 s.e.):
+
+    | policy                            | subtype B    | subtype C    | all (agents.evaluate) | defer |
+    |-----------------------------------|--------------|--------------|-----------------------|-------|
+    | target                            | 15.95 ± 0.27 | −8.35 ± 0.68 | 6.10 ± 0.83           | 0     |
+    | expert                            | 4.74 ± 0.20  | 5.72 ± 0.27  | 5.07 ± 0.17           | 1     |
+    | target, expert in failing cells   | 15.25 ± 0.28 | −3.37 ± 0.36 | 7.77 ± 0.62           | 0.241 |
+    | same, target at visit 0           | 15.62 ± 0.28 | −3.46 ± 0.36 | 7.94 ± 0.63           | 0.209 |
+
+    The simple rule beats both because it keeps the target for B and moves C off it, but
+    it is memoryless: a subtype-C patient suppressed by the expert returns to the target
+    and rebounds, so it recovers only part of the expert's value for C (−3.4 against
+    5.7). With half B and half C the rule only ties the expert (≈ 5.3 against 5.3 in a
+    300-episode screen), which is why B is the majority, as in European cohorts.
 
     ## Units
 
@@ -151,9 +177,10 @@ class HIVEnv(gym.Env):
     Target and expert policies (`env.unwrapped.target_policy`, `.expert_policy`,
     `action_probs(obs, t)`): Case I target Q-learned on non-mutating patients (blind to
     resistance), expert = guideline second line on virologic failure; Case II target =
-    first line suited to subtype B, expert = rule-based first line for subtype C (see
-    `sltd_envs.hiv.policies`). With `observation="grid"` they are `TabularPolicy`
-    objects with `.table` of shape (28, 100, 25); with the Box they discretize internally.
+    the subtype-B first line TDF+FTC+DRV/r, expert = the rule-based subtype-C first line
+    3TC+AZT+LPV/r, each at every visit (see `sltd_envs.hiv.policies`). With
+    `observation="grid"` they are `TabularPolicy` objects with `.table` of shape
+    (28, 100, 25); with the Box they discretize internally.
 
     ## Version History
 

@@ -12,16 +12,22 @@ policy is ε-soft (:data:`POLICY_EPSILON`), so an SLTD agent sees every action.
   LPV, :mod:`sltd_envs.hiv.drugs`), so the expert is better than the target in failing
   cells and worse in suppressed ones (it returns to the failing first line there): with
   1000 episodes, target 2.56 ± 0.21 and expert 0.18 ± 0.20 (see the env docstring).
-* Case II target: the first line suited to subtype B, TDF+FTC+EFV (B polymorphisms
-  weaken lopinavir and atazanavir); DTG+3TC+TDF on failure.
-* Case II expert: the rule-based first line for subtype C, TDF+FTC+DRV/r (NNRTI
-  resistance emerges fast in C); DTG+3TC+TDF on failure.
+* Case II target: the first line suited to subtype B, TDF+FTC+DRV/r, at every visit
+  (darunavir keeps its activity against B; B polymorphisms weaken lopinavir and atazanavir).
+  It suppresses every subtype-B strain but fails in subtype C, where tenofovir selects
+  the K65R strain (viral load rebounds from visit 2).
+* Case II expert: the rule-based first line for subtype C, the TDF-sparing
+  3TC+AZT+LPV/r, at every visit. It controls subtype C and leaves subtype B viremic.
+  Per-subtype values over 1000 episodes (``examples/hiv_case2_diagnostics.py``): target
+  15.95 (B) and −8.35 (C), expert 4.74 (B) and 5.72 (C); overall target 6.10 ± 0.83,
+  expert 5.07 ± 0.17, and "target, expert in failing cells" 7.77 ± 0.62 beats both
+  (see the env docstring).
 
 The rule-based tables are computed at import (cheap and deterministic). Without the
 Case I file (a source checkout before running the script), the Case I target falls back
 to its greedy first line, TDF+FTC+EFV everywhere. The tables are Markov in (t, cell): the
-expert's switch is "second line while failing", a memoryless reading of the guideline
-(which switches after failure at consecutive visits and stays on the second line).
+Case I expert's switch is "second line while failing", a memoryless reading of the
+guideline (which switches after failure at consecutive visits and stays on the second line).
 """
 
 from __future__ import annotations
@@ -42,8 +48,8 @@ POLICY_FORMAT_VERSION = 1  #: on-disk version of the shipped policy files
 CASE1_TARGET_FILE = "case1_target.npz"
 
 FIRST_LINE_NNRTI = 0  #: TDF+FTC+EFV (WHO first line)
-SECOND_LINE_PI = 2  #: 3TC+AZT+LPV/r (WHO second line after TDF/FTC/EFV)
-FIRST_LINE_DRV = 3  #: TDF+FTC+DRV/r
+SECOND_LINE_PI = 2  #: 3TC+AZT+LPV/r (WHO second line after TDF/FTC/EFV; Case II, subtype-C first line)
+FIRST_LINE_DRV = 3  #: TDF+FTC+DRV/r (Case II, subtype-B first line)
 DTG_TRIPLE = 17  #: DTG+3TC+TDF
 
 
