@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import gymnasium as gym
 import numpy as np
@@ -44,6 +45,9 @@ from agents.experiments.paper import PAPER
 from agents.experiments.sweep import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
 from agents.sltd.continuous import ContinuousSLTD
+
+if TYPE_CHECKING:
+    from sltd_envs.hiv.cases import GridDiscretizer
 
 ENV_IDS = {"I": "sltd/HIV-CaseI-v0", "II": "sltd/HIV-CaseII-v0"}
 PAPER_KEYS = {"I": "hiv1", "II": "hiv2"}
@@ -215,10 +219,81 @@ def reproduce_hiv(
     return rep
 
 
+@dataclass
+class SubtypeDiagnostic:
+    """Monte-Carlo returns of one deferral rule in Case II, split by the hidden subtype."""
+
+    name: str
+    returns: np.ndarray = field(repr=False)
+    subtype: np.ndarray = field(repr=False)
+    defer_frequency: float
+
+    def value(self, subtype: int | None = None) -> tuple[float, float]:
+        """(mean return, two standard errors) over one subtype's patients, or all of them."""
+        r = self.returns if subtype is None else self.returns[self.subtype == subtype]
+        return float(r.mean()), float(2.0 * r.std(ddof=1) / np.sqrt(len(r)))
+
+
+def case2_rules(horizon: int, discretizer: GridDiscretizer) -> dict[str, np.ndarray]:
+    """Deferral tables (T, S) diagnosed in Case II: target, expert and two simple rules.
+
+    "failing" defers in cells with viral load ≥ 1000 copies/mL at every visit; "failing
+    after visit 0" leaves the untreated visit 0 (every patient is viremic there) to the target.
+    """
+    failing = np.tile(discretizer.failing(), (horizon, 1)).astype(float)
+    after0 = failing.copy()
+    after0[0] = 0.0
+    return {
+        "target": np.zeros_like(failing),
+        "expert": np.ones_like(failing),
+        "failing": failing,
+        "failing after visit 0": after0,
+    }
+
+
+def case2_diagnostics(n_episodes: int = 1000, seed: int = 0) -> dict[str, SubtypeDiagnostic]:
+    """Per-subtype values of :func:`case2_rules` in ``sltd/HIV-CaseII-v0`` (grid observations).
+
+    One batched rollout per rule through the native vector env, the same patients
+    (``seed``) and action draws for every rule; the subtype is read from
+    ``info["subtype"]``. The design of Case II was chosen from these numbers, before any
+    SLTD fit (see the env docstring).
+    """
+    envs = gym.make_vec(ENV_IDS["II"], num_envs=n_episodes, vectorization_mode="vector_entry_point", observation="grid")
+    u = envs.unwrapped
+    tar, exp = u.target_policy.table, u.expert_policy.table
+    out = {}
+    for name, defer in case2_rules(tar.shape[0], u.discretizer).items():
+        rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+        obs, info = envs.reset(seed=seed)
+        subtype = info["subtype"].copy()
+        ret, n_defer = np.zeros(n_episodes), 0.0
+        for t in range(tar.shape[0]):
+            d = defer[t, obs] > 0.5
+            n_defer += d.sum()
+            p = np.where(d[:, None], exp[t, obs], tar[t, obs])
+            a = (p.cumsum(axis=1) > rng.random((n_episodes, 1))).argmax(axis=1)
+            obs, r, _, _, _ = envs.step(a)
+            ret += r
+        out[name] = SubtypeDiagnostic(name, ret, subtype, n_defer / (n_episodes * tar.shape[0]))
+    envs.close()
+    return out
+
+
 def ablation_gap(rep: HIVReproduction, variant: str = "full") -> tuple[float, float]:
     """(value of SLTD − value of its K=1 ablation, two s.e. of that difference), Monte-Carlo."""
     full, k1 = rep.results[_NAMES[variant]].mc, rep.results[_NAMES[variant] + " (K=1)"].mc
     return full.value_mean - k1.value_mean, float(np.hypot(full.value_se2, k1.value_se2))
 
 
-__all__ = ["ENV_IDS", "HIVReproduction", "HIVResult", "ablation_gap", "mle_model", "reproduce_hiv"]
+__all__ = [
+    "ENV_IDS",
+    "HIVReproduction",
+    "HIVResult",
+    "SubtypeDiagnostic",
+    "ablation_gap",
+    "case2_diagnostics",
+    "case2_rules",
+    "mle_model",
+    "reproduce_hiv",
+]

@@ -126,13 +126,13 @@ class HIVEnv(gym.Env):
     while the target, which prefers boosted-PI regimens that the RT strain does not
     escape, is better in suppressed cells, where the memoryless expert returns to the
     failing first line. Neither dominates: Monte-Carlo returns over 1000 episodes (grid
-    variant, seed-dependent) are target 2.56 ± 0.21, expert 0.18 ± 0.20, and "expert in failing cells, target
-    elsewhere" ≈ 5 (150 patients; see `agents.experiments.hiv`).
+    variant, seed-dependent) are target 2.56 ± 0.21, expert 0.18 ± 0.20, and "expert in
+    failing cells, target elsewhere" ≈ 5 (150 patients; see `agents.experiments.hiv`).
 
     Case II is a deferral problem between two first lines, each suited to one subtype.
     The target, the B first line TDF+FTC+DRV/r at every visit, suppresses every strain
     of subtype B, but in subtype C tenofovir selects the K65R strain, which the regimen
-    does not suppress: the viral load rebounds from visit 2 on. The expert, the
+    does not suppress: the viral load rebounds within the first visits. The expert, the
     TDF-sparing C first line 3TC+AZT+LPV/r, controls subtype C (AZT stays active,
     hypersusceptible under M184V) but leaves subtype B, whose polymorphisms weaken
     lopinavir, viremic. The subtype is hidden; the response reveals it (a subtype-C
@@ -142,15 +142,15 @@ class HIVEnv(gym.Env):
 
     | policy                            | subtype B    | subtype C    | all (agents.evaluate) | defer |
     |-----------------------------------|--------------|--------------|-----------------------|-------|
-    | target                            | 15.95 ± 0.27 | −8.35 ± 0.68 | 6.10 ± 0.83           | 0     |
-    | expert                            | 4.74 ± 0.20  | 5.72 ± 0.27  | 5.07 ± 0.17           | 1     |
-    | target, expert in failing cells   | 15.25 ± 0.28 | −3.37 ± 0.36 | 7.77 ± 0.62           | 0.241 |
-    | same, target at visit 0           | 15.62 ± 0.28 | −3.46 ± 0.36 | 7.94 ± 0.63           | 0.209 |
+    | target                            | 15.91 ± 0.28 | −8.19 ± 0.70 | 6.10 ± 0.83           | 0     |
+    | expert                            | 4.68 ± 0.20  | 5.83 ± 0.27  | 5.07 ± 0.17           | 1     |
+    | target, expert in failing cells   | 15.21 ± 0.29 | −3.13 ± 0.38 | 7.77 ± 0.62           | 0.238 |
+    | same, target at visit 0           | 15.57 ± 0.29 | −3.25 ± 0.39 | 7.94 ± 0.63           | 0.207 |
 
     The simple rule beats both because it keeps the target for B and moves C off it, but
     it is memoryless: a subtype-C patient suppressed by the expert returns to the target
-    and rebounds, so it recovers only part of the expert's value for C (−3.4 against
-    5.7). With half B and half C the rule only ties the expert (≈ 5.3 against 5.3 in a
+    and rebounds, so it recovers only part of the expert's value for C (−3.1 against
+    5.8). With half B and half C the rule only ties the expert (≈ 5.3 against 5.3 in a
     300-episode screen), which is why B is the majority, as in European cohorts.
 
     ## Units

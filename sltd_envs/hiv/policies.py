@@ -15,11 +15,11 @@ policy is ε-soft (:data:`POLICY_EPSILON`), so an SLTD agent sees every action.
 * Case II target: the first line suited to subtype B, TDF+FTC+DRV/r, at every visit
   (darunavir keeps its activity against B; B polymorphisms weaken lopinavir and atazanavir).
   It suppresses every subtype-B strain but fails in subtype C, where tenofovir selects
-  the K65R strain (viral load rebounds from visit 2).
+  the K65R strain (the viral load rebounds within the first visits).
 * Case II expert: the rule-based first line for subtype C, the TDF-sparing
   3TC+AZT+LPV/r, at every visit. It controls subtype C and leaves subtype B viremic.
   Per-subtype values over 1000 episodes (``examples/hiv_case2_diagnostics.py``): target
-  15.95 (B) and −8.35 (C), expert 4.74 (B) and 5.72 (C); overall target 6.10 ± 0.83,
+  15.91 (B) and −8.19 (C), expert 4.68 (B) and 5.83 (C); overall target 6.10 ± 0.83,
   expert 5.07 ± 0.17, and "target, expert in failing cells" 7.77 ± 0.62 beats both
   (see the env docstring).
 
