@@ -1,16 +1,52 @@
 """Reproduce the paper's HIV columns (Case I and II) with continuous-state SLTD.
 
-Batch data of 50 patients (Box observations: log10 viral load, CD4, genotype) from each
-case's expert; SLTD and its variants, with K samples and the K=1 ablation, fitted by
-``agents.sltd.ContinuousSLTD`` (Normal-Gamma dynamics mapped onto the 100-cell grid) on
-the paper's (c, tau) grid; grid points screened by exact value under a maximum-likelihood
-model fitted from separate rollouts (as the paper evaluates HIV); the chosen points
-evaluated by Monte-Carlo in the env. See ``agents.experiments.hiv`` for the protocol.
+Batch data of 20 patients (``DEFAULT_BATCH``, the low-data regime; Box observations:
+log10 viral load, CD4, genotype) from each case's expert; SLTD and its variants, with K
+samples and the K=1 ablation, fitted by ``agents.sltd.ContinuousSLTD`` (Normal-Gamma
+dynamics mapped onto the 100-cell grid) on the paper's (c, tau) grid; grid points
+screened by exact value under a maximum-likelihood model fitted from separate rollouts
+(as the paper evaluates HIV); the chosen points evaluated by Monte-Carlo in the env. See
+``agents.experiments.hiv`` for the protocol and ``examples/hiv_case2_diagnostics.py``
+for the per-subtype diagnostics of Case II.
 
 Run:
-    python examples/hiv_sltd.py                     # full protocol, both cases (~8-16 min per case on 2 shared cores)
+    python examples/hiv_sltd.py                     # full protocol, both cases (~2-4 min per case on 2 shared cores)
     python examples/hiv_sltd.py --cases I --grid small --samples 5 --bootstraps 1 \\
         --model-episodes 100 --eval-episodes 20 --variants full --episodes 10
+
+Measured with ``python examples/hiv_sltd.py`` (K=50, 3 bootstraps, 20 patients, a
+3000-rollout MLE model, 1000 Monte-Carlo episodes, seed 0; value ± 2 s.e.; our reward
+scale differs from the paper's, compare orderings). Case I (136 s)::
+
+    method                 value ± 2 s.e.   defer  MLE value   paper             defer
+    SLTD                   3.343 ± 0.191    0.597   3.265      14.792 ± 0.267    0.342
+    SLTD (K=1)             2.878 ± 0.203    0.050   3.197       9.311 ± 0.162    0.517
+    SLTD-stationary        4.185 ± 0.203    0.227   4.652      11.020 ± 0.230    0.629
+    SLTD-stationary (K=1)  4.098 ± 0.200    0.153   4.700       8.659 ± 0.027    0.571
+    SLTD-one_step          2.898 ± 0.210    0.049   3.316       9.671 ± 0.129    0.531
+    SLTD-one_step (K=1)    2.744 ± 0.208    0.034   3.195       8.640 ± 0.104    0.318
+    target                 2.561 ± 0.211    N/A     3.007       5.837 ± 0.171    N/A
+    expert                 0.181 ± 0.203    N/A    -0.286      14.124 ± 0.592    N/A
+
+SLTD beats the target (+0.78 ± 0.29) and the expert (+3.16 ± 0.28), and K=1 is
+clearly worse (+0.47 ± 0.28; seeds 1 and 2: +0.59 ± 0.28, +0.20 ± 0.29). Case II (240 s)::
+
+    method                 value ± 2 s.e.   defer  MLE value   paper             defer
+    SLTD                   5.413 ± 0.229    0.831   6.367       8.754 ± 0.125    0.461
+    SLTD (K=1)             2.067 ± 0.512    0.560   1.623       6.492 ± 0.388    0.372
+    SLTD-stationary        6.580 ± 0.459    0.568   6.876       4.291 ± 0.218    0.317
+    SLTD-stationary (K=1)  5.141 ± 0.558    0.458   5.501       3.662 ± 0.059    0.263
+    SLTD-one_step          5.512 ± 0.248    0.802   6.534       4.588 ± 0.178    0.337
+    SLTD-one_step (K=1)    1.976 ± 0.512    0.559   1.479       3.959 ± 0.130    0.387
+    target                 5.735 ± 0.831    N/A    -2.818       3.292 ± 0.274    N/A
+    expert                 5.120 ± 0.169    N/A     5.389       5.629 ± 0.159    N/A
+
+K=1 is clearly worse (+3.35 ± 0.56), and SLTD beats the expert (+0.29 ± 0.29; paired
+± 0.20) but not the target (−0.32 ± 0.86): it defers at 83% of visits. The MLE model,
+Markov over cells while the subtype is hidden, values the target at −2.8 against 5.7 by
+Monte-Carlo (a subtype-C patient suppressed by the expert and a subtype-B patient on the
+target share cells), so screening favours heavy deferral; the simple rule "target,
+expert in failing cells" reaches 7.77 ± 0.62 (``examples/hiv_case2_diagnostics.py``).
 """
 
 from __future__ import annotations
@@ -18,8 +54,17 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
 import sltd_envs  # noqa: F401  (registers the envs)
-from agents.experiments.hiv import DEFAULT_BATCH, DEFAULT_BOOTSTRAPS, DEFAULT_SAMPLES, ablation_gap, reproduce_hiv
+from agents.experiments.hiv import (
+    DEFAULT_BATCH,
+    DEFAULT_BOOTSTRAPS,
+    DEFAULT_SAMPLES,
+    ablation_gap,
+    paired_difference,
+    reproduce_hiv,
+)
 from agents.experiments.sweep import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
 
@@ -57,10 +102,11 @@ def main(argv: list[str] | None = None) -> None:
         print(rep.table())
         res = rep.results
         sltd, tar, exp = res["SLTD"].mc, res["target"].mc, res["expert"].mc
-        print(
-            f"SLTD − max(target, expert) = {sltd.value_mean - max(tar.value_mean, exp.value_mean):+.3f}; "
-            f"SLTD − SLTD (K=1) = {ablation_gap(rep)[0]:+.3f} ± {ablation_gap(rep)[1]:.3f} (2 s.e.)"
-        )
+        for name, other in (("target", tar), ("expert", exp)):
+            gap, paired = paired_difference(sltd, other)
+            unpaired = float(np.hypot(sltd.value_se2, other.value_se2))
+            print(f"SLTD − {name} = {gap:+.3f} ± {unpaired:.3f} (2 s.e.; paired over common patients ± {paired:.3f})")
+        print(f"SLTD − SLTD (K=1) = {ablation_gap(rep)[0]:+.3f} ± {ablation_gap(rep)[1]:.3f} (2 s.e.)")
         print(f"wall time {time.perf_counter() - start:.0f} s\n")
 
 
