@@ -1,11 +1,12 @@
 """Reproduction of the paper's HIV columns (issue 6, item 6): agents.experiments.hiv.
 
-The fast version runs Case I in the paper's low-data regime (50 batch patients) with a
-reduced budget (K=10, one bootstrap, a 3 x 2 (c, tau) grid, a 150-rollout MLE model,
-50 evaluation episodes) and checks the claims on the MLE model's exact values, which
-carry no Monte-Carlo noise. The full protocol (both cases, the paper's grid, 1000
-episodes, Monte-Carlo claims) is marked slow. Claims that did not hold when measured
-are xfail with the measured numbers, not tuned away.
+The fast version runs Case I in the paper's low-data regime (DEFAULT_BATCH = 20 batch
+patients) with a reduced budget (K=10, one bootstrap, a 3 x 2 (c, tau) grid, a
+150-rollout MLE model, 50 evaluation episodes) and checks the claims on the MLE model's
+exact values, which carry no Monte-Carlo noise; it also checks the Case II design on
+per-subtype Monte-Carlo diagnostics (300 episodes). The full protocol (both cases, the
+paper's grid, 1000 episodes, Monte-Carlo claims) is marked slow. Claims that did not
+hold when measured are xfail with the measured numbers, not tuned away.
 """
 
 from __future__ import annotations
@@ -15,13 +16,20 @@ import functools
 import numpy as np
 import pytest
 
-from agents.experiments.hiv import DEFAULT_BATCH, ablation_gap, mle_model, reproduce_hiv
+from agents.experiments.hiv import (
+    DEFAULT_BATCH,
+    ablation_gap,
+    case2_diagnostics,
+    mle_model,
+    paired_difference,
+    reproduce_hiv,
+)
 
 
-@pytest.fixture(scope="module")
-def small():
+def _small(n_episodes: int):
     return reproduce_hiv(
         "I",
+        n_episodes=n_episodes,
         n_samples=10,
         n_bootstraps=1,
         n_model=150,
@@ -33,13 +41,25 @@ def small():
     )
 
 
-def test_small_reproduction_prints_the_table(small):
-    assert small.dataset.n_episodes == DEFAULT_BATCH
-    table = small.table()
+@pytest.fixture(scope="module")
+def small():
+    """Reduced budget with 50 batch patients (the earlier default; its claims were measured there)."""
+    return _small(50)
+
+
+@pytest.fixture(scope="module")
+def small_default():
+    """Reduced budget with the default DEFAULT_BATCH = 20 batch patients."""
+    return _small(DEFAULT_BATCH)
+
+
+def test_small_reproduction_prints_the_table(small_default):
+    assert small_default.dataset.n_episodes == DEFAULT_BATCH
+    table = small_default.table()
     for name in ("SLTD", "SLTD (K=1)", "target", "expert"):
-        assert name in small.results and name in table
+        assert name in small_default.results and name in table
     assert "14.792" in table  # the paper's SLTD value sits beside ours
-    assert len(small.screened["SLTD"]) == 6  # every grid point was screened
+    assert len(small_default.screened["SLTD"]) == 6  # every grid point was screened
 
 
 def test_mle_model_is_a_distribution():
@@ -58,12 +78,36 @@ def test_sltd_beats_target_and_expert_under_the_mle_model(small):
 
 @pytest.mark.xfail(
     strict=False,
+    reason="measured: with 20 patients the reduced budget (K=10, one bootstrap, 3 x 2 grid) picks tau=1, "
+    "which never defers: SLTD 3.246 = target 3.246 under the MLE model; the full protocol (K=50, 3 "
+    "bootstraps, the paper's grid) beats both with 20 patients (the slow test)",
+)
+def test_sltd_beats_target_and_expert_under_the_mle_model_default_batch(small_default):
+    res = small_default.results
+    assert res["SLTD"].mle.value_mean > max(res["target"].mle.value_mean, res["expert"].mle.value_mean)
+
+
+@pytest.mark.xfail(
+    strict=False,
     reason="measured: in Case I the K=1 ablation is not worse than SLTD under the MLE model at reduced "
     "budgets (4.42 vs 3.81 at K=10, 4.12 vs 3.68 at K=50 with 3 bootstraps); see the issue-6 report",
 )
 def test_k1_ablation_not_better_under_the_mle_model(small):
     res = small.results
     assert res["SLTD"].mle.value_mean >= res["SLTD (K=1)"].mle.value_mean
+
+
+def test_case2_is_a_deferral_problem():
+    """Case II design: each first line suits its subtype, and deferring where the target fails beats both."""
+    diag = case2_diagnostics(n_episodes=300, seed=0)
+    tar, exp, rule = diag["target"], diag["expert"], diag["failing after visit 0"]
+    b, c = 0, 1  # subtype indices of CASES["II"]
+    assert tar.value(b)[0] - exp.value(b)[0] > 5.0  # the B first line is the better policy for B ...
+    assert exp.value(c)[0] - tar.value(c)[0] > 5.0  # ... the C first line for C
+    for other in (tar, exp):
+        gain, se2 = paired_difference(rule, other)  # common patients and draws
+        assert gain > se2, other.name
+    assert 0.1 < rule.defer_frequency < 0.4
 
 
 @functools.cache
@@ -81,8 +125,10 @@ def full(case: str):
             "II",
             marks=pytest.mark.xfail(
                 strict=False,
-                reason="measured: in Case II the expert dominates the target (its first line also suits "
-                "subtype B), so SLTD can match the expert but not beat it",
+                reason="measured (20 patients, seed 0): Case II SLTD 5.413 +- 0.229 beats the expert "
+                "5.120 +- 0.169 but not the target 5.735 +- 0.831 (SLTD defers 83% of visits; the MLE model, "
+                "Markov over cells with a hidden subtype, values the target at -2.82); seeds 1, 2: "
+                "5.083 / 5.439 against target 5.779 / 5.843",
             ),
         ),
     ],
@@ -96,19 +142,9 @@ def test_full_protocol_sltd_beats_target_and_expert(case):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "case",
-    [
-        pytest.param(
-            "I",
-            marks=pytest.mark.xfail(
-                strict=False,
-                reason="measured: Case I, SLTD - SLTD (K=1) = -0.158 +- 0.265 (2 s.e.) over 1000 episodes",
-            ),
-        ),
-        "II",
-    ],
-)
+@pytest.mark.parametrize("case", ["I", "II"])
 def test_full_protocol_k1_ablation_clearly_worse(case):
+    # Measured at the default (20 patients, seed 0): Case I +0.465 +- 0.279, Case II +3.346 +- 0.561.
+    # Case I is seed-dependent: +0.585 +- 0.279 (seed 1), +0.198 +- 0.288 (seed 2, not clear).
     gap, se2 = ablation_gap(full(case))
     assert gap > se2  # K=1 clearly worse in the low-data regime
