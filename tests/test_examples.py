@@ -16,6 +16,7 @@ TINY_ARGS = {
         *("--cases", "I", "--grid", "small", "--samples", "4", "--bootstraps", "1", "--episodes", "4"),
         *("--model-episodes", "20", "--eval-episodes", "10", "--variants", "full"),
     ],
+    "hiv_case2_diagnostics.py": ["--episodes", "20"],
     "hiv_policies.py": ["--patients", "4", "--rounds", "1", "--out", "hiv_data", "--eval-episodes", "4"],
     "online_deferral.py": ["--timesteps", "1000", "--episodes", "50", "--eval-episodes", "20"],
     # --out is relative to the test's tmp_path cwd: never overwrite the shipped files.
