@@ -82,6 +82,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--grid", choices=["paper", "small"], default="paper")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument(
+        "--screen", choices=["mle", "mc"], default="mle", help="rank grid points on the MLE model or by Monte-Carlo"
+    )
+    parser.add_argument("--screen-episodes", type=int, default=200, help="episodes per grid point with --screen mc")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     costs, thresholds = (COSTS, THRESHOLDS) if args.grid == "paper" else SMALL_GRID
@@ -97,6 +101,8 @@ def main(argv: list[str] | None = None) -> None:
             costs=costs,
             thresholds=thresholds,
             variants=args.variants,
+            screen=args.screen,
+            n_screen=args.screen_episodes,
             seed=args.seed,
         )
         print(rep.table())

@@ -75,3 +75,30 @@ def test_bad_arguments_raise():
     env = gym.make("sltd/HIV-CaseII-v0").unwrapped
     with pytest.raises(RuntimeError, match="reset"):
         env.step(0)
+
+
+def test_vector_env_replicas_repeat_a_lone_reset_and_serve_evaluate_many():
+    lone = gym.make_vec("sltd/HIV-CaseII-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    rep = gym.make_vec("sltd/HIV-CaseII-v0", num_envs=6, vectorization_mode="vector_entry_point")
+    o1, _ = lone.reset(seed=61)
+    o3, _ = rep.reset(seed=61, options={"replicas": 3})
+    np.testing.assert_array_equal(np.tile(o1, (3, 1)), o3)
+    a = np.array([0, 3])
+    r1, r3 = lone.step(a), rep.step(np.tile(a, 3))
+    np.testing.assert_array_equal(np.tile(r1[0], (3, 1)), r3[0])
+    np.testing.assert_array_equal(np.tile(r1[1], 3), r3[1])
+    with pytest.raises(ValueError, match=r"options\['replicas'\] must be a positive integer dividing"):
+        rep.reset(seed=1, options={"replicas": 4})
+    with pytest.raises(ValueError, match="unknown reset options"):
+        rep.reset(options={"patients": 1})
+    # evaluate_many batches the HIV grid env too, and equals evaluate per policy.
+    from agents import DeferralPolicy, evaluate, evaluate_many
+
+    env = gym.make("sltd/HIV-CaseII-v0", observation="grid")
+    u = env.unwrapped
+    tar, exp = u.target_policy, u.expert_policy
+    rng = np.random.default_rng(62)
+    pols = [DeferralPolicy.never(28, 100), DeferralPolicy(p := rng.random((28, 100)), p < 0.3)]
+    many = evaluate_many(env, tar, exp, pols, n_episodes=4, seed=63)
+    for pol, got in zip(pols, many, strict=True):
+        np.testing.assert_array_equal(got.returns, evaluate(env, tar, exp, pol, n_episodes=4, seed=63).returns)

@@ -148,3 +148,8 @@ def test_full_protocol_k1_ablation_clearly_worse(case):
     # Case I is seed-dependent: +0.585 +- 0.279 (seed 1), +0.198 +- 0.288 (seed 2, not clear).
     gap, se2 = ablation_gap(full(case))
     assert gap > se2  # K=1 clearly worse in the low-data regime
+
+
+def test_reproduce_hiv_bad_screen_raises():
+    with pytest.raises(ValueError, match="screen must be 'mle' or 'mc'"):
+        reproduce_hiv("I", screen="exact")

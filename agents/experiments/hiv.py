@@ -45,7 +45,7 @@ import numpy as np
 
 from agents.data import EpisodeDataset, collect
 from agents.deferral import DeferralPolicy
-from agents.evaluation import EvalResult, evaluate, exact_value
+from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.experiments.paper import PAPER
 from agents.experiments.sweep import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
@@ -172,6 +172,8 @@ def reproduce_hiv(
     thresholds: Iterable[float] = THRESHOLDS,
     variants: Iterable[str] = VARIANTS,
     ablations: bool = True,
+    screen: str = "mle",
+    n_screen: int = 200,
     seed: int = 0,
 ) -> HIVReproduction:
     """Collect batch data, fit SLTD variants on the grid, screen by the MLE model, evaluate.
@@ -186,11 +188,21 @@ def reproduce_hiv(
         costs, thresholds: The (c, tau) grid (paper: COSTS x THRESHOLDS).
         variants: SLTD variants to run.
         ablations: Also run the K = 1 ablations.
+        screen: How grid points are ranked: ``"mle"`` (exact value under the
+            maximum-likelihood model, the paper's protocol for HIV) or ``"mc"`` (a
+            Monte-Carlo screen of the whole grid with ``n_screen`` episodes per point on
+            common random numbers, :func:`agents.evaluate_many`, on a seed apart from the
+            reported evaluation's). The MLE model is Markov over cells, so it cannot see
+            the hidden Case II subtype; ``"mc"`` ranks on the simulator itself.
+        n_screen: Episodes per grid point of the ``"mc"`` screen.
         seed: Seeds data, model, fits and evaluation through distinct children.
     """
     if case not in ENV_IDS:
         raise ValueError(f"unknown case {case!r}; expected one of {sorted(ENV_IDS)}")
+    if screen not in ("mle", "mc"):
+        raise ValueError(f"screen must be 'mle' or 'mc', got {screen!r}")
     data_seed, model_seed, fit_seed, eval_seed = (int(s) for s in np.random.SeedSequence(seed).generate_state(4))
+    screen_seed = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])  # apart from the four above
     env = gym.make(ENV_IDS[case])
     u = env.unwrapped
     tar, exp = u.target_policy.tabular, u.expert_policy.tabular
@@ -214,7 +226,12 @@ def reproduce_hiv(
                 seed=fit_seed % 2**31,
             )
             grid = agent.fit_grid(data, tar, exp, costs, thresholds)
-            scored = [({"c": c, "tau": x}, pol, exact_value(P, R, tar, exp, pol, d0)) for (c, x), pol in grid.items()]
+            if screen == "mc":
+                pols = list(grid.values())
+                scores = evaluate_many(grid_env, tar, exp, pols, n_episodes=n_screen, seed=screen_seed)
+            else:
+                scores = [exact_value(P, R, tar, exp, pol, d0) for pol in grid.values()]
+            scored = [({"c": c, "tau": x}, pol, sc) for ((c, x), pol), sc in zip(grid.items(), scores, strict=True)]
             rep.screened[agent.name] = [(p, e) for p, _, e in scored]
             params, policy, best = max(scored, key=lambda s: (s[2].value_mean, -s[2].defer_frequency))
             rep.results[agent.name] = HIVResult(agent.name, params, policy, best, mc(policy))

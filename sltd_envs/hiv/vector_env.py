@@ -47,6 +47,7 @@ class HIVVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": [], "render_fps": 1, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    reset_options = ("replicas",)  #: what ``reset(options=...)`` accepts
 
     def __init__(
         self,
@@ -88,15 +89,29 @@ class HIVVectorEnv(VectorEnv):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every sub-env; ``seed`` seeds sub-env ``i`` with ``seed + i``."""
+        """Reset every sub-env; ``seed`` seeds sub-env ``i`` with ``seed + i``.
+
+        ``options={"replicas": r}`` (r dividing ``num_envs``) repeats the patients of the
+        first ``num_envs / r`` sub-envs block-wise: sub-env ``i`` is seeded like sub-env
+        ``i mod (num_envs / r)``, so with a seed, block ``j`` holds exactly the patients of a
+        lone reset of ``num_envs / r`` sub-envs (common random numbers for comparing
+        policies; :func:`agents.evaluate_many` uses it).
+        """
         super().reset(seed=seed)
-        if options:
-            raise ValueError(f"the HIV env takes no reset options, got {sorted(options)}")
+        options = dict(options or {})
+        unknown = set(options) - set(self.reset_options)
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(self.reset_options)}")
+        n = self.num_envs
+        replicas = options.get("replicas", 1)
+        if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or replicas < 1 or n % replicas:
+            raise ValueError(f"options['replicas'] must be a positive integer dividing num_envs={n}, got {replicas!r}")
+        m = n // int(replicas)
         if seed is not None:
-            self._rngs = [np.random.default_rng(int(seed) + i) for i in range(self.num_envs)]
-        elif not self._rngs:
+            self._rngs = [np.random.default_rng(int(seed) + i % m) for i in range(n)]
+        elif not self._rngs or replicas > 1:
             # Unseeded: independent streams from the vector env's own generator.
-            seeds = self.np_random.integers(0, 2**63 - 1, size=self.num_envs)
+            seeds = np.tile(self.np_random.integers(0, 2**63 - 1, size=m), int(replicas))
             self._rngs = [np.random.default_rng(int(s)) for s in seeds]
         idx = np.arange(self.num_envs)
         self._cohort.reset_patients(idx, self._rngs)
