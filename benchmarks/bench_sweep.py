@@ -2,9 +2,9 @@
 
 Every available env, every available method, the paper's full grids, 5 seeds and
 1000-episode evaluations of each task's best grid point (the ``full`` profile of
-``sltd reproduce``). Results go to a fresh JSON-lines file; per-env wall times print as
-they finish. The reference is the same sweep's total, so the printed ratio is against the
-30-minute target.
+``sltd reproduce``), all in one sweep (one worker pool, longest tasks first), into a
+fresh JSON-lines file. The printed ratio is the sweep's wall time against the 30-minute
+target.
 
 Run:
     python benchmarks/bench_sweep.py --backend process --workers 2
@@ -35,17 +35,16 @@ def main() -> None:
     cfg = PROFILES["full"]["config"]
     methods = available_methods()
     print(f"envs {envs}; methods {methods}; {args.seeds} seeds; backend {args.backend} x {args.workers}")
-    total = 0.0
+    tasks = make_tasks(envs, range(args.seeds), methods, cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        for env in envs:
-            tasks = make_tasks([env], range(args.seeds), methods, cfg)
-            t0 = time.perf_counter()
-            rows = run_sweep(
-                tasks, Path(tmp) / f"{env}.jsonl", backend=args.backend, workers=args.workers, progress=False
-            )
-            dt = time.perf_counter() - t0
-            total += dt
-            print(f"  {env:<10} {len(tasks):4d} tasks  {len(rows):6d} rows  {dt:8.1f} s")
+        # One sweep for everything, as `sltd reproduce --env all --full` runs it: one pool,
+        # longest tasks first.
+        t0 = time.perf_counter()
+        rows = run_sweep(tasks, Path(tmp) / "all.jsonl", backend=args.backend, workers=args.workers, progress=False)
+        total = time.perf_counter() - t0
+    for env in envs:
+        n_tasks = sum(t.env == env for t in tasks)
+        print(f"  {env:<10} {n_tasks:4d} tasks  {sum(r['env'] == env for r in rows):6d} rows")
     print(f"total wall time {total:.1f} s = {total / 60:.1f} min; {total / TARGET_S:.2f} of the 30-minute target")
 
 

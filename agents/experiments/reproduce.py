@@ -27,7 +27,7 @@ from agents.uncertainty import decompose_uncertainty
 #: Budgets: "fast" is the README's main command (minutes on 2 cores), "full" the paper's protocol.
 PROFILES = {
     "fast": {"seeds": 2, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=100)},
-    "full": {"seeds": 5, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=200)},
+    "full": {"seeds": 5, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=100)},
 }
 
 

@@ -408,6 +408,18 @@ def _pair(task: Task, fut: Future) -> Future:
     return out
 
 
+#: Relative cost of a task, by env and by method, measured on this machine (HIV SLTD fits
+#: with K = 200 dominate); used only to order the work.
+_ENV_COST = {"synthetic": 0.05, "diabetes": 1.0, "hiv1": 2.0, "hiv2": 2.0}
+_METHOD_COST = {"SLTD": 4.0, "SLTD-stationary": 4.0, "SLTD-one_step": 4.0, "Mozannar": 1.0}
+
+
+def task_cost(task: Task) -> float:
+    """A rough relative cost of ``task`` (for scheduling the longest first)."""
+    k1 = task.method.endswith("(K=1)")
+    return _ENV_COST.get(task.env, 1.0) * (1.0 if k1 else _METHOD_COST.get(task.method, 0.5))
+
+
 def run_sweep(
     tasks: list[Task],
     results: str | os.PathLike,
@@ -430,7 +442,9 @@ def run_sweep(
     path = Path(results)
     path.parent.mkdir(parents=True, exist_ok=True)
     done = {r["task"] for r in load_results(path, repair=True)}
-    pending = [t for t in tasks if t.key not in done]
+    # Longest tasks first (LPT scheduling) so no worker idles through a long tail; every
+    # task is seeded by its own key, so the order never changes a result.
+    pending = sorted((t for t in tasks if t.key not in done), key=task_cost, reverse=True)
     bar = _progress(len(tasks), len(tasks) - len(pending), progress)
     try:
         for fut in _submit(pending, backend, workers, address):
