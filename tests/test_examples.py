@@ -14,7 +14,7 @@ TINY_ARGS = {
     "synthetic_quickstart.py": ["--episodes", "3"],
     "hiv_sltd.py": [
         *("--cases", "I", "--grid", "small", "--samples", "4", "--bootstraps", "1", "--episodes", "4"),
-        *("--model-episodes", "20", "--eval-episodes", "10", "--variants", "full"),
+        *("--model-episodes", "20", "--eval-episodes", "10", "--variants", "full", "--screen-episodes", "4"),
     ],
     "hiv_case2_diagnostics.py": ["--episodes", "20"],
     "hiv_policies.py": ["--patients", "4", "--rounds", "1", "--out", "hiv_data", "--eval-episodes", "4"],

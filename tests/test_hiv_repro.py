@@ -111,9 +111,9 @@ def test_case2_is_a_deferral_problem():
 
 
 @functools.cache
-def full(case: str):
+def full(case: str, screen: str = "mle"):
     """The full protocol (the paper's grid, K=50, 3 bootstraps, 1000 episodes), once per case."""
-    return reproduce_hiv(case, seed=0)
+    return reproduce_hiv(case, screen=screen, seed=0)
 
 
 @pytest.mark.slow
@@ -153,3 +153,20 @@ def test_full_protocol_k1_ablation_clearly_worse(case):
 def test_reproduce_hiv_bad_screen_raises():
     with pytest.raises(ValueError, match="screen must be 'mle' or 'mc'"):
         reproduce_hiv("I", screen="exact")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["I", "II"])
+def test_full_protocol_monte_carlo_screen_both_claims(case):
+    # Grid points ranked by a Monte-Carlo screen on the simulator (examples/hiv_sltd.py's
+    # default). Measured (seed 0): Case I SLTD - target +0.782 (paired 2 s.e. 0.169),
+    # SLTD - expert +3.162 (0.164), SLTD - K=1 +0.631 +- 0.284; Case II SLTD - target +0.268
+    # (paired 0.077), SLTD - expert +0.883 +- 0.812 (unpaired), SLTD - K=1 +0.268.
+    rep = full(case, "mc")
+    res = rep.results
+    for other in ("target", "expert"):
+        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
+        assert diff > se2, other
+    k1 = res["SLTD (K=1)"].mc
+    diff, se2 = paired_difference(res["SLTD"].mc, k1)
+    assert diff > se2  # K=1 worse in the low-data regime
