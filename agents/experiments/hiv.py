@@ -18,7 +18,10 @@ Frequency Evaluation"), on the open simulator ``sltd/HIV-CaseI-v0`` / ``-CaseII-
    K = ``n_samples`` and K = 1, on the paper's whole (c, tau) grid
    (:data:`~agents.experiments.sweep.COSTS` × :data:`~agents.experiments.sweep.THRESHOLDS`)
    from one set of posterior draws each.
-3. **Screening by a maximum-likelihood model**, as the paper evaluates HIV: a tabular
+3. **Screening** (``screen=``): ``"mc"`` ranks every grid point by a Monte-Carlo screen
+   on the simulator (``n_screen`` episodes each, common random numbers,
+   :func:`agents.evaluate_many`; the default of ``examples/hiv_sltd.py``), or ``"mle"``
+   (this function's default, the paper's protocol for real records) by a maximum-likelihood model: a tabular
    MLE model ``(P̂, R̂)`` over (visit, cell, action) is counted from ``n_model`` separate
    rollouts through the native vector env under a behaviour policy that follows the
    target or the expert with probability 1/2 at every visit (both are ε-soft, so every
