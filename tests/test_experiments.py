@@ -103,7 +103,7 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
         "--env",
         "synthetic",
         "--seeds",
-        "2",
+        "4",
         "--methods",
         *METHODS,
         "--results",
@@ -116,16 +116,17 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
     while time.time() < deadline and proc.poll() is None:
         if path.exists() and len({r["task"] for r in load_results(path)}) >= 2:
             break
-        time.sleep(0.2)
+        time.sleep(0.02)
     assert proc.poll() is None, f"the sweep ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done_before = {r["task"] for r in load_results(path)}
-    assert 2 <= len(done_before) < 8
+    # 16 tasks: enough left undone when the kill lands, even on a quiet machine.
+    assert 2 <= len(done_before) < 16
     with open(path, "a") as fh:  # a torn write, as a kill in mid-append leaves it
         fh.write('{"task": "synthetic|1|SLTD", "stage": "scr')
     cfg = TaskConfig(n_episodes=60, n_samples=6, n_bootstraps=2, n_eval=50, n_screen=20)
-    tasks = make_tasks(["synthetic"], [0, 1], METHODS, cfg)
+    tasks = make_tasks(["synthetic"], [0, 1, 2, 3], METHODS, cfg)
     rows = run_sweep(tasks, path, progress=False)
     reference = run_sweep(tasks, tmp_path / "reference.jsonl", progress=False)
     assert canonical(rows) == canonical(reference)
