@@ -10,11 +10,17 @@ Importing this package registers every env under the ``sltd/`` namespace::
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
+
 from gymnasium.envs.registration import register, registry
 
 from sltd_envs.core import Policy, TabularPolicy
 
-__version__ = "0.1.0"
+try:
+    # One source of truth: the version pyproject.toml gave the installed distribution.
+    __version__ = version("sltd")
+except PackageNotFoundError:  # run from a source tree that was never installed
+    __version__ = "0+unknown"
 
 #: Every env id this package registers, in registration order.
 ENV_IDS: list[str] = []

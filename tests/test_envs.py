@@ -132,5 +132,7 @@ def test_tabular_models(env_id):
     assert np.allclose(u.transition_model()[0].sum(axis=-1), 1.0)
 
 
-def test_version_exported():
-    assert isinstance(sltd_envs.__version__, str)
+def test_version_is_the_installed_distributions():
+    from importlib.metadata import version
+
+    assert sltd_envs.__version__ == version("sltd")
