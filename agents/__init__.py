@@ -5,6 +5,7 @@ from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.sltd import SLTD
+from agents.uncertainty import UncertaintyDecomposition, decompose_uncertainty
 
 __all__ = [
     "DATASET_FORMAT_VERSION",
@@ -18,12 +19,10 @@ __all__ = [
     "MadrasDefer",
     "MozannarDefer",
     "OnlineDeferral",
+    "UncertaintyDecomposition",
     "collect",
+    "decompose_uncertainty",
     "evaluate",
     "evaluate_many",
     "exact_value",
 ]
-
-from agents.uncertainty import UncertaintyDecomposition, decompose_uncertainty  # noqa: E402
-
-__all__ += ["UncertaintyDecomposition", "decompose_uncertainty"]

@@ -19,7 +19,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from agents._io import load_npz, save_npz
+from sltd_envs.core.checks import check_count
+from sltd_envs.core.io import load_npz, save_npz
 
 #: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
 DATASET_FORMAT_VERSION = 1
@@ -423,8 +424,7 @@ def collect(
     """
     if isinstance(env, str):
         env = gym.make(env)
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
-        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
+    check_count(n_episodes, "n_episodes")
     if not isinstance(env.action_space, spaces.Discrete):
         raise TypeError(f"collect needs a Discrete action space, got {type(env.action_space).__name__}")
     horizon = _env_horizon(env)

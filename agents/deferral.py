@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from agents._io import load_npz, save_npz
+from sltd_envs.core.io import load_npz, save_npz
 
 #: Version of the on-disk layout written by :meth:`DeferralPolicy.save`. Version 2 added
 #: the ``permanent`` flag; version-1 files still load (as non-permanent policies). The
@@ -17,7 +17,7 @@ from agents._io import load_npz, save_npz
 POLICY_FORMAT_VERSION = 2
 #: Every format version :meth:`DeferralPolicy.load` reads.
 READABLE_POLICY_VERSIONS = (1, 2)
-_KIND = "sltd.DeferralPolicy"
+POLICY_KIND = "sltd.DeferralPolicy"
 
 
 class DeferralPolicy:
@@ -116,7 +116,7 @@ class DeferralPolicy:
         arrays = {"probabilities": self.probabilities, "decisions": self.decisions}
         arrays.update({f"extra_{k}": v for k, v in self.arrays.items()})
         meta = {"threshold": self.threshold, "method": self.method, "params": self.params, "permanent": self.permanent}
-        return save_npz(path, arrays, meta, kind=_KIND, version=POLICY_FORMAT_VERSION)
+        return save_npz(path, arrays, meta, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DeferralPolicy:
@@ -127,23 +127,7 @@ class DeferralPolicy:
         Raises:
             ValueError: for a corrupt file, a wrong format version or bad content.
         """
-        try:
-            arrays, meta = load_npz(path, kind=_KIND, version=POLICY_FORMAT_VERSION)
-        except ValueError as err:
-            # load_npz checks one exact version; retry the older readable ones, and report
-            # the first error (which names the file's version) if none of them matches.
-            if "format version" not in str(err):
-                raise
-            for version in READABLE_POLICY_VERSIONS:
-                if version == POLICY_FORMAT_VERSION:
-                    continue
-                try:
-                    arrays, meta = load_npz(path, kind=_KIND, version=version)
-                    break
-                except ValueError:
-                    continue
-            else:
-                raise ValueError(f"{err} (readable versions: {READABLE_POLICY_VERSIONS})") from None
+        arrays, meta = load_npz(path, kind=POLICY_KIND, versions=READABLE_POLICY_VERSIONS)
         permanent = meta.get("permanent", False)
         if not isinstance(permanent, bool):
             raise ValueError(f"{path} is corrupt: permanent must be true or false, got {permanent!r}")

@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.deferral import DeferralPolicy
+from sltd_envs.core.policies import policy_table
 from sltd_envs.core.tabular import mixture_table, policy_q_values, state_occupancy, validate_model
 
 
@@ -389,8 +390,6 @@ def exact_value(
         An :class:`EvalResult` with ``value_se2 = 0``; ``first_deferral`` is the
         expected first-deferral step among episodes that defer.
     """
-    from agents.sltd.agent import policy_table  # local: agents.sltd imports this module's package
-
     P, R = validate_model(P, R)
     T, S, _ = R.shape
     tar = policy_table(target_policy, "target_policy")

@@ -31,8 +31,9 @@ import numpy as np
 
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
-from agents.sltd.agent import SLTD, policy_table
+from agents.sltd.agent import SLTD
 from agents.sltd.posterior import CategoricalRewards, NormalGammaRewards, NumpySampler, TabularPosterior
+from sltd_envs.core.policies import policy_table
 from sltd_envs.core.tabular import mixture_table
 
 

@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 import sltd_envs  # noqa: F401  (registers the envs)
-from agents._io import save_npz
+from sltd_envs.core.io import save_npz
 from sltd_envs.hiv import policies
 
 DATA_DIR = Path(policies.__file__).parent / "data"

@@ -1,5 +1,5 @@
 """Wrappers for sequential learning-to-defer, grouped by kind."""
 
-from sltd_wrappers.deferral import DeferralWrapper
+from sltd_wrappers.deferral import DeferralWrapper, TargetOrDeferWrapper
 
-__all__ = ["DeferralWrapper"]
+__all__ = ["DeferralWrapper", "TargetOrDeferWrapper"]

@@ -8,7 +8,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sltd_envs.core.checks import check_int
 from sltd_envs.core.policies import Policy
+
+#: The actions of :class:`TargetOrDeferWrapper`.
+FOLLOW, DEFER = 0, 1
 
 
 class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -103,3 +107,101 @@ class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info.update(deferred=deferred, executed_action=executed, raw_reward=float(raw_reward))
         reward = float(raw_reward) - self.cost if deferred else float(raw_reward)
         return obs, reward, terminated, truncated, info
+
+
+class TargetOrDeferWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Actions {0: follow the target, 1: defer}; observations one-hot in (state, step).
+
+    Wraps ``DeferralWrapper(env, expert_policy, cost)``: action 1 is its deferral action
+    ⊥ (the expert's draw is executed and the agent sees ``raw_reward - cost``); action 0
+    draws the target's action from ``target_policy.action_probs(obs, t)`` with the env's
+    own seeded generator, so ``reset(seed=...)`` fixes every draw.
+
+    The observation is the indicator of ``t * S + s`` in ``Box(0, 1, (T * S,))``
+    (gymnasium's ``TimeAwareObservation`` appends ``t`` as a number instead, which a
+    small network would have to learn to split into steps). Because the step is part of
+    the observation, reaching the horizon is a true terminal state, so the wrapper
+    reports the time-limit truncation at ``t = T`` as a *termination*: value-based
+    learners then do not bootstrap past the end of the episode. ``info`` keeps
+    ``DeferralWrapper``'s keys (``deferred``, ``executed_action``, ``raw_reward``).
+
+    Args:
+        env: Env with Discrete observations and actions, and ``info["t"]``.
+        target_policy, expert_policy: Policies with ``action_probs(obs, t)``; ``None``
+            uses ``env.unwrapped.target_policy`` / ``expert_policy``.
+        cost: Deferral cost, charged in the reward the agent sees.
+        horizon: T; ``None`` reads ``env.unwrapped.horizon``.
+
+    Raises:
+        TypeError: for non-Discrete observations or missing policies.
+        ValueError: for a bad cost or horizon.
+
+    Example:
+        >>> import gymnasium as gym, sltd_envs
+        >>> env = TargetOrDeferWrapper(gym.make("sltd/Synthetic-v0"), cost=0.1)
+        >>> env.action_space, env.observation_space.shape
+        (Discrete(2), (120,))
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        target_policy: Any = None,
+        expert_policy: Any = None,
+        cost: float = 0.0,
+        horizon: int | None = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, target_policy=target_policy, expert_policy=expert_policy, cost=cost, horizon=horizon
+        )
+        if not isinstance(env.observation_space, spaces.Discrete):
+            raise TypeError(
+                f"TargetOrDeferWrapper needs Discrete observations, got {type(env.observation_space).__name__}"
+            )
+        inner = DeferralWrapper(env, expert_policy, cost)
+        gym.Wrapper.__init__(self, inner)
+        if target_policy is None:
+            target_policy = getattr(env.unwrapped, "target_policy", None)
+        if not callable(getattr(target_policy, "action_probs", None)):
+            raise TypeError("target_policy must have an action_probs(obs, t) method (or pass an env that has one)")
+        self.target_policy = target_policy
+        horizon = getattr(env.unwrapped, "horizon", None) if horizon is None else horizon
+        if horizon is None:
+            raise ValueError("horizon is unknown: pass horizon= or use an env whose unwrapped has .horizon")
+        self.horizon = check_int(horizon, "horizon")
+        self.n_states = int(env.observation_space.n)
+        self._s0 = int(env.observation_space.start)
+        self._a0 = int(env.action_space.start)
+        self.action_space = spaces.Discrete(2)
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(self.horizon * self.n_states,), dtype=np.float32)
+        self._obs: Any = None
+        self._t = 0
+
+    def encode(self, obs: Any, t: int) -> np.ndarray:
+        """The one-hot observation of state ``obs`` at step ``t`` (``t`` clipped to T - 1)."""
+        x = np.zeros(self.horizon * self.n_states, dtype=np.float32)
+        x[min(int(t), self.horizon - 1) * self.n_states + int(obs) - self._s0] = 1.0
+        return x
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset and return the encoded first observation."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs, self._t = obs, int(info.get("t", 0))
+        return self.encode(obs, self._t), info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Follow the target (0) or defer (1)."""
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        if int(action) == DEFER:
+            executed = self.env.defer_action
+        else:
+            p = np.asarray(self.target_policy.action_probs(self._obs, self._t), dtype=np.float64)
+            k = int(np.searchsorted(np.cumsum(p), self.np_random.random(), side="right"))
+            executed = self._a0 + min(k, len(p) - 1)
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        self._obs = obs
+        self._t = int(info["t"]) if "t" in info else self._t + 1
+        if truncated and self._t >= self.horizon:
+            terminated, truncated = True, False
+        return self.encode(obs, self._t), reward, terminated, truncated, info

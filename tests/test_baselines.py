@@ -426,7 +426,7 @@ def test_bad_fit_arguments(synth, name):
 
 
 def test_permanent_policy_file_versions(tmp_path):
-    from agents._io import save_npz
+    from sltd_envs.core.io import save_npz
 
     g = DeferralPolicy(np.eye(3)[:2], permanent=True)
     assert DeferralPolicy.load(g.save(tmp_path / "p")).permanent

@@ -11,7 +11,7 @@ import pytest
 from gymnasium import spaces
 
 from agents import DATASET_FORMAT_VERSION, EpisodeDataset, collect
-from agents._io import METADATA_KEY
+from sltd_envs.core.io import METADATA_KEY
 from tests.conftest import ENV_IDS
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents._io import load_npz
+from sltd_envs.core.io import load_npz
 from sltd_envs.glucose import policies
 from sltd_envs.glucose.task import HORIZON, N_ACTIONS, N_BINS
 

@@ -1,61 +1,18 @@
-"""What every tabular baseline shares: input checks, myopic costs and (state, step) features.
+"""What every tabular baseline shares: myopic costs and (state, step) features.
 
-The checks mirror :class:`agents.SLTD`'s (same messages, same exception types), so a
+The input checks live in :mod:`sltd_envs.core.checks` and
+:func:`sltd_envs.core.policies.check_fit_inputs`, shared with :class:`agents.SLTD`, so a
 user gets the same error from every agent for the same mistake.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
-from gymnasium import spaces
 
 from agents.data import EpisodeDataset
-from agents.sltd.agent import _real, policy_table
 
 #: Feature maps of (state, step) for the supervised baselines.
 FEATURES = ("onehot", "additive")
-
-
-def check_cost(cost: Any, name: str = "cost") -> float:
-    """A finite, non-negative deferral cost."""
-    value = _real(cost, name)
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {cost}")
-    return value
-
-
-def check_l2(l2: Any) -> float:
-    """A finite, positive L2 penalty (it keeps cells without data at logit 0)."""
-    value = _real(l2, "l2")
-    if value <= 0:
-        raise ValueError(f"l2 must be > 0, got {l2}")
-    return value
-
-
-def prepare(dataset: Any, target_policy: Any, expert_policy: Any, who: str) -> tuple[np.ndarray, np.ndarray]:
-    """Validate the ``fit`` arguments and return the (T, S, A) target and expert tables.
-
-    Raises:
-        TypeError: if ``dataset`` is not an :class:`~agents.EpisodeDataset` or a policy
-            has no table.
-        ValueError: for continuous observations, or sizes that disagree between the
-            dataset and the policies.
-    """
-    if not isinstance(dataset, EpisodeDataset):
-        raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
-    if not isinstance(dataset.observation_space, spaces.Discrete):
-        raise ValueError(f"{who} needs Discrete observations; discretize continuous states first")
-    target = policy_table(target_policy, "target_policy")
-    expert = policy_table(expert_policy, "expert_policy")
-    if target.shape != expert.shape:
-        raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
-    expected = (dataset.horizon, dataset.n_states, dataset.n_actions)
-    for what, got, want in zip(("horizon", "state count", "action count"), target.shape, expected, strict=True):
-        if got != want:
-            raise ValueError(f"the dataset's {what} is {want} but the policies' is {got}")
-    return target, expert
 
 
 def logged_steps(dataset: EpisodeDataset) -> dict[str, np.ndarray]:

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.baselines._common import check_cost, prepare
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
-from agents.sltd.agent import _real
 from agents.sltd.posterior import TabularPosterior
+from sltd_envs.core.checks import check_cost, check_real
+from sltd_envs.core.policies import check_fit_inputs
 
 #: Relative tolerance under which "defer" and "continue" count as a tie (ties do not defer).
 TIE_RTOL = 1e-9
@@ -127,9 +127,7 @@ class AugmentedMDP:
 
     def __init__(self, cost: float = 0.0, *, prior: float = 1.0, expert_model: str = "policy") -> None:
         self.cost = check_cost(cost)
-        self.prior = _real(prior, "prior")
-        if self.prior <= 0:
-            raise ValueError(f"prior must be > 0, got {prior}")
+        self.prior = check_real(prior, "prior", minimum=0, strict=True)
         if expert_model not in EXPERT_MODELS:
             raise ValueError(f"expert_model must be one of {EXPERT_MODELS}, got {expert_model!r}")
         self.expert_model = expert_model
@@ -160,7 +158,7 @@ class AugmentedMDP:
         Returns:
             ``{c: DeferralPolicy}``.
         """
-        target, expert = prepare(dataset, target_policy, expert_policy, self.name)
+        target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         costs = [check_cost(c, "costs") for c in costs]
         if self.expert_model == "behavior":
             expert = behavior_policy(dataset)

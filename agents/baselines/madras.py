@@ -28,9 +28,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from agents.baselines._common import check_cost, check_l2, feature_matrix, logged_steps, myopic_rewards, prepare
+from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
+from sltd_envs.core.checks import check_cost, check_real
+from sltd_envs.core.policies import check_fit_inputs
 
 #: The rejector's logit must exceed this to defer (a tie, logit 0, does not).
 LOGIT_TOL = 1e-6
@@ -108,7 +110,7 @@ class MadrasDefer:
         self.cost = check_cost(cost)
         feature_matrix(1, 1, features)  # validates the name
         self.features = features
-        self.l2 = check_l2(l2)
+        self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
     def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
         """Train the rejector on the batch data.
@@ -133,7 +135,7 @@ class MadrasDefer:
         Returns:
             ``{c: DeferralPolicy}``.
         """
-        target, _ = prepare(dataset, target_policy, expert_policy, self.name)
+        target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         costs = [check_cost(c, "costs") for c in costs]
         T, S = dataset.horizon, dataset.n_states
         r_hat = myopic_rewards(dataset)

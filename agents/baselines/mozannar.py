@@ -42,10 +42,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from agents.baselines._common import check_cost, check_l2, feature_matrix, logged_steps, myopic_rewards, prepare
+from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
-from agents.sltd.agent import _real
+from sltd_envs.core.checks import check_cost, check_real
+from sltd_envs.core.policies import check_fit_inputs
 
 #: The paper's grid for α (Appendix "Hyperparameters and Settings").
 ALPHAS = (0.0, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
@@ -234,10 +235,10 @@ class MozannarDefer:
 
     def __init__(self, cost: float = 0.0, alpha: float = 1.0, *, features: str = "onehot", l2: float = 1e-3) -> None:
         self.cost = check_cost(cost)
-        self.alpha = _check_alpha(alpha)
+        self.alpha = check_real(alpha, "alpha", minimum=0)
         feature_matrix(1, 1, features)  # validates the name
         self.features = features
-        self.l2 = check_l2(l2)
+        self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
     def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
         """Train on the batch data.
@@ -271,9 +272,9 @@ class MozannarDefer:
         Returns:
             ``{(c, α): DeferralPolicy}`` over the Cartesian product of the grid.
         """
-        prepare(dataset, target_policy, expert_policy, self.name)
+        check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         pairs = list(
-            itertools.product([check_cost(c, "costs") for c in costs], [_check_alpha(a, "alphas") for a in alphas])
+            itertools.product([check_cost(c, "costs") for c in costs], [check_real(a, "alphas", minimum=0) for a in alphas])
         )
         T, S, A = dataset.horizon, dataset.n_states, dataset.n_actions
         r_hat = myopic_rewards(dataset)
@@ -305,10 +306,3 @@ class MozannarDefer:
 
     def __repr__(self) -> str:
         return f"MozannarDefer(cost={self.cost}, alpha={self.alpha}, features={self.features!r}, l2={self.l2})"
-
-
-def _check_alpha(alpha: Any, name: str = "alpha") -> float:
-    value = _real(alpha, name)
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {alpha}")
-    return value

@@ -35,7 +35,7 @@ from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.evaluation import evaluate, evaluate_many, exact_value
 from agents.experiments.sweep import COSTS, THRESHOLDS
-from agents.sltd import SLTD
+from agents.sltd import SLTD, set_threads
 
 #: Short env names used on the command line -> (env id, default batch episodes).
 ENVS: dict[str, tuple[str, int]] = {
@@ -233,10 +233,7 @@ def screening_model(name: str, n_episodes: int = 1000) -> tuple[np.ndarray, np.n
 def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     """Run one task and return its result rows (JSON-ready dicts)."""
     if threads is not None:
-        from agents.sltd import _kernels
-
-        if _kernels.HAVE_NUMBA:
-            _kernels.set_threads(threads)
+        set_threads(threads)
     cfg = asdict(task.config)
     env_id = resolve_env(task.env)
     env = make_env(task.env)

@@ -1,5 +1,6 @@
 """SLTD: posterior (``posterior``) ▸ planner (``planner``) ▸ agent (``agent``)."""
 
+from agents.sltd._kernels import set_threads
 from agents.sltd.agent import SLTD
 from agents.sltd.continuous import BoxGrid, ContinuousSampler, ContinuousSLTD, DiscretizedDeferralPolicy
 from agents.sltd.planner import VARIANTS, plan, plan_loop
@@ -18,4 +19,5 @@ __all__ = [
     "TabularPosterior",
     "plan",
     "plan_loop",
+    "set_threads",
 ]

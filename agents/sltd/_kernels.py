@@ -347,6 +347,8 @@ if HAVE_NUMBA:
             st, out[i] = _gamma(st, a, ke, we, fe)
         return out
 
-    def set_threads(n: int | None) -> None:
-        """Use ``n`` threads (all cores when ``None``)."""
+
+def set_threads(n: int | None) -> None:
+    """Use ``n`` numba threads (all cores when ``None``); a no-op without numba."""
+    if HAVE_NUMBA:
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None else n)

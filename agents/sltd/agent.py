@@ -13,33 +13,10 @@ from agents.deferral import DeferralPolicy
 from agents.sltd import _kernels
 from agents.sltd.planner import VARIANTS, PlanResult, plan
 from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
-from sltd_envs.core.tabular import validate_policy_table
+from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
+from sltd_envs.core.policies import check_fit_inputs
 
 SAMPLERS = ("auto", "numba", "numpy")
-
-
-def policy_table(policy: Any, name: str) -> np.ndarray:
-    """The (T, S, A) table of a tabular policy object (or of an array), validated."""
-    table = getattr(policy, "table", policy)
-    if not isinstance(table, np.ndarray):
-        raise TypeError(f"{name} must be a tabular policy with a .table of shape (T, S, A) or an array")
-    return validate_policy_table(table, name)
-
-
-def _real(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
-    if not np.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value}")
-    return float(value)
-
-
-def _count(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
-    if value < 1:
-        raise ValueError(f"{name} must be >= 1, got {value}")
-    return int(value)
 
 
 class SLTD:
@@ -122,19 +99,17 @@ class SLTD:
         sampler: str = "auto",
         seed: int | None = None,
     ) -> None:
-        self.cost = _real(cost, "cost")
-        if self.cost < 0:
-            raise ValueError(f"cost must be >= 0, got {cost}")
-        self.threshold = _real(threshold, "threshold")
+        self.cost = check_cost(cost)
+        self.threshold = check_real(threshold, "threshold")
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold (tau) must lie in [0, 1], got {threshold}")
-        self.n_samples = _count(n_samples, "n_samples (K)")
-        self.n_bootstraps = _count(n_bootstraps, "n_bootstraps")
+        self.n_samples = check_int(n_samples, "n_samples (K)")
+        self.n_bootstraps = check_int(n_bootstraps, "n_bootstraps")
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant = variant
-        self.prior = _real(prior, "prior")
-        self.reward_prior = None if reward_prior is None else _real(reward_prior, "reward_prior")
+        self.prior = check_real(prior, "prior")
+        self.reward_prior = None if reward_prior is None else check_real(reward_prior, "reward_prior")
         if self.prior <= 0 or (self.reward_prior is not None and self.reward_prior <= 0):
             raise ValueError("prior and reward_prior must be > 0")
         if reward_model not in ("auto", "categorical", "normal_gamma"):
@@ -146,9 +121,7 @@ class SLTD:
         if sampler == "numba" and not _kernels.HAVE_NUMBA:
             raise ImportError("sampler='numba' needs numba: pip install 'sltd[fast]'")
         self.sampler = sampler
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
-            raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
-        self.seed = seed
+        self.seed = check_seed(seed, optional=True)
 
     # --- public API -------------------------------------------------------------------
     @property
@@ -186,7 +159,7 @@ class SLTD:
             ``{(c, tau): DeferralPolicy}`` over the Cartesian product of the grid.
         """
         target, expert, posteriors, seeds = self._prepare(dataset, target_policy, expert_policy)
-        pairs = list(itertools.product([_real(c, "cost") for c in costs], [_real(x, "threshold") for x in thresholds]))
+        pairs = list(itertools.product([check_real(c, "cost") for c in costs], [check_real(x, "threshold") for x in thresholds]))
         if any(c < 0 for c, _ in pairs) or any(not 0 <= x <= 1 for _, x in pairs):
             raise ValueError("costs must be >= 0 and thresholds must lie in [0, 1]")
         samplers = [self._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
@@ -211,14 +184,7 @@ class SLTD:
                 "SLTD needs Discrete observations; for Box observations use "
                 "agents.sltd.ContinuousSLTD(discretizer=...) or discretize the states first"
             )
-        target = policy_table(target_policy, "target_policy")
-        expert = policy_table(expert_policy, "expert_policy")
-        if target.shape != expert.shape:
-            raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
-        expected = (dataset.horizon, dataset.n_states, dataset.n_actions)
-        for what, got, want in zip(("horizon", "state count", "action count"), target.shape, expected, strict=True):
-            if got != want:
-                raise ValueError(f"the dataset's {what} is {want} but the policies' is {got}")
+        target, expert = check_fit_inputs(dataset, target_policy, expert_policy)
         root = np.random.SeedSequence(self.seed)
         boot_seq, sample_seq = root.spawn(2)
         boot_rng = np.random.default_rng(boot_seq)

@@ -57,10 +57,9 @@ import numpy as np
 from gymnasium import spaces
 from scipy.special import ndtr
 
-from agents._io import load_npz, save_npz
 from agents.data import EpisodeDataset
-from agents.deferral import _KIND, POLICY_FORMAT_VERSION, DeferralPolicy
-from agents.sltd.agent import SLTD, policy_table
+from agents.deferral import POLICY_KIND, POLICY_FORMAT_VERSION, DeferralPolicy
+from agents.sltd.agent import SLTD
 from agents.sltd.planner import PlanResult
 from agents.sltd.posterior import (
     MAX_DISCRETE_REWARD_VALUES,
@@ -68,9 +67,11 @@ from agents.sltd.posterior import (
     MeanSampler,
     NormalGammaRewards,
     NumpySampler,
-    _contract_mixtures,
-    _normal_gamma,
+    contract_mixtures,
+    normal_gamma_rewards,
 )
+from sltd_envs.core.io import load_npz, save_npz
+from sltd_envs.core.policies import check_fit_inputs
 
 #: Samples whose grid masses are materialized at once in :meth:`ContinuousSampler.expected_next`
 #: (bounds memory at about CHUNK · S · A · S_next · 8 bytes).
@@ -379,7 +380,7 @@ def _reward_posterior(r, m, s, a, shape, reward_prior, reward_model):
         pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
         return CategoricalRewards(values, rc + pseudo)
     if reward_model == "normal_gamma":
-        return _normal_gamma(r, m, s, a, shape)
+        return normal_gamma_rewards(r, m, s, a, shape)
     raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
 
 
@@ -447,7 +448,7 @@ class ContinuousSampler(NumpySampler):
         for k0 in range(0, K, CHUNK):
             P = self.posterior.grid.cell_probabilities(mean[k0 : k0 + CHUNK], sd[k0 : k0 + CHUNK], normalize=False)
             mixed = np.einsum("ksaj,psa->kpsj", P, policies)
-            out[:, :, k0 : k0 + CHUNK] = _contract_mixtures(mixed, values[:, k0 : k0 + CHUNK])
+            out[:, :, k0 : k0 + CHUNK] = contract_mixtures(mixed, values[:, k0 : k0 + CHUNK])
         if not self.posterior.stationary:
             self._cache.pop(("theta", self.posterior.model_step(t)), None)  # one step at a time
         return out
@@ -499,7 +500,7 @@ class DiscretizedDeferralPolicy(DeferralPolicy):
             "permanent": self.permanent,
             "discretizer": self.grid.to_json(),
         }
-        return save_npz(path, arrays, meta, kind=_KIND, version=POLICY_FORMAT_VERSION)
+        return save_npz(path, arrays, meta, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DiscretizedDeferralPolicy:
@@ -509,7 +510,7 @@ class DiscretizedDeferralPolicy(DeferralPolicy):
             ValueError: for a corrupt file, a wrong version or a file without a grid.
         """
         base = DeferralPolicy.load(path)
-        _, meta = load_npz(path, kind=_KIND, version=POLICY_FORMAT_VERSION)
+        _, meta = load_npz(path, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
         if "discretizer" not in meta:
             raise ValueError(f"{path} has no discretizer: load it with DeferralPolicy.load")
         return cls(
@@ -585,14 +586,7 @@ class ContinuousSLTD(SLTD):
                 f"the discretizer reads observation columns {self.grid.features} but the dataset's "
                 f"observations have {obs_dim} column(s)"
             )
-        target = policy_table(target_policy, "target_policy")
-        expert = policy_table(expert_policy, "expert_policy")
-        if target.shape != expert.shape:
-            raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
-        expected = (dataset.horizon, self.grid.n_states, dataset.n_actions)
-        for what, got, want in zip(("horizon", "state count", "action count"), target.shape, expected, strict=True):
-            if got != want:
-                raise ValueError(f"the dataset's (or discretizer's) {what} is {want} but the policies' is {got}")
+        target, expert = check_fit_inputs(dataset, target_policy, expert_policy, n_states=self.grid.n_states)
         root = np.random.SeedSequence(self.seed)
         boot_seq, sample_seq = root.spawn(2)
         boot_rng = np.random.default_rng(boot_seq)

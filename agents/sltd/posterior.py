@@ -165,13 +165,13 @@ class TabularPosterior:
             pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
             rewards: CategoricalRewards | NormalGammaRewards = CategoricalRewards(values, rc + pseudo)
         elif reward_model == "normal_gamma":
-            rewards = _normal_gamma(r, m, s, a, (Tm, S, A))
+            rewards = normal_gamma_rewards(r, m, s, a, (Tm, S, A))
         else:
             raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
         return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary)
 
 
-def _normal_gamma(r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple) -> NormalGammaRewards:
+def normal_gamma_rewards(r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple) -> NormalGammaRewards:
     """Normal-Gamma update per cell, with an empirical-Bayes prior from the pooled rewards.
 
     Prior: ``mu0`` = pooled mean, ``kappa0 = 1`` (worth one observation), ``alpha0 = 1``
@@ -274,7 +274,7 @@ class NumpySampler:
         return np.einsum("ksaj,gkj->gksa", self.transitions(t), values)
 
 
-def _contract_mixtures(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
+def contract_mixtures(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
     """``out[p, g, k, s] = sum_j mixed[k, p, s, j] * values[g, k, j]`` (batched BLAS).
 
     Args:
@@ -311,7 +311,7 @@ def policy_expected_next(sampler: Any, t: int, values: np.ndarray, policies: np.
         return fast(t, values, policies)
     if hasattr(sampler, "transitions"):
         mixed = np.einsum("ksaj,psa->kpsj", sampler.transitions(t), policies)
-        return _contract_mixtures(mixed, values)
+        return contract_mixtures(mixed, values)
     return np.einsum("gksa,psa->pgks", sampler.expected_next(t, values), policies)
 
 
@@ -364,7 +364,7 @@ class NumbaSampler:
         pol = np.ascontiguousarray(policies, dtype=np.float64)
         mixed = np.empty((self.n_samples, pol.shape[0], S, J))
         _kernels.dirichlet_policy_rows(alpha, pol, self._seeds(0, m), mixed, _kernels.KE, _kernels.WE, _kernels.FE)
-        return _contract_mixtures(mixed, values)
+        return contract_mixtures(mixed, values)
 
     def rewards(self, t: int) -> np.ndarray:
         """(K, S, A) expected-reward draws for step ``t``."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from gymnasium import spaces
 
 from sltd_envs.core.tabular import validate_policy_table
 
@@ -124,3 +125,44 @@ class TabularPolicy:
     def __repr__(self) -> str:
         T, S, A = self.table.shape
         return f"TabularPolicy(name={self.name!r}, T={T}, S={S}, A={A})"
+
+
+def policy_table(policy: Any, name: str) -> np.ndarray:
+    """The (T, S, A) table of a tabular policy object (or of an array), validated."""
+    table = getattr(policy, "table", policy)
+    if not isinstance(table, np.ndarray):
+        raise TypeError(f"{name} must be a tabular policy with a .table of shape (T, S, A) or an array")
+    return validate_policy_table(table, name)
+
+
+def check_fit_inputs(
+    dataset: Any, target_policy: Any, expert_policy: Any, n_states: int | None = None, *, who: str = "this agent"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Check an agent's ``fit`` arguments and return the (T, S, A) target and expert tables.
+
+    Args:
+        dataset: An :class:`agents.EpisodeDataset`, duck-typed (envs do not depend on agents).
+        target_policy, expert_policy: Tabular policies or (T, S, A) arrays.
+        n_states: The state count the agent models (e.g. a discretizer's); ``None``
+            reads it from the dataset, whose observations must then be Discrete.
+        who: The agent's name, for the Discrete-observations message.
+
+    Raises:
+        TypeError: if ``dataset`` is not a dataset or a policy has no table.
+        ValueError: for non-Discrete observations without ``n_states``, or sizes that
+            disagree between the dataset and the policies.
+    """
+    if not all(hasattr(dataset, k) for k in ("observation_space", "action_space", "horizon", "n_actions")):
+        raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
+    if n_states is None and not isinstance(dataset.observation_space, spaces.Discrete):
+        raise ValueError(f"{who} needs Discrete observations; discretize continuous states first")
+    target = policy_table(target_policy, "target_policy")
+    expert = policy_table(expert_policy, "expert_policy")
+    if target.shape != expert.shape:
+        raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
+    whose = "dataset's" if n_states is None else "dataset's (or discretizer's)"
+    expected = (dataset.horizon, int(dataset.observation_space.n) if n_states is None else n_states, dataset.n_actions)
+    for what, got, want in zip(("horizon", "state count", "action count"), target.shape, expected, strict=True):
+        if got != want:
+            raise ValueError(f"the {whose} {what} is {want} but the policies' is {got}")
+    return target, expert

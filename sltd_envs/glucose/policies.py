@@ -1,7 +1,7 @@
 """Target and expert policies of ``sltd/DiabetesDrift-v0``, and how they are learned.
 
 The shipped policies live in ``sltd_envs/glucose/data/target_policy.npz`` and
-``expert_policy.npz`` (npz + JSON, :func:`agents._io.save_npz`), written by
+``expert_policy.npz`` (npz + JSON, :func:`sltd_envs.core.io.save_npz`), written by
 ``examples/glucose_policies.py`` with :func:`learn_q` (batch n-step Q-learning, n = 48)
 on the registered env, whose original patient a is ``adolescent#001`` (see
 ``DiabetesDriftEnv``, Non-stationarity):
@@ -100,6 +100,7 @@ from typing import Any
 
 import numpy as np
 
+from sltd_envs.core.io import load_npz, save_npz
 from sltd_envs.core.policies import TabularPolicy
 from sltd_envs.glucose.task import BASAL_LEVELS, BOLUS_LEVELS, HORIZON, N_ACTIONS, N_BINS
 
@@ -138,10 +139,6 @@ def epsilon_greedy(greedy: np.ndarray, epsilon: float = 0.0) -> np.ndarray:
 # --- shipped files -----------------------------------------------------------------
 def _load_shipped(name: str) -> TabularPolicy | None:
     """The learned policy shipped as package data, or None when it is not there."""
-    try:
-        from agents._io import load_npz  # the one npz+JSON format of the project
-    except ImportError:  # sltd_envs installed without agents
-        return None
     path = resources.files("sltd_envs.glucose") / "data" / f"{name}.npz"
     if not path.is_file():
         return None
@@ -155,8 +152,6 @@ def _load_shipped(name: str) -> TabularPolicy | None:
 
 def save_policy(path: Any, table: np.ndarray, metadata: dict[str, Any]) -> Any:
     """Write a (T, S, A) policy table in the format :func:`target_policy` reads."""
-    from agents._io import save_npz
-
     return save_npz(
         path, {"table": np.asarray(table, dtype=np.float64)}, metadata, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION
     )

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from sltd_envs.core.io import load_npz
 from sltd_envs.core.policies import TabularPolicy
 from sltd_envs.hiv.cases import HORIZON, GridDiscretizer
 
@@ -77,8 +78,6 @@ def switch_rule(first: int, second: int, discretizer: GridDiscretizer | None = N
 def _case1_target_table() -> np.ndarray:
     path = resources.files("sltd_envs.hiv") / "data" / CASE1_TARGET_FILE
     if path.is_file():
-        from agents._io import load_npz  # the shared file format; agents is part of the distribution
-
         with resources.as_file(path) as p:
             arrays, _ = load_npz(p, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
         return arrays["table"]

@@ -45,14 +45,22 @@ def save_npz(
     return path
 
 
-def load_npz(path: str | os.PathLike, *, kind: str, version: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def load_npz(
+    path: str | os.PathLike, *, kind: str, version: int | None = None, versions: tuple[int, ...] = ()
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a file written by :func:`save_npz`, checking its kind and format version.
+
+    Pass the one readable ``version`` or a tuple of readable ``versions``; the file's is
+    ``metadata["format_version"]`` in the returned ``(arrays, metadata)``.
 
     Raises:
         FileNotFoundError: if the file does not exist.
-        ValueError: if the file is corrupt, is not of this ``kind``, or has another
-            format version.
+        ValueError: if the file is corrupt, is not of this ``kind``, or has a format
+            version outside the readable ones.
     """
+    readable = tuple(versions) if version is None else (version, *versions)
+    if not readable:
+        raise TypeError("load_npz needs version= or versions=")
     path = Path(path)
     if not path.exists() and npz_path(path).exists():
         path = npz_path(path)
@@ -71,6 +79,7 @@ def load_npz(path: str | os.PathLike, *, kind: str, version: int) -> tuple[dict[
         raise ValueError(f"{path} is corrupt: its metadata is not valid JSON ({err})") from err
     if not isinstance(meta, dict) or meta.get("kind") != kind:
         raise ValueError(f"{path} holds {meta.get('kind') if isinstance(meta, dict) else meta!r}, not a {kind}")
-    if meta.get("format_version") != version:
-        raise ValueError(f"{path} has format version {meta.get('format_version')!r}; this sltd reads version {version}")
+    if meta.get("format_version") not in readable:
+        reads = " or ".join(map(str, readable))
+        raise ValueError(f"{path} has format version {meta.get('format_version')!r}; this sltd reads version {reads}")
     return arrays, meta

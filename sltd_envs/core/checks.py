@@ -1,0 +1,60 @@
+"""Argument checks shared by envs, wrappers and agents, so one mistake gives one message.
+
+Each check takes the argument's name as the caller's messages spell it (e.g.
+``"n_samples (K)"``) and returns a plain Python number. Bools are never numbers here:
+``True`` for ``1`` is almost always a mistake.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def check_real(value: Any, name: str, *, minimum: float | None = None, strict: bool = False) -> float:
+    """A finite real number, ``>= minimum`` (``> minimum`` when ``strict``) if given.
+
+    Raises:
+        TypeError: if ``value`` is not a real number.
+        ValueError: if it is not finite or is below ``minimum``.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        raise ValueError(f"{name} must be {'>' if strict else '>='} {minimum}, got {value}")
+    return float(value)
+
+
+def check_cost(value: Any, name: str = "cost") -> float:
+    """A finite, non-negative deferral cost."""
+    return check_real(value, name, minimum=0)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def check_int(value: Any, name: str, minimum: int = 1) -> int:
+    """An integer ``>= minimum`` (a count by default): TypeError if not an integer, else ValueError."""
+    if not _is_int(value):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_count(value: Any, name: str, *, minimum: int = 1, expected: str = "a positive integer") -> int:
+    """An integer ``>= minimum``; anything else raises one ValueError, ``"{name} must be {expected}"``."""
+    if not _is_int(value) or value < minimum:
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+    return int(value)
+
+
+def check_seed(seed: Any, *, optional: bool = False) -> int | None:
+    """A non-negative integer seed (or ``None`` when ``optional``)."""
+    if optional and seed is None:
+        return None
+    return check_count(seed, "seed", minimum=0, expected="a non-negative integer" + (" or None" if optional else ""))
