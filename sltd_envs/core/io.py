@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +40,13 @@ def save_npz(
     path = npz_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays, **{METADATA_KEY: np.array(json.dumps(meta))})
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays, **{METADATA_KEY: np.array(json.dumps(meta))})
+        os.replace(tmp, path)
+    finally:
+        # A failed write (a full disk, metadata json cannot encode) leaves nothing behind.
+        tmp.unlink(missing_ok=True)
     return path
 
 
@@ -67,19 +72,30 @@ def load_npz(
     if not path.exists():
         raise FileNotFoundError(f"no such file: {path}")
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a bare .npy array
+            raise ValueError("it holds a single array, not an archive")
+        with loaded as npz:
+            # zlib.error: flipped bytes in a compressed member surface only on reading it.
             arrays = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as err:
         raise ValueError(f"{path} is corrupt or not an npz archive: {err}") from err
     if METADATA_KEY not in arrays:
         raise ValueError(f"{path} is corrupt: it has no {METADATA_KEY} entry")
+    raw = arrays.pop(METADATA_KEY)
+    if raw.dtype.kind != "U" or raw.ndim != 0:
+        raise ValueError(f"{path} is corrupt: its {METADATA_KEY} entry is not a JSON string")
     try:
-        meta = json.loads(str(arrays.pop(METADATA_KEY)))
+        meta = json.loads(str(raw))
     except json.JSONDecodeError as err:
         raise ValueError(f"{path} is corrupt: its metadata is not valid JSON ({err})") from err
+    except RecursionError as err:
+        raise ValueError(f"{path} is corrupt: its metadata JSON is nested too deeply") from err
     if not isinstance(meta, dict) or meta.get("kind") != kind:
         raise ValueError(f"{path} holds {meta.get('kind') if isinstance(meta, dict) else meta!r}, not a {kind}")
-    if meta.get("format_version") not in readable:
+    found = meta.get("format_version")
+    # bool is an int subclass (True == 1): a version must be a genuine integer.
+    if isinstance(found, bool) or not isinstance(found, int) or found not in readable:
         reads = " or ".join(map(str, readable))
         raise ValueError(f"{path} has format version {meta.get('format_version')!r}; this sltd reads version {reads}")
     return arrays, meta
