@@ -20,10 +20,12 @@ import numpy as np
 from gymnasium import spaces
 
 from agents._io import load_npz, save_npz
+from agents._rollout import rollout_blocks, sample_action, vector_spec
 
 #: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
 DATASET_FORMAT_VERSION = 1
 _KIND = "sltd.EpisodeDataset"
+_FIELDS = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
 
 
 def space_to_json(space: spaces.Space) -> dict[str, Any]:
@@ -312,9 +314,8 @@ class EpisodeDataset:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, EpisodeDataset):
             return NotImplemented
-        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
         return (
-            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in names)
+            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in _FIELDS)
             and space_to_json(self.observation_space) == space_to_json(other.observation_space)
             and space_to_json(self.action_space) == space_to_json(other.action_space)
             and self.horizon == other.horizon
@@ -362,18 +363,6 @@ def _env_horizon(env: gym.Env) -> int | None:
     if horizon is None and env.spec is not None:
         horizon = env.spec.max_episode_steps
     return None if horizon is None else int(horizon)
-
-
-def _sample_action(policy: Any, obs: Any, t: int, rng: np.random.Generator, n_actions: int) -> int:
-    if callable(getattr(policy, "action_probs", None)):
-        p = np.asarray(policy.action_probs(obs, t), dtype=np.float64)
-        if p.shape != (n_actions,):
-            raise ValueError(f"policy.action_probs must return shape ({n_actions},), got {p.shape}")
-        return int(min(np.searchsorted(np.cumsum(p), rng.random(), side="right"), n_actions - 1))
-    if callable(getattr(policy, "predict", None)):  # SB3 models and other PolicyPredictors
-        action, _ = policy.predict(obs, deterministic=False)
-        return int(np.asarray(action).reshape(-1)[0])
-    raise TypeError("policy must have action_probs(obs, t) or an SB3-style predict(obs)")
 
 
 def collect(
@@ -431,11 +420,32 @@ def collect(
     cap = max_steps if max_steps is not None else horizon
     if cap is None:
         raise ValueError("the env has no horizon or max_episode_steps; pass max_steps=")
-    spec = env.spec if env.spec is not None and env.spec.vector_entry_point is not None else None
+    spec = vector_spec(env)
     if vectorized and spec is None:
         raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
-    if spec is not None and vectorized is not False:
-        return _collect_vector(env, spec, policy, int(n_episodes), seed, cap, horizon, batch_size)
+    vectorized = spec is not None and vectorized is not False
+    n = int(n_episodes)
+    if vectorized:
+        arrays = _collect_vector(env, policy, n, seed, cap, batch_size)
+    else:
+        arrays = _collect_loop(env, policy, n, seed, cap)
+    metadata = {
+        "env_id": env.spec.id if env.spec is not None else None,
+        "policy": getattr(policy, "name", type(policy).__name__),
+        "seed": None if seed is None else int(seed),
+        "n_episodes": int(n_episodes),
+    }
+    return EpisodeDataset(
+        **arrays,
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        horizon=horizon if horizon is not None else cap,
+        metadata={**metadata, "vectorized": True} if vectorized else metadata,
+    )
+
+
+def _collect_loop(env: gym.Env, policy: Any, n_episodes: int, seed: int | None, cap: int) -> dict[str, Any]:
+    """The arrays of :func:`collect` from a plain loop over one env (the vector path's oracle)."""
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     n_actions, start = int(env.action_space.n), int(env.action_space.start)
@@ -446,7 +456,7 @@ def collect(
         obs_rows.append(obs)
         length = 0
         while True:
-            a = start + _sample_action(policy, obs, t, rng, n_actions)
+            a = start + sample_action(policy, obs, t, rng, n_actions)
             obs, r, terminated, truncated, info = env.step(a)
             acts.append(a)
             rews.append(float(r))
@@ -460,103 +470,31 @@ def collect(
             if terminated or truncated:
                 break
         lengths.append(length)
-    spec_id = env.spec.id if env.spec is not None else None
-    return EpisodeDataset(
-        observations=np.asarray(obs_rows),
-        actions=np.asarray(acts),
-        rewards=np.asarray(rews),
-        timesteps=np.asarray(ts),
-        terminations=np.asarray(terms),
-        truncations=np.asarray(truncs),
-        episode_lengths=np.asarray(lengths),
-        observation_space=env.observation_space,
-        action_space=env.action_space,
-        horizon=horizon if horizon is not None else cap,
-        metadata={
-            "env_id": spec_id,
-            "policy": getattr(policy, "name", type(policy).__name__),
-            "seed": None if seed is None else int(seed),
-            "n_episodes": int(n_episodes),
-        },
-    )
-
-
-def _batch_action_probs(policy: Any, obs: np.ndarray, t: np.ndarray, n_actions: int) -> np.ndarray:
-    table = getattr(policy, "table", None)
-    if isinstance(table, np.ndarray) and obs.ndim == 1:
-        return table[np.minimum(t, table.shape[0] - 1), obs]
-    if not callable(getattr(policy, "action_probs", None)):
-        raise TypeError("the vector path needs a policy with action_probs(obs, t); pass vectorized=False")
-    p = np.stack([np.asarray(policy.action_probs(o, int(k)), dtype=np.float64) for o, k in zip(obs, t, strict=True)])
-    if p.shape[1] != n_actions:
-        raise ValueError(f"policy.action_probs must return shape ({n_actions},), got {p.shape[1:]}")
-    return p
+    cols = (obs_rows, acts, rews, ts, terms, truncs, lengths)
+    return {name: np.asarray(col) for name, col in zip(_FIELDS, cols, strict=True)}
 
 
 def _collect_vector(
-    env: gym.Env,
-    spec: Any,
-    policy: Any,
-    n_episodes: int,
-    seed: int | None,
-    cap: int,
-    horizon: int | None,
-    batch_size: int,
-) -> EpisodeDataset:
-    """:func:`collect` through the env's native ``VectorEnv``, batch by batch."""
+    env: gym.Env, policy: Any, n_episodes: int, seed: int | None, cap: int, batch_size: int
+) -> dict[str, Any]:
+    """The arrays of :func:`collect` through the env's native ``VectorEnv``, batch by batch."""
     n_envs = min(batch_size, n_episodes)
-    envs = gym.make_vec(spec, num_envs=n_envs, vectorization_mode="vector_entry_point")
+    envs = gym.make_vec(env.spec, num_envs=n_envs, vectorization_mode="vector_entry_point")
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
-    n_actions, start = int(envs.single_action_space.n), int(envs.single_action_space.start)
-    episodes: list[dict[str, list]] = []
-    first = True
+    parts = []
+    done = 0
     try:
-        while len(episodes) < n_episodes:
-            k = min(n_envs, n_episodes - len(episodes))
-            obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]) if first else None)
-            first = False
-            t = np.asarray(info.get("t", np.zeros(n_envs, dtype=np.int64)), dtype=np.int64)
-            batch = [{"obs": [obs[i]], "act": [], "rew": [], "t": [], "term": [], "trunc": []} for i in range(k)]
-            active = np.zeros(n_envs, dtype=bool)
-            active[:k] = True
-            steps = 0
-            while active.any():
-                p = _batch_action_probs(policy, obs, t, n_actions)
-                cdf = np.cumsum(p, axis=1)
-                a = np.minimum((rng.random(n_envs)[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), n_actions - 1)
-                obs, r, terminated, truncated, info = envs.step(start + a)
-                steps += 1
-                truncated = np.asarray(truncated) | ((steps >= cap) & ~np.asarray(terminated))
-                for i in np.flatnonzero(active):
-                    ep = batch[i]
-                    ep["obs"].append(obs[i])
-                    ep["act"].append(start + int(a[i]))
-                    ep["rew"].append(float(r[i]))
-                    ep["t"].append(int(t[i]))
-                    ep["term"].append(bool(terminated[i]))
-                    ep["trunc"].append(bool(truncated[i]))
-                t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
-                active &= ~(np.asarray(terminated) | truncated)
-            episodes.extend(batch)
+        while done < n_episodes:
+            k = min(n_envs, n_episodes - done)
+            seed_k = int(env_seq.generate_state(1)[0]) if done == 0 else None
+            roll = rollout_blocks(envs, policy, None, (), n_envs, k, seed_k, None, rng, record=True, max_steps=cap)
+            rec = roll.record
+            alive = rec["alive"][:k]  # each episode's steps: a prefix of its row
+            kept = np.concatenate([np.ones((k, 1), dtype=bool), alive], axis=1)  # and its final observation
+            steps = [rec[name][:k][alive] for name in ("actions", "rewards", "t", "terminated", "truncated")]
+            parts.append([rec["observations"][:k][kept], *steps, alive.sum(axis=1)])
+            done += k
     finally:
         envs.close()
-    return EpisodeDataset(
-        observations=np.concatenate([np.asarray(ep["obs"]) for ep in episodes]),
-        actions=np.concatenate([ep["act"] for ep in episodes]),
-        rewards=np.concatenate([ep["rew"] for ep in episodes]),
-        timesteps=np.concatenate([ep["t"] for ep in episodes]),
-        terminations=np.concatenate([ep["term"] for ep in episodes]),
-        truncations=np.concatenate([ep["trunc"] for ep in episodes]),
-        episode_lengths=np.array([len(ep["act"]) for ep in episodes]),
-        observation_space=env.observation_space,
-        action_space=env.action_space,
-        horizon=horizon if horizon is not None else cap,
-        metadata={
-            "env_id": spec.id,
-            "policy": getattr(policy, "name", type(policy).__name__),
-            "seed": None if seed is None else int(seed),
-            "n_episodes": int(n_episodes),
-            "vectorized": True,
-        },
-    )
+    return {name: np.concatenate(col) for name, col in zip(_FIELDS, zip(*parts, strict=True), strict=True)}

@@ -17,7 +17,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents._rollout import action_probs, is_permanent, rollout_blocks, vector_spec
 from agents.deferral import DeferralPolicy
+from sltd_envs.core.sampling import categorical_one
 from sltd_envs.core.tabular import mixture_table, policy_q_values, state_occupancy, validate_model
 
 
@@ -46,101 +48,57 @@ class EvalResult:
         return f"{self.value_mean:.3f} ± {self.value_se2:.3f} (defer {self.defer_frequency:.3f})"
 
 
-def _probs(policy: Any, obs: Any, t: int) -> np.ndarray:
-    return np.asarray(policy.action_probs(obs, t), dtype=np.float64)
-
-
-def _batch_probs(policy: Any, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(N, A) action probabilities for a batch; tabular policies index their table at once."""
-    table = getattr(policy, "table", None)
-    if isinstance(table, np.ndarray) and obs.ndim == 1:
-        return table[np.minimum(t, table.shape[0] - 1), obs]
-    return np.stack([_probs(policy, o, int(k)) for o, k in zip(obs, t, strict=True)])
-
-
-def _batch_defer(deferral_policy: Any, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
-    if callable(getattr(deferral_policy, "defer_batch", None)) and obs.ndim == 1:
-        horizon = getattr(deferral_policy, "horizon", None)
-        tt = t if horizon is None else np.minimum(t, horizon - 1)
-        return np.asarray(deferral_policy.defer_batch(obs, tt), dtype=bool)
-    return np.array([bool(deferral_policy.defer(o, int(k))) for o, k in zip(obs, t, strict=True)])
-
-
-def _is_permanent(deferral_policy: Any) -> bool:
-    """Whether the rule hands over for good (duck-typed, so custom rules may opt in)."""
-    return bool(getattr(deferral_policy, "permanent", False))
-
-
-def _vector_spec(env: gym.Env | str) -> Any:
-    spec = gym.spec(env) if isinstance(env, str) else env.spec
-    return spec if spec is not None and spec.vector_entry_point is not None else None
+def _result(returns: np.ndarray, deferred: int, steps: int, firsts: np.ndarray) -> EvalResult:
+    """The :class:`EvalResult` of Monte-Carlo returns, step counts and first-deferral steps."""
+    return EvalResult(
+        value_mean=float(returns.mean()),
+        value_se2=float(2.0 * returns.std(ddof=1) / np.sqrt(len(returns))),
+        defer_frequency=deferred / steps,
+        n_episodes=len(returns),
+        first_deferral=float(np.mean(firsts)) if len(firsts) else None,
+        returns=returns,
+    )
 
 
 def _evaluate_vector(
     spec: Any,
     target_policy: Any,
     expert_policy: Any,
-    deferral_policy: Any,
+    policies: list[Any],
     n_episodes: int,
     seed: int | None,
     batch_size: int,
-) -> EvalResult:
+    options: dict[str, Any] | None = None,
+) -> list[EvalResult]:
     """Batched rollouts through the env's native ``VectorEnv`` (``vector_entry_point``).
 
-    Each batch resets every sub-env and steps until all of them have finished one
-    episode; sub-envs that finish early keep stepping under Gymnasium's NEXT_STEP
-    autoreset, but their later episodes are masked out, so exactly ``n_episodes``
-    first episodes are counted.
+    Policy ``j`` owns block ``j`` of the vector env (``options={"replicas": P}`` gives every
+    block the same patients). Each batch resets every sub-env and steps until all of them
+    have finished one episode; sub-envs that finish early keep stepping under Gymnasium's
+    NEXT_STEP autoreset, but their later episodes are masked out, so exactly
+    ``n_episodes`` first episodes are counted.
     """
-    n_envs = min(batch_size, n_episodes)
-    envs = gym.make_vec(spec, num_envs=n_envs, vectorization_mode="vector_entry_point")
+    P, n = len(policies), min(batch_size, n_episodes)
+    envs = gym.make_vec(spec, num_envs=P * n, vectorization_mode="vector_entry_point")
+    # The same streams as the plain loop of evaluate(); block j sees what a lone evaluation sees.
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
-    start = int(envs.single_action_space.start)
     returns, firsts = [], []
-    deferred_steps = total_steps = 0
-    done_episodes = 0
-    first_batch = True
-    permanent = _is_permanent(deferral_policy)
+    deferred = steps = np.zeros(P, dtype=np.int64)
+    done = 0
     try:
-        while done_episodes < n_episodes:
-            obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]) if first_batch else None)
-            first_batch = False
-            t = np.asarray(info.get("t", np.zeros(n_envs, dtype=np.int64)), dtype=np.int64)
-            active = np.ones(n_envs, dtype=bool)
-            active[n_episodes - done_episodes :] = False  # the last batch may need fewer
-            ret = np.zeros(n_envs)
-            first = np.full(n_envs, -1)
-            handed_over = np.zeros(n_envs, dtype=bool)  # permanent rules: expert acts for good
-            while active.any():
-                defer = (handed_over | _batch_defer(deferral_policy, obs, t)) & active
-                if permanent:
-                    handed_over |= defer
-                p = np.where(defer[:, None], _batch_probs(expert_policy, obs, t), _batch_probs(target_policy, obs, t))
-                cdf = np.cumsum(p, axis=1)
-                a = np.minimum((rng.random(n_envs)[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), p.shape[1] - 1)
-                first = np.where(defer & (first < 0), t, first)
-                deferred_steps += int(defer.sum())
-                total_steps += int(active.sum())
-                obs, r, terminated, truncated, info = envs.step(start + a)
-                ret += np.where(active, r, 0.0)
-                t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
-                active &= ~(terminated | truncated)
-            n_batch = min(n_envs, n_episodes - done_episodes)
-            returns.append(ret[:n_batch])
-            firsts.extend(int(f) for f in first[:n_batch] if f >= 0)
-            done_episodes += n_batch
+        while done < n_episodes:
+            k = min(n, n_episodes - done)  # the last batch may need fewer
+            seed_k = int(env_seq.generate_state(1)[0]) if done == 0 else None
+            roll = rollout_blocks(envs, target_policy, expert_policy, policies, n, k, seed_k, options, rng)
+            returns.append(roll.returns.reshape(P, n)[:, :k])
+            firsts.append(roll.first.reshape(P, n)[:, :k])
+            deferred, steps = deferred + roll.deferred, steps + roll.steps
+            done += k
     finally:
         envs.close()
-    returns_arr = np.concatenate(returns)
-    return EvalResult(
-        value_mean=float(returns_arr.mean()),
-        value_se2=float(2.0 * returns_arr.std(ddof=1) / np.sqrt(n_episodes)),
-        defer_frequency=deferred_steps / total_steps,
-        n_episodes=n_episodes,
-        first_deferral=float(np.mean(firsts)) if firsts else None,
-        returns=returns_arr,
-    )
+    ret, first = np.concatenate(returns, axis=1), np.concatenate(firsts, axis=1)
+    return [_result(ret[j].copy(), int(deferred[j]), int(steps[j]), first[j][first[j] >= 0]) for j in range(P)]
 
 
 def evaluate(
@@ -180,11 +138,11 @@ def evaluate(
         raise ValueError(f"n_episodes must be an integer >= 2, got {n_episodes!r}")
     if not callable(getattr(deferral_policy, "defer", None)):
         raise TypeError("deferral_policy must have a defer(obs, t) method")
-    spec = _vector_spec(env)
+    spec = vector_spec(env)
     if vectorized and spec is None:
         raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
     if spec is not None and vectorized is not False:
-        return _evaluate_vector(spec, target_policy, expert_policy, deferral_policy, n_episodes, seed, batch_size)
+        return _evaluate_vector(spec, target_policy, expert_policy, [deferral_policy], n_episodes, seed, batch_size)[0]
     if isinstance(env, str):
         env = gym.make(env)
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
@@ -193,7 +151,7 @@ def evaluate(
     returns = np.zeros(n_episodes)
     deferred_steps = total_steps = 0
     firsts = []
-    permanent = _is_permanent(deferral_policy)
+    permanent = is_permanent(deferral_policy)
     for ep in range(n_episodes):
         obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
         t = int(info.get("t", 0))
@@ -202,8 +160,7 @@ def evaluate(
         while not done:
             # After a permanent hand-over the rule is not consulted again: the expert acts.
             defer = (permanent and first is not None) or bool(deferral_policy.defer(obs, t))
-            p = _probs(expert_policy if defer else target_policy, obs, t)
-            a = start + min(int(np.searchsorted(np.cumsum(p), rng.random(), side="right")), len(p) - 1)
+            a = start + categorical_one(action_probs(expert_policy if defer else target_policy, obs, t), rng.random())
             if defer:
                 deferred_steps += 1
                 if first is None:
@@ -215,15 +172,7 @@ def evaluate(
             done = terminated or truncated
         if first is not None:
             firsts.append(first)
-    se2 = 2.0 * returns.std(ddof=1) / np.sqrt(n_episodes)
-    return EvalResult(
-        value_mean=float(returns.mean()),
-        value_se2=float(se2),
-        defer_frequency=deferred_steps / total_steps,
-        n_episodes=n_episodes,
-        first_deferral=float(np.mean(firsts)) if firsts else None,
-        returns=returns,
-    )
+    return _result(returns, deferred_steps, total_steps, np.array(firsts, dtype=np.int64))
 
 
 def evaluate_many(
@@ -273,12 +222,12 @@ def evaluate_many(
     keys, distinct, index = {}, [], []
     for pol in policies:
         dec = getattr(pol, "decisions", None)
-        key = (dec.tobytes(), dec.shape, _is_permanent(pol)) if isinstance(dec, np.ndarray) else id(pol)
+        key = (dec.tobytes(), dec.shape, is_permanent(pol)) if isinstance(dec, np.ndarray) else id(pol)
         if key not in keys:
             keys[key] = len(distinct)
             distinct.append(pol)
         index.append(keys[key])
-    spec = _vector_spec(env)
+    spec = vector_spec(env)
     per_batch = max(1, int(max_envs) // int(n_episodes))
     results: list[EvalResult] = []
     if spec is None or n_episodes > 1000 or not _supports_replicas(spec):
@@ -286,7 +235,8 @@ def evaluate_many(
     else:
         for j0 in range(0, len(distinct), per_batch):
             chunk = distinct[j0 : j0 + per_batch]
-            results += _evaluate_replicated(spec, target_policy, expert_policy, chunk, int(n_episodes), seed)
+            opts = {"replicas": len(chunk)}
+            results += _evaluate_vector(spec, target_policy, expert_policy, chunk, int(n_episodes), seed, 1000, opts)
     return [results[i] for i in index]
 
 
@@ -296,71 +246,6 @@ def _supports_replicas(spec: Any) -> bool:
         return "replicas" in getattr(envs.unwrapped, "reset_options", ())
     finally:
         envs.close()
-
-
-def _evaluate_replicated(
-    spec: Any, target_policy: Any, expert_policy: Any, policies: list[Any], n: int, seed: int | None
-) -> list[EvalResult]:
-    """:func:`_evaluate_vector` for P policies at once, block ``j`` of ``n`` sub-envs per policy."""
-    P = len(policies)
-    envs = gym.make_vec(spec, num_envs=P * n, vectorization_mode="vector_entry_point")
-    # The same streams as evaluate(): block j sees exactly what a lone evaluation sees.
-    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
-    rng = np.random.default_rng(act_seq)
-    start = int(envs.single_action_space.start)
-    block = np.repeat(np.arange(P), n)
-    permanent = np.array([_is_permanent(p) for p in policies])[block]
-    tables = [getattr(p, "decisions", None) for p in policies]
-    stacked = None
-    if all(isinstance(d, np.ndarray) and d.shape == tables[0].shape for d in tables):
-        stacked = np.stack(tables)  # (P, T, S): one fancy index for every block
-    try:
-        obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]), options={"replicas": P})
-        t = np.asarray(info.get("t", np.zeros(P * n, dtype=np.int64)), dtype=np.int64)
-        active = np.ones(P * n, dtype=bool)
-        ret = np.zeros(P * n)
-        first = np.full(P * n, -1)
-        handed_over = np.zeros(P * n, dtype=bool)
-        deferred = np.zeros(P, dtype=np.int64)
-        steps = np.zeros(P, dtype=np.int64)
-        while active.any():
-            if stacked is not None and obs.ndim == 1:
-                asked = stacked[block, np.minimum(t, stacked.shape[1] - 1), obs]
-            else:
-                parts = [
-                    _batch_defer(pol, obs[j * n : (j + 1) * n], t[j * n : (j + 1) * n])
-                    for j, pol in enumerate(policies)
-                ]
-                asked = np.concatenate(parts)
-            defer = (handed_over | asked) & active
-            handed_over |= defer & permanent
-            p = np.where(defer[:, None], _batch_probs(expert_policy, obs, t), _batch_probs(target_policy, obs, t))
-            cdf = np.cumsum(p, axis=1)
-            u = np.tile(rng.random(n), P)  # each block draws what a lone evaluation draws
-            a = np.minimum((u[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), p.shape[1] - 1)
-            first = np.where(defer & (first < 0), t, first)
-            deferred += np.bincount(block, weights=defer, minlength=P).astype(np.int64)
-            steps += np.bincount(block, weights=active, minlength=P).astype(np.int64)
-            obs, r, terminated, truncated, info = envs.step(start + a)
-            ret += np.where(active, r, 0.0)
-            t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
-            active &= ~(terminated | truncated)
-    finally:
-        envs.close()
-    out = []
-    for j in range(P):
-        rj, fj = ret[j * n : (j + 1) * n], first[j * n : (j + 1) * n]
-        out.append(
-            EvalResult(
-                value_mean=float(rj.mean()),
-                value_se2=float(2.0 * rj.std(ddof=1) / np.sqrt(n)),
-                defer_frequency=int(deferred[j]) / int(steps[j]),
-                n_episodes=n,
-                first_deferral=float(fj[fj >= 0].mean()) if (fj >= 0).any() else None,
-                returns=rj.copy(),
-            )
-        )
-    return out
 
 
 def exact_value(
@@ -410,7 +295,7 @@ def exact_value(
         if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
             raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
     if permanent is None:
-        permanent = _is_permanent(deferral_policy)
+        permanent = is_permanent(deferral_policy)
     if permanent:
         value, freq = _permanent_value(P, R, tar, exp, g, d0)
     else:

@@ -33,6 +33,7 @@ from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd.agent import SLTD, policy_table
 from agents.sltd.posterior import CategoricalRewards, NormalGammaRewards, NumpySampler, TabularPosterior
+from sltd_envs.core.sampling import categorical, categorical_one
 from sltd_envs.core.tabular import mixture_table
 
 
@@ -86,8 +87,7 @@ def first_deferral(
         while not done:
             if deferral_policy.defer(obs, t):
                 return t, int(obs)
-            p = np.asarray(target_policy.action_probs(obs, t))
-            a = min(int(np.searchsorted(np.cumsum(p), rng.random(), side="right")), len(p) - 1)
+            a = categorical_one(target_policy.action_probs(obs, t), rng.random())
             obs, _, terminated, truncated, info = env.step(int(env.action_space.start) + a)
             t = int(info["t"]) if "t" in info else t + 1
             done = terminated or truncated
@@ -269,6 +269,4 @@ def decompose_uncertainty(
 
 def _draw(rng: np.random.Generator, probs: np.ndarray) -> np.ndarray:
     """One categorical draw per leading index of ``probs`` (..., n)."""
-    cdf = np.cumsum(probs, axis=-1)
-    u = rng.random(probs.shape[:-1])[..., None] * cdf[..., -1:]
-    return np.minimum((u >= cdf).sum(axis=-1), probs.shape[-1] - 1)
+    return categorical(probs, rng.random(probs.shape[:-1]))

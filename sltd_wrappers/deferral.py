@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sltd_envs.core.policies import Policy
+from sltd_envs.core.sampling import categorical_one
 
 
 class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -87,8 +88,7 @@ class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         p = np.asarray(self.expert_policy.action_probs(self._obs, self._t), dtype=np.float64)
         if p.shape != (self._n,):
             raise ValueError(f"expert action_probs must have shape ({self._n},), got {p.shape}")
-        k = int(np.searchsorted(np.cumsum(p), self.np_random.random(), side="right"))
-        return self._start + min(k, self._n - 1)
+        return self._start + categorical_one(p, self.np_random.random())
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Execute ``action``, or the expert's draw when ``action`` is the deferral action."""

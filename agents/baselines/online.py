@@ -25,6 +25,7 @@ from agents.baselines._common import check_cost, prepare
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd.agent import _count, policy_table
+from sltd_envs.core.sampling import categorical_one
 from sltd_wrappers import DeferralWrapper
 
 #: stable-baselines3 algorithms OnlineDeferral can train.
@@ -147,8 +148,7 @@ class TargetOrDeferWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             executed = self.env.defer_action
         else:
             p = np.asarray(self.target_policy.action_probs(self._obs, self._t), dtype=np.float64)
-            k = int(np.searchsorted(np.cumsum(p), self.np_random.random(), side="right"))
-            executed = self._a0 + min(k, len(p) - 1)
+            executed = self._a0 + categorical_one(p, self.np_random.random())
         obs, reward, terminated, truncated, info = self.env.step(executed)
         self._obs = obs
         self._t = int(info["t"]) if "t" in info else self._t + 1

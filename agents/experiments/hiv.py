@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING
 import gymnasium as gym
 import numpy as np
 
+from agents._rollout import rollout_blocks
 from agents.data import EpisodeDataset, collect
 from agents.deferral import DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
@@ -106,6 +107,16 @@ class HIVReproduction:
         return "\n".join(lines)
 
 
+@dataclass
+class _CoinFlip:
+    """The behaviour mix of :func:`mle_model` as a rule: defer to the expert with probability 1/2."""
+
+    rng: np.random.Generator
+
+    def defer_batch(self, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return self.rng.random(len(obs)) >= 0.5
+
+
 def mle_model(
     case: str, n_episodes: int, seed: int, *, batch: int = MODEL_BATCH
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -123,26 +134,25 @@ def mle_model(
     """
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
+    coin = _CoinFlip(rng)  # drawn before each step's action uniforms, from the same generator
     counts = r_sum = d0 = None
     done = 0
     while done < n_episodes:
         n = min(batch, n_episodes - done)
         envs = gym.make_vec(ENV_IDS[case], num_envs=n, vectorization_mode="vector_entry_point", observation="grid")
         u = envs.unwrapped
-        tar, exp = u.target_policy.table, u.expert_policy.table
-        T, S, A = tar.shape
+        T, S, A = u.target_policy.table.shape
         if counts is None:
             counts, r_sum, d0 = np.zeros((T, S, A, S)), np.zeros((T, S, A)), np.zeros(S)
-        obs, _ = envs.reset(seed=int(env_seq.generate_state(1, np.uint32)[0]) + done)
-        d0 += np.bincount(obs, minlength=S)
-        for t in range(T):
-            p = np.where(rng.random((n, 1)) < 0.5, tar[t, obs], exp[t, obs])
-            a = (p.cumsum(axis=1) > rng.random((n, 1))).argmax(axis=1)
-            nxt, r, _, _, _ = envs.step(a)
-            np.add.at(counts[t], (obs, a, nxt), 1.0)
-            np.add.at(r_sum[t], (obs, a), r)
-            obs = nxt
+        seed_k = int(env_seq.generate_state(1, np.uint32)[0]) + done
+        roll = rollout_blocks(envs, u.target_policy, u.expert_policy, [coin], n, n, seed_k, None, rng, record=True)
         envs.close()
+        obs, a = roll.record["observations"], roll.record["actions"]
+        d0 += np.bincount(obs[:, 0], minlength=S)
+        # Every patient stays for all T visits; a cell's additions keep their patient order.
+        steps = np.broadcast_to(np.arange(T), a.shape)
+        np.add.at(counts, (steps, obs[:, :-1], a, obs[:, 1:]), 1.0)
+        np.add.at(r_sum, (steps, obs[:, :-1], a), roll.record["rewards"])
         done += n
     n_sa = counts.sum(axis=-1)
     P = np.zeros_like(counts)
@@ -286,21 +296,13 @@ def case2_diagnostics(n_episodes: int = 1000, seed: int = 0) -> dict[str, Subtyp
     """
     envs = gym.make_vec(ENV_IDS["II"], num_envs=n_episodes, vectorization_mode="vector_entry_point", observation="grid")
     u = envs.unwrapped
-    tar, exp = u.target_policy.table, u.expert_policy.table
     out = {}
-    for name, defer in case2_rules(tar.shape[0], u.discretizer).items():
+    for name, defer in case2_rules(u.target_policy.table.shape[0], u.discretizer).items():
         rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
-        obs, info = envs.reset(seed=seed)
-        subtype = info["subtype"].copy()
-        ret, n_defer = np.zeros(n_episodes), 0.0
-        for t in range(tar.shape[0]):
-            d = defer[t, obs] > 0.5
-            n_defer += d.sum()
-            p = np.where(d[:, None], exp[t, obs], tar[t, obs])
-            a = (p.cumsum(axis=1) > rng.random((n_episodes, 1))).argmax(axis=1)
-            obs, r, _, _, _ = envs.step(a)
-            ret += r
-        out[name] = SubtypeDiagnostic(name, ret, subtype, n_defer / (n_episodes * tar.shape[0]))
+        rule = DeferralPolicy(defer, threshold=0.5)
+        roll = rollout_blocks(envs, u.target_policy, u.expert_policy, [rule], n_episodes, n_episodes, seed, None, rng)
+        subtype = roll.reset_info["subtype"].copy()
+        out[name] = SubtypeDiagnostic(name, roll.returns, subtype, int(roll.deferred[0]) / int(roll.steps[0]))
     envs.close()
     return out
 

@@ -7,7 +7,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.evaluation import _batch_defer, _batch_probs, _vector_spec
+from agents._rollout import action_probs, is_permanent, rollout_blocks, vector_spec
+from sltd_envs.core.sampling import categorical_one
 
 
 def rollouts(
@@ -29,44 +30,30 @@ def rollouts(
         ``alive`` (N, T) marking the steps that happened, and ``observations`` (N, T + 1)
         (discrete observations only; the last observation repeats after an episode ends).
     """
-    spec = _vector_spec(env)
+    spec = vector_spec(env)
     if isinstance(env, str):
         env = gym.make(env)
     horizon = int(env.unwrapped.horizon)
-    permanent = bool(getattr(deferral_policy, "permanent", False))
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     n = n_episodes
+    if spec is not None:
+        envs = gym.make_vec(spec, num_envs=n, vectorization_mode="vector_entry_point")
+        try:
+            seed0, rules = int(env_seq.generate_state(1)[0]), [deferral_policy]
+            rec = rollout_blocks(
+                envs, target_policy, expert_policy, rules, n, n, seed0, None, rng, record=True, max_steps=horizon
+            ).record
+        finally:
+            envs.close()
+        pad = ((0, 0), (0, horizon - rec["alive"].shape[1]))  # columns the rollout never reached
+        out = {name: np.pad(rec[name], pad) for name in ("rewards", "deferred", "alive")}
+        return {**out, "observations": np.pad(rec["observations"].astype(np.int64), pad, mode="edge")}
+    permanent = is_permanent(deferral_policy)
     rewards = np.zeros((n, horizon))
     deferred = np.zeros((n, horizon), dtype=bool)
     alive = np.zeros((n, horizon), dtype=bool)
     observations = np.zeros((n, horizon + 1), dtype=np.int64)
-    if spec is not None:
-        envs = gym.make_vec(spec, num_envs=n, vectorization_mode="vector_entry_point")
-        start = int(envs.single_action_space.start)
-        obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]))
-        t = np.asarray(info.get("t", np.zeros(n, dtype=np.int64)), dtype=np.int64)
-        active = np.ones(n, dtype=bool)
-        handed = np.zeros(n, dtype=bool)
-        observations[:] = np.asarray(obs, dtype=np.int64)[:, None]
-        for k in range(horizon):
-            if not active.any():
-                break
-            defer = (handed | _batch_defer(deferral_policy, obs, t)) & active
-            if permanent:
-                handed |= defer
-            p = np.where(defer[:, None], _batch_probs(expert_policy, obs, t), _batch_probs(target_policy, obs, t))
-            cdf = np.cumsum(p, axis=1)
-            a = np.minimum((rng.random(n)[:, None] * cdf[:, -1:] >= cdf).sum(axis=1), p.shape[1] - 1)
-            obs, r, terminated, truncated, info = envs.step(start + a)
-            rewards[:, k] = np.where(active, r, 0.0)
-            deferred[:, k], alive[:, k] = defer, active
-            o = np.asarray(obs, dtype=np.int64)
-            observations[active, k + 1 :] = o[active, None]
-            t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
-            active &= ~(terminated | truncated)
-        envs.close()
-        return {"rewards": rewards, "deferred": deferred, "alive": alive, "observations": observations}
     start = int(env.action_space.start)
     for ep in range(n):
         obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
@@ -75,9 +62,8 @@ def rollouts(
         while not done and t < horizon:
             defer = handed_over or bool(deferral_policy.defer(obs, t))
             handed_over = defer and permanent
-            p = np.asarray((expert_policy if defer else target_policy).action_probs(obs, t), dtype=np.float64)
-            a = start + min(int(np.searchsorted(np.cumsum(p), rng.random(), side="right")), len(p) - 1)
-            obs, r, terminated, truncated, info = env.step(a)
+            p = action_probs(expert_policy if defer else target_policy, obs, t)
+            obs, r, terminated, truncated, info = env.step(start + categorical_one(p, rng.random()))
             rewards[ep, t], deferred[ep, t], alive[ep, t] = float(r), defer, True
             observations[ep, t + 1 :] = int(obs)
             t = int(info["t"]) if "t" in info else t + 1

@@ -14,6 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from sltd_envs.core.sampling import categorical_one
 from sltd_envs.core.tabular import validate_policy_table
 
 
@@ -78,8 +79,7 @@ class TabularPolicy:
 
     def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
         """Draw one action for ``obs`` at step ``t`` with the caller's generator."""
-        p = self.action_probs(obs, t)
-        return int(min(np.searchsorted(np.cumsum(p), rng.random(), side="right"), len(p) - 1))
+        return categorical_one(self.action_probs(obs, t), rng.random())
 
     def greedy(self, obs: Any, t: int) -> int:
         """The most probable action (ties go to the lowest index)."""

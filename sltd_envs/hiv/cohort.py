@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sltd_envs.core.sampling import categorical_one
 from sltd_envs.hiv import integrate
 from sltd_envs.hiv.cases import (
     CD4_MAX,
@@ -73,8 +74,7 @@ class Cohort:
         for i, rng in zip(np.atleast_1d(idx), rngs, strict=True):
             mult = np.exp(PATIENT_SIGMA * rng.standard_normal(len(PATIENT_PARAMS)))
             x6 = base_x * np.exp(INITIAL_SIGMA * rng.standard_normal(6))
-            sub = int(np.searchsorted(np.cumsum(self._subtype_p), rng.random(), side="right"))
-            sub = min(sub, len(self._subtype_p) - 1)
+            sub = categorical_one(self._subtype_p, rng.random())
             self.multipliers[i] = mult
             self.subtype[i] = sub
             model = self._strain_model(sub)

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.sampling import categorical_one
 from sltd_envs.synthetic import model
 from sltd_envs.synthetic.model import SyntheticParams
 
@@ -112,8 +113,6 @@ class SyntheticEnv(gym.Env):
         self.observation_space = spaces.Discrete(model.N_STATES)
         self.action_space = spaces.Discrete(model.N_ACTIONS)
         self._P, self._R = model.transition_model(self.params)
-        # Cumulative rows make each transition one uniform draw and a searchsorted.
-        self._cdf = np.cumsum(self._P, axis=-1)
         self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
         self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
         self._state = model.START_STATE
@@ -143,8 +142,7 @@ class SyntheticEnv(gym.Env):
             raise RuntimeError(f"the episode is over after {self.horizon} steps; call reset()")
         s, t, a = self._state, self._t, int(action)
         reward = float(self._R[t, s, a])
-        nxt = int(np.searchsorted(self._cdf[t, s, a], self.np_random.random(), side="right"))
-        self._state = min(nxt, model.N_STATES - 1)  # guards a draw at the float edge of 1.0
+        self._state = categorical_one(self._P[t, s, a], self.np_random.random())
         self._t = t + 1
         return self._state, reward, False, False, {"t": self._t}
 

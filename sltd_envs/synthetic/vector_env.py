@@ -10,6 +10,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.sampling import categorical
 from sltd_envs.synthetic import model
 from sltd_envs.synthetic.model import SyntheticParams
 
@@ -63,7 +64,7 @@ class SyntheticVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         P, R = model.transition_model(self.params)
-        self._cdf = np.cumsum(P, axis=-1)
+        self._P = P
         self._R = R
         self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
         self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
@@ -88,8 +89,7 @@ class SyntheticVectorEnv(VectorEnv):
         reset_now = self._needs_reset.copy()
         s, t = self._state, np.minimum(self._t, self.horizon - 1)
         rewards = self._R[t, s, a]
-        u = self.np_random.random(self.num_envs)
-        nxt = np.minimum((u[:, None] >= self._cdf[t, s, a]).sum(axis=1), model.N_STATES - 1)
+        nxt = categorical(self._P[t, s, a], self.np_random.random(self.num_envs))
         self._state = np.where(reset_now, model.START_STATE, nxt)
         self._t = np.where(reset_now, 0, self._t + 1)
         rewards = np.where(reset_now, 0.0, rewards)
