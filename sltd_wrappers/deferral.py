@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from sltd_envs.core.checks import check_int
 from sltd_envs.core.policies import Policy
+from sltd_envs.core.sampling import categorical_one
 
 #: The actions of :class:`TargetOrDeferWrapper`.
 FOLLOW, DEFER = 0, 1
@@ -91,8 +92,7 @@ class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         p = np.asarray(self.expert_policy.action_probs(self._obs, self._t), dtype=np.float64)
         if p.shape != (self._n,):
             raise ValueError(f"expert action_probs must have shape ({self._n},), got {p.shape}")
-        k = int(np.searchsorted(np.cumsum(p), self.np_random.random(), side="right"))
-        return self._start + min(k, self._n - 1)
+        return self._start + categorical_one(p, self.np_random.random())
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Execute ``action``, or the expert's draw when ``action`` is the deferral action."""
@@ -197,8 +197,7 @@ class TargetOrDeferWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             executed = self.env.defer_action
         else:
             p = np.asarray(self.target_policy.action_probs(self._obs, self._t), dtype=np.float64)
-            k = int(np.searchsorted(np.cumsum(p), self.np_random.random(), side="right"))
-            executed = self._a0 + min(k, len(p) - 1)
+            executed = self._a0 + categorical_one(p, self.np_random.random())
         obs, reward, terminated, truncated, info = self.env.step(executed)
         self._obs = obs
         self._t = int(info["t"]) if "t" in info else self._t + 1
