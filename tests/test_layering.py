@@ -9,15 +9,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("sltd_envs", "sltd_wrappers", "agents")
-#: Private helpers still shared across modules, with the step that removes them.
-PENDING = {
-    # refactor step 1 moves these rollout helpers to one shared module
-    "agents.experiments.trajectories": {
-        "agents.evaluation._batch_defer",
-        "agents.evaluation._batch_probs",
-        "agents.evaluation._vector_spec",
-    },
-}
+#: Private helpers still shared across modules (none: keep it that way).
+PENDING: dict[str, set[str]] = {}
 
 
 def _modules() -> list[tuple[str, ast.Module]]:
