@@ -22,7 +22,11 @@ from sltd_envs.core.sampling import categorical, categorical_one
 def vector_spec(env: gym.Env | str) -> Any:
     """The env's spec when it registers a native ``vector_entry_point``, else ``None``."""
     spec = gym.spec(env) if isinstance(env, str) else env.spec
-    return spec if spec is not None and spec.vector_entry_point is not None else None
+    if spec is None or spec.vector_entry_point is None:
+        return None
+    # Gymnasium refuses the vector entry point of a spec with wrappers (a DeferralWrapper,
+    # say): such an env takes the single-env path, which steps the env as it was built.
+    return None if spec.additional_wrappers else spec
 
 
 def is_permanent(deferral_policy: Any) -> bool:
@@ -63,7 +67,7 @@ def sample_action(policy: Any, obs: Any, t: int, rng: np.random.Generator, n_act
         p = action_probs(policy, obs, t)
         if p.shape != (n_actions,):
             raise ValueError(f"policy.action_probs must return shape ({n_actions},), got {p.shape}")
-        return categorical_one(p, rng.random())
+        return categorical_one(p, rng.random(), "the behaviour policy's action_probs")
     if callable(getattr(policy, "predict", None)):  # SB3 models and other PolicyPredictors
         action, _ = policy.predict(obs, deterministic=False)
         return int(np.asarray(action).reshape(-1)[0])
@@ -147,7 +151,8 @@ def rollout_blocks(
             defer = (handed_over | asked) & active
             handed_over |= defer & permanent
             p = np.where(defer[:, None], batch_probs(expert, obs, t, n_actions), batch_probs(target, obs, t, n_actions))
-        a = start + categorical(p, np.tile(rng.random(n), P))  # each block draws what a lone rollout draws
+        # Each block draws what a lone rollout draws (common random numbers).
+        a = start + categorical(p, np.tile(rng.random(n), P), "the action probabilities of a policy")
         first = np.where(defer & (first < 0), t, first)
         deferred += np.bincount(block, weights=defer, minlength=P).astype(np.int64)
         steps += np.bincount(block, weights=active, minlength=P).astype(np.int64)

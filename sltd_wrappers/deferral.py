@@ -7,6 +7,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 
 from sltd_envs.core.checks import check_int
 from sltd_envs.core.policies import Policy
@@ -92,10 +93,12 @@ class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         p = np.asarray(self.expert_policy.action_probs(self._obs, self._t), dtype=np.float64)
         if p.shape != (self._n,):
             raise ValueError(f"expert action_probs must have shape ({self._n},), got {p.shape}")
-        return self._start + categorical_one(p, self.np_random.random())
+        return self._start + categorical_one(p, self.np_random.random(), "expert action_probs")
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Execute ``action``, or the expert's draw when ``action`` is the deferral action."""
+        if self._obs is None:  # the expert would have no observation to act on
+            raise ResetNeeded("call reset() before step() on a DeferralWrapper")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         deferred = int(action) == self.defer_action

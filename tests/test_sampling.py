@@ -34,6 +34,7 @@ def test_batch_agrees_with_scalar():
     rng = np.random.default_rng(0)
     p = rng.dirichlet(np.ones(5), size=2000)
     p[::3, 3:] = 0.0  # trailing zero-probability actions
+    p /= p.sum(axis=1, keepdims=True)
     u = np.concatenate([rng.random(1990), [0.0, EDGE, 1.0, 0.5, 0.25, 0.75, EDGE, 0.0, 1.0, EDGE]])
     batch = categorical(p, u)
     assert batch.dtype.kind == "i"
@@ -56,3 +57,15 @@ def test_distribution_matches_p():
     assert counts[1] == 0
     keep = p > 0
     assert stats.chisquare(counts[keep], n * p[keep]).pvalue > 1e-3
+
+
+@pytest.mark.parametrize(
+    "row",
+    [[np.nan, 1.0], [-0.1, 1.1], [0.5, 0.6], [0.2, 0.2], [np.inf, 0.0]],
+    ids=["nan", "negative", "sums-above-one", "sums-below-one", "inf"],
+)
+def test_rows_that_are_not_distributions_are_refused(row):
+    with pytest.raises(ValueError, match=r"expert must be finite, >= 0 and sum to 1 \(within 1e-06\)"):
+        categorical_one(np.array(row), 0.5, what="expert")
+    with pytest.raises(ValueError, match=r"target must be finite, >= 0 and sum to 1"):
+        categorical(np.array([[0.5, 0.5], row]), np.array([0.1, 0.2]), what="target")

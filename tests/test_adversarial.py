@@ -1,0 +1,69 @@
+"""Bad inputs and faults at the public entry points: each gets a typed error that names it.
+
+A module of its own so the count of adversarial cases can be re-run (issue "Reliability").
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+
+import sltd_envs  # noqa: F401
+from agents import DeferralPolicy, collect, evaluate
+from sltd_wrappers import DeferralWrapper
+
+
+class _Probs:
+    """A policy that returns fixed (possibly broken) probabilities."""
+
+    def __init__(self, row):
+        self.row = np.asarray(row, dtype=np.float64)
+        self.n_actions = len(self.row)
+
+    def action_probs(self, obs, t):
+        return self.row
+
+
+BAD_ROWS = {"nan": [np.nan, 1.0], "negative": [-0.5, 1.5], "unnormalised": [0.7, 0.7]}
+
+
+@pytest.mark.parametrize("row", BAD_ROWS.values(), ids=BAD_ROWS.keys())
+def test_deferral_wrapper_refuses_a_bad_expert_row(row):
+    env = DeferralWrapper(gym.make("sltd/Synthetic-v0"), expert_policy=_Probs(row))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="expert action_probs must be finite, >= 0 and sum to 1"):
+        env.step(2)
+
+
+def test_deferral_wrapper_step_before_reset_raises_reset_needed():
+    env = DeferralWrapper(gym.make("sltd/Synthetic-v0"))
+    with pytest.raises(ResetNeeded, match="call reset"):
+        env.step(0)
+
+
+@pytest.mark.parametrize("vectorized", [None, False], ids=["vector", "loop"])
+@pytest.mark.parametrize("row", BAD_ROWS.values(), ids=BAD_ROWS.keys())
+def test_collect_refuses_a_bad_behaviour_row(row, vectorized):
+    with pytest.raises(ValueError, match="must be finite, >= 0 and sum to 1"):
+        collect("sltd/Synthetic-v0", _Probs(row), 3, seed=0, vectorized=vectorized)
+
+
+@pytest.mark.parametrize("vectorized", [None, False], ids=["vector", "loop"])
+def test_evaluate_refuses_a_bad_target_row(vectorized):
+    never = DeferralPolicy.never(15, 8)
+    with pytest.raises(ValueError, match="must be finite, >= 0 and sum to 1"):
+        evaluate("sltd/Synthetic-v0", _Probs([np.nan, 1.0]), _Probs([0.5, 0.5]), never, 4, vectorized=vectorized)
+
+
+def test_wrapped_envs_take_the_single_env_path():
+    """A spec with additional wrappers has no usable vector entry point: fall back, do not crash."""
+    env = DeferralWrapper(gym.make("sltd/Synthetic-v0"))
+    assert env.spec.additional_wrappers
+    u = env.unwrapped
+    uniform = _Probs(np.full(3, 1 / 3))
+    data = collect(env, uniform, 5, seed=0)
+    assert data.n_episodes == 5 and data.n_actions == 3
+    result = evaluate(env, _Probs([0.5, 0.5]), u.expert_policy, DeferralPolicy.never(15, 8), 4, seed=0)
+    assert result.n_episodes == 4 and result.defer_frequency == 0.0
