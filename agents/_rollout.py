@@ -34,6 +34,47 @@ def is_permanent(deferral_policy: Any) -> bool:
     return bool(getattr(deferral_policy, "permanent", False))
 
 
+def env_horizon(env: Any) -> int | None:
+    """The env's decision horizon T: ``unwrapped.horizon``, else the spec's ``max_episode_steps``."""
+    horizon = getattr(getattr(env, "unwrapped", env), "horizon", None)
+    if horizon is None:
+        spec = getattr(env, "spec", None)
+        horizon = getattr(spec, "max_episode_steps", None)
+    return None if horizon is None else int(horizon)
+
+
+def check_shapes(
+    observation_space: Any, action_space: Any, horizon: int | None, target: Any, expert: Any, rules: Sequence[Any]
+) -> None:
+    """Refuse tables that do not fit the env, before anything is rolled out.
+
+    Policy tables (``.table``, (T, S, A)) and deferral tables (``.decisions``, (T, S))
+    must have the env's horizon T and, for Discrete observations, its state count S; a
+    policy table may not have more actions than the env. Without these checks a (28, 100)
+    rule would "evaluate" on the 15-step, 8-state synthetic env through clamped indices.
+
+    Raises:
+        ValueError: naming the table and the mismatch.
+    """
+    n_states = int(observation_space.n) if hasattr(observation_space, "n") else None
+    n_actions = int(action_space.n) if hasattr(action_space, "n") else None
+    named = [("target_policy", target, "table"), ("expert_policy", expert, "table")]
+    named += [("deferral_policy", rule, "decisions") for rule in rules]
+    for name, obj, attr in named:
+        table = getattr(obj, attr, None)
+        if not isinstance(table, np.ndarray):
+            continue
+        want = 3 if attr == "table" else 2
+        if table.ndim != want:
+            raise ValueError(f"{name}.{attr} must have {want} dimensions, got shape {table.shape}")
+        if horizon is not None and table.shape[0] != horizon:
+            raise ValueError(f"{name}.{attr} has horizon {table.shape[0]} but the env's horizon is {horizon}")
+        if n_states is not None and table.shape[1] != n_states:
+            raise ValueError(f"{name}.{attr} covers {table.shape[1]} states but the env has {n_states}")
+        if attr == "table" and n_actions is not None and table.shape[2] > n_actions:
+            raise ValueError(f"{name}.{attr} has {table.shape[2]} actions but the env has {n_actions}")
+
+
 def action_probs(policy: Any, obs: Any, t: int) -> np.ndarray:
     """``policy.action_probs(obs, t)`` as float64."""
     return np.asarray(policy.action_probs(obs, t), dtype=np.float64)
@@ -125,6 +166,7 @@ def rollout_blocks(
     """
     P = max(len(policies), 1)
     start, n_actions = int(envs.single_action_space.start), int(envs.single_action_space.n)
+    check_shapes(envs.single_observation_space, envs.single_action_space, env_horizon(envs), target, expert, policies)
     block = np.repeat(np.arange(P), n)
     permanent = np.array([is_permanent(p) for p in policies] or [False])[block]
     tables = [getattr(p, "decisions", None) for p in policies]

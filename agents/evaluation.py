@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents._rollout import action_probs, is_permanent, rollout_blocks, vector_spec
+from agents._rollout import action_probs, check_shapes, env_horizon, is_permanent, rollout_blocks, vector_spec
 from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_count
 from sltd_envs.core.policies import policy_table
@@ -146,6 +146,7 @@ def evaluate(
         return _evaluate_vector(spec, target_policy, expert_policy, [deferral_policy], n_episodes, seed, batch_size)[0]
     if isinstance(env, str):
         env = gym.make(env)
+    check_shapes(env.observation_space, env.action_space, env_horizon(env), target_policy, expert_policy, [deferral_policy])
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     start = int(env.action_space.start)

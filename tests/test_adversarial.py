@@ -67,3 +67,39 @@ def test_wrapped_envs_take_the_single_env_path():
     assert data.n_episodes == 5 and data.n_actions == 3
     result = evaluate(env, _Probs([0.5, 0.5]), u.expert_policy, DeferralPolicy.never(15, 8), 4, seed=0)
     assert result.n_episodes == 4 and result.defer_frequency == 0.0
+
+
+@pytest.mark.parametrize("vectorized", [None, False], ids=["vector", "loop"])
+@pytest.mark.parametrize(
+    ("shape", "message"),
+    [
+        ((28, 100), "deferral_policy.decisions has horizon 28 but the env's horizon is 15"),
+        ((5, 8), "deferral_policy.decisions has horizon 5 but the env's horizon is 15"),
+        ((15, 4), "deferral_policy.decisions covers 4 states but the env has 8"),
+        ((15, 100), "deferral_policy.decisions covers 100 states but the env has 8"),
+    ],
+)
+def test_evaluate_refuses_a_rule_of_another_shape(shape, message, vectorized):
+    u = gym.make("sltd/Synthetic-v0").unwrapped
+    rule = DeferralPolicy(np.zeros(shape))
+    with pytest.raises(ValueError, match=message):
+        evaluate("sltd/Synthetic-v0", u.target_policy, u.expert_policy, rule, 4, vectorized=vectorized)
+
+
+def test_evaluate_many_refuses_a_rule_of_another_shape():
+    from agents import evaluate_many
+
+    u = gym.make("sltd/DiabetesDrift-v0").unwrapped
+    rules = [DeferralPolicy.never(96, 13), DeferralPolicy.never(15, 8)]
+    with pytest.raises(ValueError, match="deferral_policy.decisions has horizon 15 but the env's horizon is 96"):
+        evaluate_many("sltd/DiabetesDrift-v0", u.target_policy, u.expert_policy, rules, 4)
+
+
+@pytest.mark.parametrize("vectorized", [None, False], ids=["vector", "loop"])
+def test_evaluate_refuses_policy_tables_of_another_env(vectorized):
+    from sltd_envs.core import TabularPolicy
+
+    u = gym.make("sltd/Synthetic-v0").unwrapped
+    wrong = TabularPolicy(np.full((15, 13, 2), 0.5))
+    with pytest.raises(ValueError, match="target_policy.table covers 13 states but the env has 8"):
+        evaluate("sltd/Synthetic-v0", wrong, u.expert_policy, DeferralPolicy.never(15, 8), 4, vectorized=vectorized)
