@@ -84,7 +84,29 @@ def pair_from_option(value: Any) -> tuple[str, str]:
     return a, b
 
 
-class DiabetesDriftEnv(gym.Env):
+class DiabetesTask:
+    """What :class:`DiabetesDriftEnv` and its vector env build alike: the checked arguments and the policies."""
+
+    def _init_task(
+        self, speed: float, reward: str, patients: Sequence[str], drift: bool, original_patient: str | None
+    ) -> tuple[spaces.Discrete, spaces.Discrete]:
+        """Check and set the constructor's task arguments and the policies; return the single-env spaces."""
+        if reward not in task.REWARDS:
+            raise ValueError(f"reward must be one of {task.REWARDS}, got {reward!r}")
+        self.speed = check_speed(speed)
+        self.reward_kind = reward
+        self.patients = check_pool(patients)
+        self.drift = bool(drift)
+        self.horizon = task.HORIZON
+        self.target_policy = policies.target_policy()
+        self.expert_policy = policies.expert_policy()
+        self.original_patient = original_patient
+        self._original_row, self._b_rows = check_original(original_patient, self.patients)
+        self._pool_rows = patient_indices(self.patients)
+        return spaces.Discrete(task.N_BINS), spaces.Discrete(task.N_ACTIONS)
+
+
+class DiabetesDriftEnv(DiabetesTask, gym.Env):
     """
     ## Description
 
@@ -231,22 +253,9 @@ class DiabetesDriftEnv(gym.Env):
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if reward not in task.REWARDS:
-            raise ValueError(f"reward must be one of {task.REWARDS}, got {reward!r}")
         self.render_mode = render_mode
-        self.speed = check_speed(speed)
-        self.reward_kind = reward
-        self.patients = check_pool(patients)
-        self.drift = bool(drift)
-        self.horizon = task.HORIZON
-        self.observation_space = spaces.Discrete(task.N_BINS)
-        self.action_space = spaces.Discrete(task.N_ACTIONS)
-        self.target_policy = policies.target_policy()
-        self.expert_policy = policies.expert_policy()
+        self.observation_space, self.action_space = self._init_task(speed, reward, patients, drift, original_patient)
         self._sim = BatchSimulator(1)
-        self.original_patient = original_patient
-        self._original_row, self._b_rows = check_original(original_patient, self.patients)
-        self._pool_rows = patient_indices(self.patients)
         self._t = 0
         self._cgm = 0.0  # step-mean CGM of the last observation [mg/dL]
         self._episode: tuple[str, str, float, bool] | None = None

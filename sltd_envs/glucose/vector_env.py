@@ -13,28 +13,18 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 
-from sltd_envs.glucose import policies, task
-from sltd_envs.glucose.env import (
-    DEFAULT_SPEED,
-    RESET_OPTIONS,
-    check_original,
-    check_pool,
-    check_speed,
-    pair_from_option,
-)
+from sltd_envs.core.vector import BatchVectorEnv
+from sltd_envs.glucose import task
+from sltd_envs.glucose.env import DEFAULT_SPEED, RESET_OPTIONS, DiabetesTask, check_speed, pair_from_option
 from sltd_envs.glucose.params import ADOLESCENTS
 from sltd_envs.glucose.simulator import BatchSimulator, patient_indices
 
-#: Reset options of the vector env: the single env's, plus ``replicas``.
-VECTOR_RESET_OPTIONS = (*RESET_OPTIONS, "replicas")
 _INFO_KEYS = ("t", "cgm", "bg", "risk", "drift_weight", "insulin", "cho", "patient_a", "patient_b")
 
 
-class DiabetesDriftVectorEnv(VectorEnv):
+class DiabetesDriftVectorEnv(DiabetesTask, BatchVectorEnv):
     """``num_envs`` drifting patients stepped together (see ``DiabetesDriftEnv`` for the MDP).
 
     Args:
@@ -67,7 +57,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": [], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
-    reset_options = VECTOR_RESET_OPTIONS  #: what ``reset(options=...)`` accepts
+    reset_options = (*RESET_OPTIONS, "replicas")  #: the single env's reset options, plus ``replicas``
 
     def __init__(
         self,
@@ -81,37 +71,9 @@ class DiabetesDriftVectorEnv(VectorEnv):
         original_patient: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if int(max_episode_steps) != max_episode_steps or not 1 <= max_episode_steps <= task.HORIZON:
-            raise ValueError(f"max_episode_steps must be an integer in [1, {task.HORIZON}], got {max_episode_steps!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
-        if reward not in task.REWARDS:
-            raise ValueError(f"reward must be one of {task.REWARDS}, got {reward!r}")
-        mode = AutoresetMode(autoreset_mode)
-        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
-            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
-        self.num_envs = int(num_envs)
-        self.max_episode_steps = int(max_episode_steps)
-        self.render_mode = None
-        self.speed = check_speed(speed)
-        self.reward_kind = reward
-        self.patients = check_pool(patients)
-        self.drift = bool(drift)
-        self.autoreset_mode = mode
-        self.metadata = {**self.metadata, "autoreset_mode": mode}
-        self.horizon = task.HORIZON
-        self.single_observation_space = spaces.Discrete(task.N_BINS)
-        self.single_action_space = spaces.Discrete(task.N_ACTIONS)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.target_policy = policies.target_policy()
-        self.expert_policy = policies.expert_policy()
+        self._init_batch(num_envs, max_episode_steps, task.HORIZON, render_mode, autoreset_mode)
+        self._set_spaces(*self._init_task(speed, reward, patients, drift, original_patient))
         self._sim = BatchSimulator(self.num_envs)
-        self.original_patient = original_patient
-        self._original_row, self._b_rows = check_original(original_patient, self.patients)
-        self._pool_rows = patient_indices(self.patients)
         n = self.num_envs
         self._t = np.zeros(n, dtype=np.int64)
         self._cgm = np.zeros(n)
@@ -126,14 +88,8 @@ class DiabetesDriftVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every sub-env (a seeded reset fixes all of them)."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - set(VECTOR_RESET_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(VECTOR_RESET_OPTIONS)}")
+        options, replicas = self._reset_options(options)
         n = self.num_envs
-        replicas = options.get("replicas", 1)
-        if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or replicas < 1 or n % replicas:
-            raise ValueError(f"options['replicas'] must be a positive integer dividing num_envs={n}, got {replicas!r}")
         speed = np.broadcast_to(np.asarray(options.get("speed", self.speed), dtype=object), (n,))
         self._episode_speed = np.array([check_speed(s) for s in speed])
         self._episode_drift = np.broadcast_to(np.asarray(options.get("drift", self.drift), dtype=bool), (n,)).copy()
@@ -146,7 +102,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
             rows = patient_indices([pair_from_option(tuple(p) if not isinstance(p, str) else p) for p in pairs_in])
         else:
             rows = None
-        self._reset_rows(np.ones(n, dtype=bool), rows, replicas=int(replicas))
+        self._reset_rows(np.ones(n, dtype=bool), rows, replicas=replicas)
         self._prev_done[:] = False
         self._reset_called = True
         return self._obs(), self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
@@ -155,11 +111,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
         """Step every sub-env by 15 simulated minutes (see the class docstring for autoreset)."""
         if not self._reset_called:
             raise RuntimeError("call reset() before step()")
-        actions = np.asarray(actions)
-        if actions.shape != (self.num_envs,) or not self.action_space.contains(actions.astype(np.int64, copy=False)):
-            raise ValueError(f"actions {actions!r} are not in {self.action_space}")
-        if actions.dtype.kind not in "iu":
-            raise ValueError(f"actions must be integers, got dtype {actions.dtype} (not in {self.action_space})")
+        actions = self._check_actions(actions)
         n = self.num_envs
         restart = self._prev_done.copy() if self.autoreset_mode is AutoresetMode.NEXT_STEP else np.zeros(n, bool)
         active = ~restart
@@ -184,8 +136,7 @@ class DiabetesDriftVectorEnv(VectorEnv):
         if self.autoreset_mode is AutoresetMode.SAME_STEP and done.any():
             info["final_obs"] = obs.copy()
             info["_final_obs"] = done.copy()
-            info["final_info"] = {key: info[key].copy() for key in _INFO_KEYS}
-            info["final_info"].update({f"_{key}": done.copy() for key in _INFO_KEYS})
+            info["final_info"] = self._with_masks({key: info[key].copy() for key in _INFO_KEYS}, done)
             info["_final_info"] = done.copy()
             self._reset_rows(done, None)
             obs[done] = self._obs()[done]
@@ -226,7 +177,6 @@ class DiabetesDriftVectorEnv(VectorEnv):
         return task.glucose_bin(self._cgm)
 
     def _info(self, insulin: np.ndarray, cho: np.ndarray, bg: np.ndarray) -> dict[str, Any]:
-        ones = np.ones(self.num_envs, dtype=bool)
         info = {
             "t": self._t.copy(),
             "cgm": self._cgm.copy(),
@@ -238,5 +188,4 @@ class DiabetesDriftVectorEnv(VectorEnv):
             "patient_a": self._sim.pair[:, 0].copy(),
             "patient_b": self._sim.pair[:, 1].copy(),
         }
-        info.update({f"_{key}": ones.copy() for key in _INFO_KEYS})
-        return info
+        return self._with_masks(info)

@@ -16,13 +16,6 @@ from sltd_envs.hiv.drugs import N_REGIMENS, regimen_name
 OBSERVATIONS = ("box", "grid")
 
 
-def check_observation(observation: str) -> str:
-    """Validate the ``observation`` argument."""
-    if observation not in OBSERVATIONS:
-        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    return observation
-
-
 def make_policies(case: str, observation: str, discretizer: GridDiscretizer) -> tuple[Any, Any]:
     """The env's ``(target, expert)``: tabular on the grid, discretizing for the Box."""
     target, expert = policies.tabular_policies(case)
@@ -31,7 +24,26 @@ def make_policies(case: str, observation: str, discretizer: GridDiscretizer) -> 
     return policies.DiscretizedPolicy(target, discretizer), policies.DiscretizedPolicy(expert, discretizer)
 
 
-class HIVEnv(gym.Env):
+class HIVTask:
+    """What :class:`HIVEnv` and its vector env build alike: the case, discretizer and policies."""
+
+    def _init_task(self, case: str, observation: str, mutation: bool) -> tuple[spaces.Space, spaces.Discrete]:
+        """Check and set the case, observation kind and mutation; return the single-env spaces."""
+        self.case = get_case(case)
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+        self.observation = observation
+        self.mutation = bool(mutation)
+        self.horizon = HORIZON
+        self.discretizer = GridDiscretizer()
+        self.obs_names = OBS_NAMES
+        self.target_policy, self.expert_policy = make_policies(self.case.name, self.observation, self.discretizer)
+        if self.observation == "box":
+            return spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32), spaces.Discrete(N_REGIMENS)
+        return spaces.Discrete(self.discretizer.n_states), spaces.Discrete(N_REGIMENS)
+
+
+class HIVEnv(HIVTask, gym.Env):
     """
     ## Description
 
@@ -195,18 +207,7 @@ class HIVEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
-        self.case = get_case(case)
-        self.observation = check_observation(observation)
-        self.mutation = bool(mutation)
-        self.horizon = HORIZON
-        self.discretizer = GridDiscretizer()
-        self.action_space = spaces.Discrete(N_REGIMENS)
-        if self.observation == "box":
-            self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
-        else:
-            self.observation_space = spaces.Discrete(self.discretizer.n_states)
-        self.obs_names = OBS_NAMES
-        self.target_policy, self.expert_policy = make_policies(self.case.name, self.observation, self.discretizer)
+        self.observation_space, self.action_space = self._init_task(case, observation, mutation)
         self._cohort = Cohort(self.case, 1, mutation=self.mutation)
         self._t = 0
         self._regimen = ""

@@ -14,19 +14,15 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 
-from sltd_envs.hiv.cases import HORIZON, VISIT_DAYS, GridDiscretizer, get_case
-from sltd_envs.hiv.cohort import OBS_HIGH, OBS_LOW, OBS_NAMES, Cohort
-from sltd_envs.hiv.drugs import N_REGIMENS
-from sltd_envs.hiv.env import check_observation, make_policies
-
-_INFO_KEYS = ("t", "day", "viral_load", "cd4", "resistant_fraction", "subtype")
+from sltd_envs.core.vector import BatchVectorEnv
+from sltd_envs.hiv.cases import HORIZON, VISIT_DAYS
+from sltd_envs.hiv.cohort import Cohort
+from sltd_envs.hiv.env import HIVTask
 
 
-class HIVVectorEnv(VectorEnv):
+class HIVVectorEnv(HIVTask, BatchVectorEnv):
     """``num_envs`` HIV patients stepped together (see ``HIVEnv`` for the MDP).
 
     Args:
@@ -58,29 +54,8 @@ class HIVVectorEnv(VectorEnv):
         observation: str = "box",
         mutation: bool = True,
     ) -> None:
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if int(max_episode_steps) != max_episode_steps or not 1 <= max_episode_steps <= HORIZON:
-            raise ValueError(f"max_episode_steps must be an integer in [1, {HORIZON}], got {max_episode_steps!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
-        self.num_envs = int(num_envs)
-        self.max_episode_steps = int(max_episode_steps)
-        self.render_mode = None
-        self.case = get_case(case)
-        self.observation = check_observation(observation)
-        self.mutation = bool(mutation)
-        self.horizon = HORIZON
-        self.discretizer = GridDiscretizer()
-        self.obs_names = OBS_NAMES
-        self.single_action_space = spaces.Discrete(N_REGIMENS)
-        if self.observation == "box":
-            self.single_observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
-        else:
-            self.single_observation_space = spaces.Discrete(self.discretizer.n_states)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.target_policy, self.expert_policy = make_policies(self.case.name, self.observation, self.discretizer)
+        self._init_batch(num_envs, max_episode_steps, HORIZON, render_mode)
+        self._set_spaces(*self._init_task(case, observation, mutation))
         self._cohort = Cohort(self.case, self.num_envs, mutation=self.mutation)
         self._rngs: list[np.random.Generator] = []
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -98,20 +73,14 @@ class HIVVectorEnv(VectorEnv):
         policies; :func:`agents.evaluate_many` uses it).
         """
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - set(self.reset_options)
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(self.reset_options)}")
+        _, replicas = self._reset_options(options)
         n = self.num_envs
-        replicas = options.get("replicas", 1)
-        if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or replicas < 1 or n % replicas:
-            raise ValueError(f"options['replicas'] must be a positive integer dividing num_envs={n}, got {replicas!r}")
-        m = n // int(replicas)
+        m = n // replicas
         if seed is not None:
             self._rngs = [np.random.default_rng(int(seed) + i % m) for i in range(n)]
         elif not self._rngs or replicas > 1:
             # Unseeded: independent streams from the vector env's own generator.
-            seeds = np.tile(self.np_random.integers(0, 2**63 - 1, size=m), int(replicas))
+            seeds = np.tile(self.np_random.integers(0, 2**63 - 1, size=m), replicas)
             self._rngs = [np.random.default_rng(int(s)) for s in seeds]
         idx = np.arange(self.num_envs)
         self._cohort.reset_patients(idx, self._rngs)
@@ -123,13 +92,7 @@ class HIVVectorEnv(VectorEnv):
         """Give every sub-env its regimen for one 180-day visit interval."""
         if not self._rngs:
             raise RuntimeError("call reset() before step()")
-        actions = np.asarray(actions)
-        if (
-            actions.shape != (self.num_envs,)
-            or actions.dtype.kind not in "iu"
-            or not self.action_space.contains(actions.astype(np.int64, copy=False))
-        ):
-            raise ValueError(f"actions {actions!r} are not in {self.action_space}")
+        actions = self._check_actions(actions)
         restart = self._prev_done.copy()
         active = np.flatnonzero(~restart)
         rewards = np.zeros(self.num_envs)
@@ -155,7 +118,7 @@ class HIVVectorEnv(VectorEnv):
 
     def _info(self) -> dict[str, Any]:
         m = self._cohort.measurements()
-        info: dict[str, Any] = {
+        info = {
             "t": self._t.copy(),
             "day": self._t * VISIT_DAYS,
             "viral_load": m["viral_load"],
@@ -163,6 +126,4 @@ class HIVVectorEnv(VectorEnv):
             "resistant_fraction": m["resistant_fraction"],
             "subtype": self._cohort.subtype.copy(),
         }
-        ones = np.ones(self.num_envs, dtype=bool)
-        info.update({f"_{key}": ones.copy() for key in _INFO_KEYS})
-        return info
+        return self._with_masks(info)

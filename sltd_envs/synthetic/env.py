@@ -13,7 +13,21 @@ from sltd_envs.synthetic import model
 from sltd_envs.synthetic.model import SyntheticParams
 
 
-class SyntheticEnv(gym.Env):
+class SyntheticTask:
+    """What :class:`SyntheticEnv` and its vector env build alike: the params, horizon and policies."""
+
+    def _init_task(self, params: SyntheticParams | None) -> tuple[spaces.Discrete, spaces.Discrete]:
+        """Check and set ``params``, the horizon and the two policies; return the single-env spaces."""
+        if params is not None and not isinstance(params, SyntheticParams):
+            raise TypeError(f"params must be a SyntheticParams, got {type(params).__name__}")
+        self.params = params or SyntheticParams()
+        self.horizon = model.HORIZON
+        self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
+        self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
+        return spaces.Discrete(model.N_STATES), spaces.Discrete(model.N_ACTIONS)
+
+
+class SyntheticEnv(SyntheticTask, gym.Env):
     """
     ## Description
 
@@ -104,18 +118,11 @@ class SyntheticEnv(gym.Env):
     def __init__(self, render_mode: str | None = None, params: SyntheticParams | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if params is not None and not isinstance(params, SyntheticParams):
-            raise TypeError(f"params must be a SyntheticParams, got {type(params).__name__}")
         self.render_mode = render_mode
-        self.params = params or SyntheticParams()
-        self.horizon = model.HORIZON
-        self.observation_space = spaces.Discrete(model.N_STATES)
-        self.action_space = spaces.Discrete(model.N_ACTIONS)
+        self.observation_space, self.action_space = self._init_task(params)
         self._P, self._R = model.transition_model(self.params)
         # Cumulative rows make each transition one uniform draw and a searchsorted.
         self._cdf = np.cumsum(self._P, axis=-1)
-        self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
-        self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
         self._state = model.START_STATE
         self._t = 0
 

@@ -5,16 +5,15 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 
-from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.vector import BatchVectorEnv
 from sltd_envs.synthetic import model
+from sltd_envs.synthetic.env import SyntheticTask
 from sltd_envs.synthetic.model import SyntheticParams
 
 
-class SyntheticVectorEnv(VectorEnv):
+class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
     """``num_envs`` independent copies of :class:`~sltd_envs.synthetic.env.SyntheticEnv`.
 
     ``gym.make_vec("sltd/Synthetic-v0", num_envs=N, vectorization_mode="vector_entry_point")``
@@ -41,32 +40,11 @@ class SyntheticVectorEnv(VectorEnv):
         params: SyntheticParams | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
-        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if not 1 <= int(max_episode_steps) <= model.HORIZON:
-            raise ValueError(f"max_episode_steps must lie in [1, {model.HORIZON}], got {max_episode_steps!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
-        if params is not None and not isinstance(params, SyntheticParams):
-            raise TypeError(f"params must be a SyntheticParams, got {type(params).__name__}")
-        mode = AutoresetMode(autoreset_mode)
-        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
-            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
-        self.num_envs = int(num_envs)
-        self.max_episode_steps = int(max_episode_steps)
-        self.render_mode = None
-        self.params = params or SyntheticParams()
-        self.metadata = {**self.metadata, "autoreset_mode": mode}
-        self.horizon = model.HORIZON
-        self.single_observation_space = spaces.Discrete(model.N_STATES)
-        self.single_action_space = spaces.Discrete(model.N_ACTIONS)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._init_batch(num_envs, max_episode_steps, model.HORIZON, render_mode, autoreset_mode)
+        self._set_spaces(*self._init_task(params))
         P, R = model.transition_model(self.params)
         self._cdf = np.cumsum(P, axis=-1)
         self._R = R
-        self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
-        self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
         self._state = np.zeros(self.num_envs, dtype=np.int64)
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
@@ -77,14 +55,11 @@ class SyntheticVectorEnv(VectorEnv):
         self._state[:] = model.START_STATE
         self._t[:] = 0
         self._needs_reset[:] = False
-        return self._state.copy(), {"t": self._t.copy(), "_t": np.ones(self.num_envs, dtype=bool)}
+        return self._state.copy(), self._with_masks({"t": self._t.copy()})
 
     def step(self, actions: np.ndarray):
         """Step every sub-env with its action (ignored for sub-envs being auto-reset)."""
-        actions = np.asarray(actions)
-        if actions.shape != (self.num_envs,) or not self.action_space.contains(actions.astype(np.int64)):
-            raise ValueError(f"actions must be {self.num_envs} integers in [0, {model.N_ACTIONS})")
-        a = actions.astype(np.int64)
+        a = self._check_actions(actions)
         reset_now = self._needs_reset.copy()
         s, t = self._state, np.minimum(self._t, self.horizon - 1)
         rewards = self._R[t, s, a]
@@ -95,12 +70,12 @@ class SyntheticVectorEnv(VectorEnv):
         rewards = np.where(reset_now, 0.0, rewards)
         truncated = (~reset_now) & (self._t >= self.max_episode_steps)
         terminated = np.zeros(self.num_envs, dtype=bool)
-        info: dict[str, Any] = {"t": self._t.copy(), "_t": np.ones(self.num_envs, dtype=bool)}
+        info = self._with_masks({"t": self._t.copy()})
         obs = self._state.copy()
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and truncated.any():
             info["final_obs"] = np.where(truncated, obs, 0)
             info["_final_obs"] = truncated.copy()
-            info["final_info"] = {"t": self._t.copy(), "_t": truncated.copy()}
+            info["final_info"] = self._with_masks({"t": self._t.copy()}, truncated)
             info["_final_info"] = truncated.copy()
             self._state = np.where(truncated, model.START_STATE, self._state)
             self._t = np.where(truncated, 0, self._t)
