@@ -7,12 +7,12 @@
   arbitrary dose in twenty decisions) of the greedy policy Q-learned on drifting days
   (adolescent#001 drifting into another adolescent).
 
-Both come from :func:`sltd_envs.glucose.policies.learn_q`: batch n-step Q-learning
+Both come from :func:`sltd_envs.glucose.learn.learn_q`: batch n-step Q-learning
 (``--n-step``, default 48 steps = 12 h, the duration of insulin action in the model;
 tabular over 96 steps x 13 CGM bins x 25 actions, lower-confidence cell means, one greedy
 step, data rolled out through the native vector env). ``--n-step 1`` is one-step
 Q-learning, ``--n-step 96`` the Monte-Carlo limit; the module docstring of
-:mod:`sltd_envs.glucose.policies` says why 48 and tabulates the measured comparison. The
+:mod:`sltd_envs.glucose.learn` says why 48 and tabulates the measured comparison. The
 script is deterministic for a seed: same seed, same arrays. It writes
 ``target_policy.npz`` and ``expert_policy.npz`` (npz + JSON) into ``--out`` (default: the
 package's ``sltd_envs/glucose/data/``) and prints their values (never deferring,
@@ -42,8 +42,10 @@ import numpy as np
 
 import sltd_envs  # noqa: F401
 from agents import DeferralPolicy, evaluate
-from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.policies import TabularPolicy, epsilon_soft
 from sltd_envs.glucose import policies
+from sltd_envs.glucose.learn import learn_q, rollout
+from sltd_envs.glucose.task import N_ACTIONS
 
 DATA_DIR = Path(policies.__file__).resolve().parent / "data"
 
@@ -81,12 +83,12 @@ def learn(args: Args) -> dict[str, tuple[np.ndarray, dict]]:
     target_seed, expert_seed = (int(s) for s in np.random.SeedSequence(args.seed).generate_state(2))
     common = {"n_step": args.n_step, "window": args.window, "n_episodes": args.episodes}
     common |= {"rounds": args.rounds, "explore": args.explore}
-    g_tar, m_tar = policies.learn_q(drift=False, seed=target_seed, **common)
-    g_exp, m_exp = policies.learn_q(drift=True, seed=expert_seed, **common)
+    g_tar, m_tar = learn_q(drift=False, seed=target_seed, **common)
+    g_exp, m_exp = learn_q(drift=True, seed=expert_seed, **common)
     return {
-        "target_policy": (policies.epsilon_greedy(g_tar), {"name": "target", "epsilon": 0.0, **m_tar}),
+        "target_policy": (epsilon_soft(g_tar, 0.0, N_ACTIONS), {"name": "target", "epsilon": 0.0, **m_tar}),
         "expert_policy": (
-            policies.epsilon_greedy(g_exp, args.epsilon),
+            epsilon_soft(g_exp, args.epsilon, N_ACTIONS),
             {"name": "expert", "epsilon": args.epsilon, **m_exp},
         ),
     }
@@ -99,7 +101,7 @@ def severe_fraction(table: np.ndarray, n_episodes: int, seed: int, *, drift: boo
         cdf = np.cumsum(table[t, obs], axis=1)
         return np.minimum((rng.random((len(obs), 1)) > cdf).sum(axis=1), table.shape[2] - 1)
 
-    return float(policies.rollout(choose, n_episodes, seed, drift=drift).terminated.any(axis=0).mean())
+    return float(rollout(choose, n_episodes, seed, drift=drift).terminated.any(axis=0).mean())
 
 
 def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:

@@ -1,7 +1,7 @@
 """Regenerate the shipped Case I target policy of the HIV envs (deterministic).
 
 The Case I target is learned by finite-horizon Q-learning on patients whose virus cannot
-mutate (``sltd_envs.hiv.policies.q_learning_table``), so it is blind to resistance. The
+mutate (``sltd_envs.hiv.learn.q_learning_table``), so it is blind to resistance. The
 other three policies are rule-based tables computed at import. With the defaults this
 writes ``sltd_envs/hiv/data/case1_target.npz`` (a few minutes on one core) and prints the
 returns of the target and expert in both cases under mutation.
@@ -21,7 +21,7 @@ import numpy as np
 
 import sltd_envs  # noqa: F401  (registers the envs)
 from sltd_envs.core.io import save_npz
-from sltd_envs.hiv import policies
+from sltd_envs.hiv import learn, policies
 
 DATA_DIR = Path(policies.__file__).parent / "data"
 
@@ -49,7 +49,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=DATA_DIR, help="folder of case1_target.npz")
     parser.add_argument("--eval-episodes", type=int, default=200)
     args = parser.parse_args()
-    table, meta = policies.q_learning_table(args.patients, args.rounds, args.seed)
+    table, meta = learn.q_learning_table(args.patients, args.rounds, args.seed)
     path = save_npz(
         args.out / policies.CASE1_TARGET_FILE,
         {"table": table},

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sltd_envs.core.io import load_npz
-from sltd_envs.glucose import policies
+from sltd_envs.core.policies import epsilon_soft
+from sltd_envs.glucose import learn, policies
 from sltd_envs.glucose.task import HORIZON, N_ACTIONS, N_BINS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,9 +53,9 @@ def test_baseline_gives_no_insulin_when_low():
     assert np.all(g[:, policies.LOW_BINS :] == policies.BASELINE_ACTION)
 
 
-def test_epsilon_greedy_rejects_bad_epsilon():
+def test_epsilon_soft_rejects_bad_epsilon():
     with pytest.raises(ValueError, match="epsilon"):
-        policies.epsilon_greedy(policies.baseline_greedy(), 1.5)
+        epsilon_soft(policies.baseline_greedy(), 1.5, N_ACTIONS)
 
 
 def test_script_is_deterministic(script, tmp_path):
@@ -77,7 +78,7 @@ def _random_rollouts(seed: int, lengths: list[int], n_states: int = N_BINS, n_ac
     terminated = np.zeros((T, n), dtype=bool)
     short = np.flatnonzero(lengths < T)
     terminated[lengths[short] - 1, short] = True
-    return policies.Rollouts(
+    return learn.Rollouts(
         states=rng.integers(0, n_states, (T + 1, n)),
         actions=rng.integers(0, n_actions, (T, n)) * alive,
         rewards=rng.normal(size=(T, n)) * alive,
@@ -90,7 +91,7 @@ def test_monte_carlo_q_matches_a_plain_loop():
     """The vectorized return-to-go averages against a loop over episodes (window 0)."""
     data = _random_rollouts(5, [96, 96, 50, 96, 10, 96])
     n, lengths = data.lengths.size, data.lengths
-    q, counts = policies.monte_carlo_q(data, window=0, min_count=1, penalty=0.0, absorb=False)
+    q, counts = learn.monte_carlo_q(data, window=0, min_count=1, penalty=0.0, absorb=False)
     sums, ns = {}, {}
     for i in range(n):
         for t in range(lengths[i]):
@@ -137,7 +138,7 @@ def test_n_step_q_matches_plain_q_learning(n_step):
     """n = 1 is Watkins' Q-learning on the batch; n = 3 its n-step form (window 0, no penalty)."""
     # Few states and actions, so that cells are revisited and max runs over several actions.
     data = _random_rollouts(7, [96, 96, 50, 96, 10, 96, 3, 96], n_states=3, n_actions=2)
-    q, counts = policies.n_step_q(data, n_step=n_step, window=0, min_count=1, penalty=0.0, absorb=False)
+    q, counts = learn.n_step_q(data, n_step=n_step, window=0, min_count=1, penalty=0.0, absorb=False)
     oracle = _plain_n_step_q(data, n_step)
     assert len(oracle) == np.count_nonzero(counts)
     for key, value in oracle.items():
@@ -151,8 +152,8 @@ def test_n_step_q_at_the_horizon_is_monte_carlo(n_step, absorb):
     """n >= T never bootstraps: exactly monte_carlo_q, pooling, pessimism and absorption included."""
     data = _random_rollouts(11, [96, 40, 96, 96, 7, 96] * 10, n_states=4, n_actions=3)
     kwargs = {"window": 2, "min_count": 3, "penalty": 1.0, "absorb": absorb}
-    q, counts = policies.n_step_q(data, n_step=n_step, **kwargs)
-    q_mc, counts_mc = policies.monte_carlo_q(data, **kwargs)
+    q, counts = learn.n_step_q(data, n_step=n_step, **kwargs)
+    q_mc, counts_mc = learn.monte_carlo_q(data, **kwargs)
     np.testing.assert_array_equal(counts, counts_mc)
     np.testing.assert_allclose(q, q_mc, rtol=1e-12, atol=1e-12)
 
@@ -167,17 +168,17 @@ def test_n_step_q_bootstraps_from_its_own_table():
     actions[2, 0] = 1
     rewards = np.zeros((T, 2))
     rewards[2, 0] = -5.0
-    data = policies.Rollouts(
+    data = learn.Rollouts(
         states=np.zeros((T + 1, 2), dtype=np.int64),
         actions=actions,
         rewards=rewards,
         terminated=np.zeros((T, 2), dtype=bool),
         lengths=np.array([T, T]),
     )
-    q, _ = policies.n_step_q(data, n_step=2, window=0, min_count=1, penalty=0.0, absorb=False)
+    q, _ = learn.n_step_q(data, n_step=2, window=0, min_count=1, penalty=0.0, absorb=False)
     assert q[2, 0, 1] == -5.0 and q[2, 0, 0] == 0.0
     assert q[0, 0, 0] == 0.0  # both episodes' targets bootstrap on the better action
-    q_mc, _ = policies.monte_carlo_q(data, window=0, min_count=1, penalty=0.0, absorb=False)
+    q_mc, _ = learn.monte_carlo_q(data, window=0, min_count=1, penalty=0.0, absorb=False)
     assert q_mc[0, 0, 0] == -2.5
 
 
@@ -193,9 +194,9 @@ def test_n_step_q_bootstraps_from_its_own_table():
 def test_n_step_q_rejects_bad_input(kwargs, match):
     data = _random_rollouts(1, [96, 96])
     with pytest.raises(ValueError, match=match):
-        policies.n_step_q(data, **kwargs)
+        learn.n_step_q(data, **kwargs)
     with pytest.raises(ValueError, match=match):
-        policies.learn_q(drift=False, n_episodes=2, **kwargs)  # raises before any rollout
+        learn.learn_q(drift=False, n_episodes=2, **kwargs)  # raises before any rollout
 
 
 def test_shipped_policies_are_n_step_q_learning():
@@ -212,14 +213,14 @@ def test_n_step_q_falls_back_on_the_return_where_the_bootstrap_is_unsupported():
     states[5, 2] = 1  # only episode 2 visits state 1 at step 5: one sample, below min_count
     rewards = np.zeros((T, 3))
     rewards[7, 2] = -4.0
-    data = policies.Rollouts(
+    data = learn.Rollouts(
         states=states,
         actions=np.zeros((T, 3), dtype=np.int64),
         rewards=rewards,
         terminated=np.zeros((T, 3), dtype=bool),
         lengths=np.array([T, T, T]),
     )
-    q, counts = policies.n_step_q(data, n_step=5, window=0, min_count=2, penalty=0.0, absorb=False)
+    q, counts = learn.n_step_q(data, n_step=5, window=0, min_count=2, penalty=0.0, absorb=False)
     assert counts[5, 1, 0] == 1 and np.isneginf(q[5, 1, 0])
     # Step 0 of episode 2 bootstraps on the unsupported (5, 1): its target is its return, -4.
     assert q[0, 0, 0] == pytest.approx(-4.0 / 3)

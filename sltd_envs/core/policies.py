@@ -135,6 +135,20 @@ def policy_table(policy: Any, name: str) -> np.ndarray:
     return validate_policy_table(table, name)
 
 
+def epsilon_soft(greedy: np.ndarray, epsilon: float, n_actions: int) -> np.ndarray:
+    """(T, S, A) table putting ``1 - ε + ε/A`` on action ``greedy[t, s]`` and ``ε/A`` on the others.
+
+    Raises:
+        ValueError: if ``epsilon`` is not in [0, 1].
+    """
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
+    greedy = np.asarray(greedy, dtype=np.int64)
+    table = np.full((*greedy.shape, n_actions), epsilon / n_actions)
+    np.put_along_axis(table, greedy[..., None], 1.0 - epsilon + epsilon / n_actions, axis=-1)
+    return table
+
+
 def check_fit_inputs(
     dataset: Any, target_policy: Any, expert_policy: Any, n_states: int | None = None, *, who: str = "this agent"
 ) -> tuple[np.ndarray, np.ndarray]:

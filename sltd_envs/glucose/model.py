@@ -49,7 +49,6 @@ MODEL_PARAMS: tuple[str, ...] = (
 _P = {name: i for i, name in enumerate(MODEL_PARAMS)}
 VG = _P["Vg"]  #: row of the glucose distribution volume Vg [dL/kg]
 BW = _P["BW"]  #: row of the body weight [kg]
-U2SS = _P["u2ss"]  #: row of the steady-state basal insulin [pmol/kg/min]
 
 U_TO_PMOL = 6000.0  #: [pmol/U] insulin unit conversion used by simglucose
 MG_PER_G = 1000.0  #: [mg/g]
@@ -105,11 +104,6 @@ class MinuteCoefficients(NamedTuple):
     cc2_d_dbar: np.ndarray  #: 2 cc d Dbar (dimensionless)
     kgut_half: np.ndarray  #: (kmax - kmin) / 2 [1/min]
     rat_gain: np.ndarray  #: f kabs / BW [1/(kg min)]
-
-
-def default_basal(p: np.ndarray) -> np.ndarray:
-    """Each patient's steady-state basal rate ``u2ss * BW / 6000`` [U/min], shape (N,)."""
-    return p[U2SS] * p[BW] / U_TO_PMOL
 
 
 def minute_coefficients(

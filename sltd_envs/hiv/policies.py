@@ -5,7 +5,8 @@ Actions index :data:`sltd_envs.hiv.drugs.REGIMENS`; states are
 policy is ε-soft (:data:`POLICY_EPSILON`), so an SLTD agent sees every action.
 
 * Case I target: Q-learned on patients whose virus cannot mutate (blind to
-  resistance); shipped as ``data/case1_target.npz``, written by ``examples/hiv_policies.py``.
+  resistance, :func:`sltd_envs.hiv.learn.q_learning_table`); shipped as
+  ``data/case1_target.npz``, written by ``examples/hiv_policies.py``.
 * Case I expert: guideline first line TDF+FTC+EFV; second line 3TC+AZT+LPV/r in cells
   with viral load ≥ 1000 copies/mL (virologic failure). The second line suppresses the
   strain that escapes the first line (AZT hypersusceptibility under M184V and boosted
@@ -39,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from sltd_envs.core.io import load_npz
-from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.policies import TabularPolicy, epsilon_soft
 from sltd_envs.hiv.cases import HORIZON, GridDiscretizer
 
 N_ACTIONS = 25
@@ -51,16 +52,11 @@ CASE1_TARGET_FILE = "case1_target.npz"
 FIRST_LINE_NNRTI = 0  #: TDF+FTC+EFV (WHO first line)
 SECOND_LINE_PI = 2  #: 3TC+AZT+LPV/r (WHO second line after TDF/FTC/EFV; Case II, subtype-C first line)
 FIRST_LINE_DRV = 3  #: TDF+FTC+DRV/r (Case II, subtype-B first line)
-DTG_TRIPLE = 17  #: DTG+3TC+TDF
 
 
-def soft_table(greedy: np.ndarray, epsilon: float = POLICY_EPSILON) -> np.ndarray:
-    """(T, S, A) table putting ``1 − ε + ε/A`` on ``greedy[t, s]`` and ``ε/A`` elsewhere."""
-    greedy = np.asarray(greedy, dtype=np.int64)
-    T, S = greedy.shape
-    table = np.full((T, S, N_ACTIONS), epsilon / N_ACTIONS)
-    table[np.arange(T)[:, None], np.arange(S)[None, :], greedy] += 1.0 - epsilon
-    return table
+def _soft(greedy: np.ndarray) -> np.ndarray:
+    """The :data:`POLICY_EPSILON`-soft (T, S, A) table of greedy (T, S) actions."""
+    return epsilon_soft(greedy, POLICY_EPSILON, N_ACTIONS)
 
 
 def first_line(action: int, discretizer: GridDiscretizer | None = None) -> np.ndarray:
@@ -81,17 +77,17 @@ def _case1_target_table() -> np.ndarray:
         with resources.as_file(path) as p:
             arrays, _ = load_npz(p, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
         return arrays["table"]
-    return soft_table(np.full((HORIZON, GridDiscretizer().n_states), FIRST_LINE_NNRTI))
+    return _soft(np.full((HORIZON, GridDiscretizer().n_states), FIRST_LINE_NNRTI))
 
 
 def tabular_policies(case: str) -> tuple[TabularPolicy, TabularPolicy]:
     """``(target, expert)`` tabular policies over grid cells for case ``"I"`` or ``"II"``."""
     if case == "I":
         target = TabularPolicy(_case1_target_table(), name="hiv-I-target-qlearning")
-        expert = TabularPolicy(soft_table(switch_rule(FIRST_LINE_NNRTI, SECOND_LINE_PI)), name="hiv-I-expert-guideline")
+        expert = TabularPolicy(_soft(switch_rule(FIRST_LINE_NNRTI, SECOND_LINE_PI)), name="hiv-I-expert-guideline")
     elif case == "II":
-        target = TabularPolicy(soft_table(first_line(FIRST_LINE_DRV)), name="hiv-II-target-subtypeB")
-        expert = TabularPolicy(soft_table(first_line(SECOND_LINE_PI)), name="hiv-II-expert-subtypeC")
+        target = TabularPolicy(_soft(first_line(FIRST_LINE_DRV)), name="hiv-II-target-subtypeB")
+        expert = TabularPolicy(_soft(first_line(SECOND_LINE_PI)), name="hiv-II-expert-subtypeC")
     else:
         raise ValueError(f"unknown case {case!r}; expected one of ['I', 'II']")
     return target, expert
@@ -125,75 +121,3 @@ class DiscretizedPolicy:
 
     def __repr__(self) -> str:
         return f"DiscretizedPolicy({self.tabular!r})"
-
-
-def q_learning_table(
-    n_patients: int = 256,
-    rounds: int = 12,
-    seed: int = 0,
-    explore: float = 0.3,
-    epsilon: float = POLICY_EPSILON,
-) -> tuple[np.ndarray, dict[str, Any]]:
-    """The Case I target: finite-horizon Q-learning on patients whose virus cannot mutate.
-
-    Each round simulates ``n_patients`` Case I patients (one wild-type strain, no
-    mutation) for a whole episode with ε-greedy actions (``explore``) and applies the
-    Q-learning update ``Q[t,s,a] ← Q[t,s,a] + α·(r + max Q[t+1,s'] − Q[t,s,a])`` with
-    ``α = 1/visits``. Cells never visited at step t take the most common greedy action of
-    that step.
-
-    Args:
-        n_patients: Patients per round.
-        rounds: Rounds (episodes per patient slot).
-        seed: Seed of every draw (patients and exploration).
-        explore: ε of the behaviour policy.
-        epsilon: ε of the returned soft table.
-
-    Returns:
-        ``(table, metadata)`` with table of shape (T, 100, 25).
-    """
-    from sltd_envs.hiv.cases import CASES
-    from sltd_envs.hiv.cohort import Cohort
-
-    disc = GridDiscretizer()
-    T, S, A = HORIZON, disc.n_states, N_ACTIONS
-    Q = np.zeros((T, S, A))
-    n_visits = np.zeros((T, S, A))
-    root = np.random.SeedSequence(seed)
-    act_rng = np.random.default_rng(root.spawn(1)[0])
-    idx = np.arange(n_patients)
-    for r in range(rounds):
-        cohort = Cohort(CASES["I"], n_patients, mutation=False)
-        cohort.reset_patients(idx, [np.random.default_rng(s) for s in root.spawn(n_patients)])
-        s = disc.transform(cohort.observe())
-        for t in range(T):
-            q = np.where(n_visits[t, s] > 0, Q[t, s], -np.inf)
-            greedy = np.where(np.isfinite(q).any(axis=1), np.argmax(q, axis=1), act_rng.integers(0, A, n_patients))
-            a = np.where(act_rng.random(n_patients) < explore, act_rng.integers(0, A, n_patients), greedy)
-            rew = cohort.step(idx, a)
-            s2 = disc.transform(cohort.observe())
-            if t + 1 < T:
-                nxt = np.where(n_visits[t + 1, s2] > 0, Q[t + 1, s2], -np.inf).max(axis=1)
-                nxt = np.where(np.isfinite(nxt), nxt, 0.0)
-            else:
-                nxt = np.zeros(n_patients)
-            target = rew + nxt
-            # Sample averages per cell: batched form of α = 1/visits.
-            total = np.zeros((S, A))
-            count = np.zeros((S, A))
-            np.add.at(total, (s, a), target)
-            np.add.at(count, (s, a), 1.0)
-            seen = count > 0
-            n_new = n_visits[t] + count
-            Q[t][seen] += (total[seen] - count[seen] * Q[t][seen]) / n_new[seen]
-            n_visits[t] = n_new
-            s = s2
-        del r
-    masked = np.where(n_visits > 0, Q, -np.inf)
-    greedy = np.argmax(masked, axis=2)
-    visited = np.isfinite(masked).any(axis=2)
-    for t in range(T):
-        common = np.bincount(greedy[t][visited[t]], minlength=A).argmax() if visited[t].any() else FIRST_LINE_NNRTI
-        greedy[t][~visited[t]] = common
-    meta = {"n_patients": n_patients, "rounds": rounds, "seed": seed, "explore": explore, "epsilon": epsilon}
-    return soft_table(greedy, epsilon), meta

@@ -41,7 +41,6 @@ START_STATE = 0
 TRAP_STATE = 6
 SINK_STATE = 7
 RISKY_STATES = (2, 3, 4)
-CORRIDOR_STATES = (0, 1, 5)
 A0, A1 = 0, 1
 
 
@@ -182,13 +181,6 @@ def expert_table(params: SyntheticParams | None = None) -> np.ndarray:
         table[np.arange(T), s, safe] = params.expert_risky_safe
         table[np.arange(T), s, 1 - safe] = 1 - params.expert_risky_safe
     return table
-
-
-def initial_distribution() -> np.ndarray:
-    """Every episode starts in state 0."""
-    d = np.zeros(N_STATES)
-    d[START_STATE] = 1.0
-    return d
 
 
 def exact_values(params: SyntheticParams | None = None) -> dict[str, float]:
