@@ -1,13 +1,13 @@
-"""One base for the native vector envs: the argument, action and reset-option checks they share.
+"""One base for the native vector envs, so that one mistake gives one message in every env.
 
-Each family's ``VectorEnv`` steps all its sub-envs in one numpy batch; what is not
-physics (validating ``num_envs`` and the horizon, refusing bad or float actions,
-``reset(options=...)`` with ``replicas``, Gymnasium's ``_key`` info masks) lives here,
-so one mistake gives one message in every env.
+Each family's ``VectorEnv`` steps all its sub-envs in one numpy batch; what is not the
+task (checking ``num_envs``, the horizon, the actions and ``reset(options=...)``,
+Gymnasium's ``_key`` info masks) lives here.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -18,57 +18,59 @@ from gymnasium.vector.utils import batch_space
 from sltd_envs.core.checks import check_count
 
 
+def check_reset_options(options: dict[str, Any] | None, allowed: Iterable[str]) -> dict[str, Any]:
+    """A copy of ``options`` (``{}`` for None); ValueError for a key not in ``allowed``."""
+    options, allowed = dict(options or {}), list(allowed)
+    unknown = set(options) - set(allowed)
+    if unknown:
+        raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {allowed}")
+    return options
+
+
 class BatchVectorEnv(VectorEnv):
     """A ``VectorEnv`` whose sub-envs are rows of numpy arrays (the base of every native vector env).
 
-    Subclasses call :meth:`_init_batch` and :meth:`_set_spaces` in ``__init__``,
+    Subclasses set ``horizon`` and call :meth:`_init_batch` in ``__init__``,
     :meth:`_check_actions` first in ``step`` and, when they take reset options,
     :meth:`_reset_options` in ``reset``.
     """
 
     reset_options: tuple[str, ...] = ()  #: what ``reset(options=...)`` accepts
+    horizon: int  #: the longest episode, in steps
 
     def _init_batch(
         self,
         num_envs: int,
         max_episode_steps: int,
-        horizon: int,
         render_mode: str | None,
+        single_spaces: tuple[spaces.Space, spaces.Space],
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
-        """Check and set ``num_envs``, ``max_episode_steps`` (in [1, horizon]), ``render_mode`` and the autoreset mode.
+        """Check and set the counts, modes and (observation, action) spaces of the batch.
 
         Raises:
-            ValueError: for a bad count, horizon, render mode (only None) or autoreset mode
-                (NEXT_STEP or SAME_STEP).
+            ValueError: for a bad ``num_envs``, ``max_episode_steps`` outside
+                ``[1, horizon]``, a ``render_mode`` (only None) or an autoreset mode other
+                than NEXT_STEP and SAME_STEP.
         """
         self.num_envs = check_count(num_envs, "num_envs")
-        if int(max_episode_steps) != max_episode_steps or not 1 <= max_episode_steps <= horizon:
-            raise ValueError(f"max_episode_steps must be an integer in [1, {horizon}], got {max_episode_steps!r}")
+        if int(max_episode_steps) != max_episode_steps or not 1 <= max_episode_steps <= self.horizon:
+            raise ValueError(f"max_episode_steps must be an integer in [1, {self.horizon}], got {max_episode_steps!r}")
         if render_mode is not None:
             raise ValueError(f"render_mode must be None for the vector env, got {render_mode!r}")
         mode = AutoresetMode(autoreset_mode)
         if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
             raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
         self.max_episode_steps = int(max_episode_steps)
-        self.horizon = horizon
         self.render_mode = None
         self.autoreset_mode = mode
         self.metadata = {**self.metadata, "autoreset_mode": mode}
-
-    def _set_spaces(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
-        """Set the single-env spaces and their batched versions."""
-        self.single_observation_space = observation_space
-        self.single_action_space = action_space
-        self.observation_space = batch_space(observation_space, self.num_envs)
-        self.action_space = batch_space(action_space, self.num_envs)
+        self.single_observation_space, self.single_action_space = single_spaces
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
 
     def _check_actions(self, actions: Any) -> np.ndarray:
-        """The (num_envs,) integer actions as int64; floats are refused even when whole.
-
-        Raises:
-            ValueError: for a wrong shape, an action outside the space or a non-integer dtype.
-        """
+        """The (num_envs,) actions as int64; ValueError for a wrong shape, value or dtype (floats too)."""
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs,) or not self.action_space.contains(actions.astype(np.int64, copy=False)):
             raise ValueError(f"actions {actions!r} are not in {self.action_space}")
@@ -77,16 +79,8 @@ class BatchVectorEnv(VectorEnv):
         return actions.astype(np.int64, copy=False)
 
     def _reset_options(self, options: dict[str, Any] | None) -> tuple[dict[str, Any], int]:
-        """The checked ``options`` (a copy) and its ``replicas`` (default 1).
-
-        Raises:
-            ValueError: for an option outside :attr:`reset_options`, or ``replicas`` that is
-                not a positive integer dividing ``num_envs``.
-        """
-        options = dict(options or {})
-        unknown = set(options) - set(self.reset_options)
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(self.reset_options)}")
+        """The checked ``options`` and their ``replicas`` (default 1), which must divide ``num_envs``."""
+        options = check_reset_options(options, self.reset_options)
         n = self.num_envs
         replicas = options.get("replicas", 1)
         if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or replicas < 1 or n % replicas:

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sltd_envs.core.vector import check_reset_options
 from sltd_envs.glucose import policies, task
 from sltd_envs.glucose.params import ADOLESCENTS
 from sltd_envs.glucose.simulator import EPISODE_MINUTES, BatchSimulator, patient_indices
@@ -267,10 +268,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
         """Start a day at midnight; see the class docstring for ``options``."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - set(RESET_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(RESET_OPTIONS)}")
+        options = check_reset_options(options, RESET_OPTIONS)
         speed = check_speed(options.get("speed", self.speed))
         drift = bool(options.get("drift", self.drift))
         if "patients" in options:

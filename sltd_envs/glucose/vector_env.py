@@ -71,8 +71,8 @@ class DiabetesDriftVectorEnv(DiabetesTask, BatchVectorEnv):
         original_patient: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
-        self._init_batch(num_envs, max_episode_steps, task.HORIZON, render_mode, autoreset_mode)
-        self._set_spaces(*self._init_task(speed, reward, patients, drift, original_patient))
+        single_spaces = self._init_task(speed, reward, patients, drift, original_patient)
+        self._init_batch(num_envs, max_episode_steps, render_mode, single_spaces, autoreset_mode)
         self._sim = BatchSimulator(self.num_envs)
         n = self.num_envs
         self._t = np.zeros(n, dtype=np.int64)
@@ -128,28 +128,25 @@ class DiabetesDriftVectorEnv(DiabetesTask, BatchVectorEnv):
         info = self._info(insulin, cho, bg)
         done = terminated | truncated
         if restart.any():
-            self._reset_rows(restart, None)
-            obs[restart] = self._obs()[restart]
-            reset_info = self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
-            for key in _INFO_KEYS:
-                info[key][restart] = reset_info[key][restart]
+            self._restart(restart, obs, info)
         if self.autoreset_mode is AutoresetMode.SAME_STEP and done.any():
             info["final_obs"] = obs.copy()
             info["_final_obs"] = done.copy()
             info["final_info"] = self._with_masks({key: info[key].copy() for key in _INFO_KEYS}, done)
             info["_final_info"] = done.copy()
-            self._reset_rows(done, None)
-            obs[done] = self._obs()[done]
-            reset_info = self._info(np.zeros(n), np.zeros(n), self._sim.bg.copy())
-            for key in _INFO_KEYS:
-                info[key][done] = reset_info[key][done]
+            self._restart(done, obs, info)
         self._prev_done = done
         return obs, rewards, terminated, truncated, info
 
-    def close_extras(self, **kwargs: Any) -> None:
-        """Nothing to release: the simulator is plain numpy."""
-
     # --- helpers -----------------------------------------------------------------
+    def _restart(self, mask: np.ndarray, obs: np.ndarray, info: dict[str, Any]) -> None:
+        """Reset the sub-envs in ``mask``, writing their first observation and info into ``obs`` and ``info``."""
+        self._reset_rows(mask, None)
+        obs[mask] = self._obs()[mask]
+        first = self._info(np.zeros(self.num_envs), np.zeros(self.num_envs), self._sim.bg.copy())
+        for key in _INFO_KEYS:
+            info[key][mask] = first[key][mask]
+
     def _reset_rows(self, mask: np.ndarray, rows: np.ndarray | None, replicas: int = 1) -> None:
         n_all = int(mask.sum())
         k = n_all // replicas  # pairs are drawn for one block, then repeated

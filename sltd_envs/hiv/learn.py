@@ -49,7 +49,7 @@ def q_learning_table(
     root = np.random.SeedSequence(seed)
     act_rng = np.random.default_rng(root.spawn(1)[0])
     idx = np.arange(n_patients)
-    for r in range(rounds):
+    for _ in range(rounds):
         cohort = Cohort(CASES["I"], n_patients, mutation=False)
         cohort.reset_patients(idx, [np.random.default_rng(s) for s in root.spawn(n_patients)])
         s = disc.transform(cohort.observe())
@@ -75,7 +75,6 @@ def q_learning_table(
             Q[t][seen] += (total[seen] - count[seen] * Q[t][seen]) / n_new[seen]
             n_visits[t] = n_new
             s = s2
-        del r
     masked = np.where(n_visits > 0, Q, -np.inf)
     greedy = np.argmax(masked, axis=2)
     visited = np.isfinite(masked).any(axis=2)

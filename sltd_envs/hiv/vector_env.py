@@ -54,8 +54,7 @@ class HIVVectorEnv(HIVTask, BatchVectorEnv):
         observation: str = "box",
         mutation: bool = True,
     ) -> None:
-        self._init_batch(num_envs, max_episode_steps, HORIZON, render_mode)
-        self._set_spaces(*self._init_task(case, observation, mutation))
+        self._init_batch(num_envs, max_episode_steps, render_mode, self._init_task(case, observation, mutation))
         self._cohort = Cohort(self.case, self.num_envs, mutation=self.mutation)
         self._rngs: list[np.random.Generator] = []
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -107,9 +106,6 @@ class HIVVectorEnv(HIVTask, BatchVectorEnv):
         truncated = ~restart & (self._t >= self.max_episode_steps)
         self._prev_done = truncated.copy()
         return self._obs(), rewards, terminated, truncated, self._info()
-
-    def close_extras(self, **kwargs: Any) -> None:
-        """Nothing to release: the engine is plain numpy."""
 
     # --- helpers -----------------------------------------------------------------
     def _obs(self) -> np.ndarray:

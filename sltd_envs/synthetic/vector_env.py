@@ -40,8 +40,7 @@ class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
         params: SyntheticParams | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
-        self._init_batch(num_envs, max_episode_steps, model.HORIZON, render_mode, autoreset_mode)
-        self._set_spaces(*self._init_task(params))
+        self._init_batch(num_envs, max_episode_steps, render_mode, self._init_task(params), autoreset_mode)
         P, R = model.transition_model(self.params)
         self._cdf = np.cumsum(P, axis=-1)
         self._R = R
