@@ -146,7 +146,8 @@ def evaluate(
         return _evaluate_vector(spec, target_policy, expert_policy, [deferral_policy], n_episodes, seed, batch_size)[0]
     if isinstance(env, str):
         env = gym.make(env)
-    check_shapes(env.observation_space, env.action_space, env_horizon(env), target_policy, expert_policy, [deferral_policy])
+    spaces = env.observation_space, env.action_space
+    check_shapes(*spaces, env_horizon(env), target_policy, expert_policy, [deferral_policy])
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     start = int(env.action_space.start)

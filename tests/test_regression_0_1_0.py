@@ -40,7 +40,9 @@ def snapshot() -> dict[str, np.ndarray]:
             for vec in (None, False):
                 r = evaluate(env, tar, exp, g, n_episodes=n, seed=5, vectorized=vec, batch_size=25)
                 out[f"{key}.eval.{perm}.{vec}"] = np.r_[r.returns, r.defer_frequency]
-        rules = [DeferralPolicy(rng.random((T, S)), threshold=x, permanent=i == 1) for i, x in enumerate((0.3, 0.5, 0.7))]
+        rules = [
+            DeferralPolicy(rng.random((T, S)), threshold=x, permanent=i == 1) for i, x in enumerate((0.3, 0.5, 0.7))
+        ]
         for i, r in enumerate(evaluate_many(env, tar, exp, rules, n_episodes=10, seed=7)):
             out[f"{key}.many.{i}"] = np.r_[r.returns, r.defer_frequency]
     env = gym.make("sltd/Synthetic-v0")
@@ -51,7 +53,11 @@ def snapshot() -> dict[str, np.ndarray]:
         for (c, x), g in agent.fit_grid(data, u.target_policy, u.expert_policy, [0.0, 0.5], [0.2, 0.6]).items():
             out[f"syn.sltd.{variant}.{c}.{x}.p"] = g.probabilities
             out[f"syn.sltd.{variant}.{c}.{x}.d"] = g.decisions
-    for name, agent in (("aug", AugmentedMDP(cost=0.1)), ("moz", MozannarDefer(cost=0.1)), ("mad", MadrasDefer(cost=0.1))):
+    for name, agent in (
+        ("aug", AugmentedMDP(cost=0.1)),
+        ("moz", MozannarDefer(cost=0.1)),
+        ("mad", MadrasDefer(cost=0.1)),
+    ):
         g = agent.fit(data, u.target_policy, u.expert_policy)
         out[f"syn.{name}.p"] = g.probabilities
         out[f"syn.{name}.d"] = g.decisions

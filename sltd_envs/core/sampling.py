@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 
-
 #: How far a row of probabilities may sum from one.
 SUM_TOLERANCE = 1e-6
 

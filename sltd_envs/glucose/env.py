@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sltd_envs.core.vector import check_reset_options
 from sltd_envs.glucose import policies, task
 from sltd_envs.glucose.params import ADOLESCENTS
 from sltd_envs.glucose.simulator import EPISODE_MINUTES, BatchSimulator, patient_indices
@@ -84,7 +85,29 @@ def pair_from_option(value: Any) -> tuple[str, str]:
     return a, b
 
 
-class DiabetesDriftEnv(gym.Env):
+class DiabetesTask:
+    """What :class:`DiabetesDriftEnv` and its vector env build alike: the checked arguments and the policies."""
+
+    def _init_task(
+        self, speed: float, reward: str, patients: Sequence[str], drift: bool, original_patient: str | None
+    ) -> tuple[spaces.Discrete, spaces.Discrete]:
+        """Check and set the constructor's task arguments and the policies; return the single-env spaces."""
+        if reward not in task.REWARDS:
+            raise ValueError(f"reward must be one of {task.REWARDS}, got {reward!r}")
+        self.speed = check_speed(speed)
+        self.reward_kind = reward
+        self.patients = check_pool(patients)
+        self.drift = bool(drift)
+        self.horizon = task.HORIZON
+        self.target_policy = policies.target_policy()
+        self.expert_policy = policies.expert_policy()
+        self.original_patient = original_patient
+        self._original_row, self._b_rows = check_original(original_patient, self.patients)
+        self._pool_rows = patient_indices(self.patients)
+        return spaces.Discrete(task.N_BINS), spaces.Discrete(task.N_ACTIONS)
+
+
+class DiabetesDriftEnv(DiabetesTask, gym.Env):
     """
     ## Description
 
@@ -231,22 +254,9 @@ class DiabetesDriftEnv(gym.Env):
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if reward not in task.REWARDS:
-            raise ValueError(f"reward must be one of {task.REWARDS}, got {reward!r}")
         self.render_mode = render_mode
-        self.speed = check_speed(speed)
-        self.reward_kind = reward
-        self.patients = check_pool(patients)
-        self.drift = bool(drift)
-        self.horizon = task.HORIZON
-        self.observation_space = spaces.Discrete(task.N_BINS)
-        self.action_space = spaces.Discrete(task.N_ACTIONS)
-        self.target_policy = policies.target_policy()
-        self.expert_policy = policies.expert_policy()
+        self.observation_space, self.action_space = self._init_task(speed, reward, patients, drift, original_patient)
         self._sim = BatchSimulator(1)
-        self.original_patient = original_patient
-        self._original_row, self._b_rows = check_original(original_patient, self.patients)
-        self._pool_rows = patient_indices(self.patients)
         self._t = 0
         self._cgm = 0.0  # step-mean CGM of the last observation [mg/dL]
         self._episode: tuple[str, str, float, bool] | None = None
@@ -258,10 +268,7 @@ class DiabetesDriftEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
         """Start a day at midnight; see the class docstring for ``options``."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - set(RESET_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of {list(RESET_OPTIONS)}")
+        options = check_reset_options(options, RESET_OPTIONS)
         speed = check_speed(options.get("speed", self.speed))
         drift = bool(options.get("drift", self.drift))
         if "patients" in options:
