@@ -19,9 +19,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from agents._rollout import rollout_blocks, sample_action, vector_spec
 from sltd_envs.core.checks import check_count
 from sltd_envs.core.io import load_npz, save_npz
-from agents._rollout import rollout_blocks, sample_action, vector_spec
 
 #: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
 DATASET_FORMAT_VERSION = 1
@@ -416,6 +416,9 @@ def collect(
     check_count(n_episodes, "n_episodes")
     if not isinstance(env.action_space, spaces.Discrete):
         raise TypeError(f"collect needs a Discrete action space, got {type(env.action_space).__name__}")
+    if max_steps is not None:
+        check_count(max_steps, "max_steps")
+    check_count(batch_size, "batch_size")
     horizon = _env_horizon(env)
     cap = max_steps if max_steps is not None else horizon
     if cap is None:

@@ -137,6 +137,7 @@ def evaluate(
         fraction of steps deferred.
     """
     n_episodes = check_count(n_episodes, "n_episodes", minimum=2, expected="an integer >= 2")
+    batch_size = check_count(batch_size, "batch_size")
     if not callable(getattr(deferral_policy, "defer", None)):
         raise TypeError("deferral_policy must have a defer(obs, t) method")
     spec = vector_spec(env)

@@ -103,3 +103,78 @@ def test_evaluate_refuses_policy_tables_of_another_env(vectorized):
     wrong = TabularPolicy(np.full((15, 13, 2), 0.5))
     with pytest.raises(ValueError, match="target_policy.table covers 13 states but the env has 8"):
         evaluate("sltd/Synthetic-v0", wrong, u.expert_policy, DeferralPolicy.never(15, 8), 4, vectorized=vectorized)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"stall": -0.1}, "SyntheticParams.stall must be a probability in"),
+        ({"corridor_fall": float("nan")}, "SyntheticParams.corridor_fall must be a probability in"),
+        ({"trap_escape": (0.5, 1.5)}, "SyntheticParams.trap_escape must be a probability in"),
+        ({"trap_escape": (0.5,)}, "SyntheticParams.trap_escape must be a pair of probabilities"),
+        ({"window": (12, 5)}, r"SyntheticParams.window must be integer steps \(first, last\)"),
+        ({"window": (5, 15)}, r"SyntheticParams.window must be integer steps"),
+        ({"window": (5.0, 12)}, r"SyntheticParams.window must be integer steps"),
+        ({"stall": 0.8, "corridor_fall": 0.3}, r"SyntheticParams.stall \+ corridor_fall must be <= 1"),
+    ],
+)
+def test_synthetic_params_are_validated(kwargs, message):
+    from sltd_envs.synthetic.model import SyntheticParams
+
+    with pytest.raises(ValueError, match=message):
+        SyntheticParams(**kwargs)
+
+
+@pytest.mark.parametrize("flag", ["False", "no", 0, 1.0, None])
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda v: gym.make("sltd/DiabetesDrift-v0", drift=v), "drift must be a bool"),
+        (lambda v: gym.make("sltd/HIV-CaseI-v0", mutation=v), "mutation must be a bool"),
+        (lambda v: gym.make("sltd/DiabetesDrift-v0").reset(seed=0, options={"drift": v}), r"options\['drift'\] must"),
+        (
+            lambda v: gym.make_vec("sltd/DiabetesDrift-v0", 2, vectorization_mode="vector_entry_point").reset(
+                seed=0, options={"drift": v}
+            ),
+            r"options\['drift'\] must be a bool",
+        ),
+    ],
+    ids=["drift", "mutation", "reset-drift", "vector-reset-drift"],
+)
+def test_boolean_flags_refuse_strings_and_numbers(make, message, flag):
+    with pytest.raises(TypeError, match=message):
+        make(flag)
+
+
+def test_diabetes_concentrations_stay_non_negative_under_maximum_insulin_and_termination_is_final():
+    env = gym.make("sltd/DiabetesDrift-v0").unwrapped
+    env.reset(seed=0)
+    top = env.action_space.n - 1
+    for _ in range(env.horizon):
+        _, _, terminated, _, _ = env.step(top)
+        assert env._sim.x.min() >= 0.0
+        if terminated:
+            break
+    assert terminated, "maximum insulin should end the day in severe hypoglycaemia"
+    with pytest.raises(RuntimeError, match=r"the episode terminated \(severe glucose\); call reset\(\)"):
+        env.step(0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"max_steps": 0}, "max_steps must be a positive integer, got 0"),
+        ({"max_steps": -3}, "max_steps must be a positive integer, got -3"),
+        ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
+    ],
+)
+def test_collect_refuses_bad_step_caps_and_batch_sizes(kwargs, message):
+    u = gym.make("sltd/Synthetic-v0").unwrapped
+    with pytest.raises(ValueError, match=message):
+        collect("sltd/Synthetic-v0", u.expert_policy, 3, seed=0, **kwargs)
+
+
+def test_evaluate_refuses_a_zero_batch_size():
+    u = gym.make("sltd/Synthetic-v0").unwrapped
+    with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
+        evaluate("sltd/Synthetic-v0", u.target_policy, u.expert_policy, DeferralPolicy.never(15, 8), 4, batch_size=0)

@@ -58,3 +58,21 @@ def check_seed(seed: Any, *, optional: bool = False) -> int | None:
     if optional and seed is None:
         return None
     return check_count(seed, "seed", minimum=0, expected="a non-negative integer" + (" or None" if optional else ""))
+
+
+def check_bool(value: Any, name: str) -> bool:
+    """A genuine boolean flag: ``bool()`` would turn the strings ``"False"`` and ``"no"`` into True."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool (True or False), got {value!r}")
+    return bool(value)
+
+
+def check_bool_array(value: Any, name: str, n: int) -> np.ndarray:
+    """One flag, or one flag per sub-env, as a boolean array of shape (n,)."""
+    arr = np.asarray(value)
+    if arr.dtype != bool:
+        raise TypeError(f"{name} must be a bool or an array of bools, got {value!r}")
+    try:
+        return np.broadcast_to(arr, (n,)).copy()
+    except ValueError:
+        raise ValueError(f"{name} must be one flag or {n} flags, got shape {arr.shape}") from None

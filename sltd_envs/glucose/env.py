@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sltd_envs.core.checks import check_bool
 from sltd_envs.core.vector import check_reset_options
 from sltd_envs.glucose import policies, task
 from sltd_envs.glucose.params import ADOLESCENTS
@@ -97,7 +98,7 @@ class DiabetesTask:
         self.speed = check_speed(speed)
         self.reward_kind = reward
         self.patients = check_pool(patients)
-        self.drift = bool(drift)
+        self.drift = check_bool(drift, "drift")
         self.horizon = task.HORIZON
         self.target_policy = policies.target_policy()
         self.expert_policy = policies.expert_policy()
@@ -170,7 +171,8 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
     * Termination: when the step-mean true BG leaves [10, 600] mg/dL (simglucose's
       severe-glucose bounds, `T1DSimEnv.step`).
     * Truncation: after `T = 96` steps (24 h) by the `TimeLimit` that `gym.make` adds.
-      Stepping the bare env past its horizon raises a `RuntimeError`.
+      Stepping the bare env past its horizon, or after a termination, raises a
+      `RuntimeError`.
 
     ## Information
 
@@ -263,6 +265,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
         # Per-minute history of the current day, for render(); bounded by the day length.
         self._hist = np.zeros((5, EPISODE_MINUTES + 1))  # bg, cgm, insulin, cho, weight
         self._hist_len = 0
+        self._terminated = False
 
     # --- Gymnasium API -------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
@@ -270,7 +273,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
         super().reset(seed=seed)
         options = check_reset_options(options, RESET_OPTIONS)
         speed = check_speed(options.get("speed", self.speed))
-        drift = bool(options.get("drift", self.drift))
+        drift = check_bool(options.get("drift", self.drift), "options['drift']")
         if "patients" in options:
             a, b = pair_from_option(options["patients"])
             rows = patient_indices([a, b])
@@ -284,6 +287,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
         self._cgm = float(self._sim.cgm[0])
         self._hist[:, 0] = (self._sim.bg[0], self._cgm, 0.0, 0.0, self._sim.weights()[0])
         self._hist_len = 1
+        self._terminated = False
         info = self._info(bg=float(self._sim.bg[0]), insulin=0.0, cho=0.0)
         return int(task.glucose_bin(self._cgm)), info
 
@@ -295,6 +299,8 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
             raise RuntimeError("call reset() before step()")
         if self._t >= self.horizon:
             raise RuntimeError(f"the episode is over after {self.horizon} steps; call reset()")
+        if self._terminated:
+            raise RuntimeError("the episode terminated (severe glucose); call reset()")
         bolus, basal = task.action_doses(int(action))
         trace = self._sim.advance(bolus[None], basal[None], task.STEP_MINUTES)
         cgm, bg = float(trace.cgm[:, 0].mean()), float(trace.bg[:, 0].mean())
@@ -307,7 +313,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
             [trace.bg[:, 0], trace.cgm[:, 0], trace.insulin[:, 0], trace.cho[:, 0], trace.weight[:, 0]]
         )
         self._hist_len = k + n
-        terminated = bool(task.severe(bg))
+        terminated = self._terminated = bool(task.severe(bg))
         info = self._info(bg=bg, insulin=float(trace.insulin[:, 0].mean()), cho=float(trace.cho[:, 0].sum()))
         return int(task.glucose_bin(cgm)), reward, terminated, False, info
 

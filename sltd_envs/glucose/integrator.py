@@ -49,9 +49,18 @@ def rk4_step(f: Callable[[np.ndarray, Any], np.ndarray], x: np.ndarray, dt: floa
 
 
 def integrate_minute(
-    f: Callable[[np.ndarray, Any], np.ndarray], x: np.ndarray, args: Any, substeps: int = 1
+    f: Callable[[np.ndarray, Any], np.ndarray],
+    x: np.ndarray,
+    args: Any,
+    substeps: int = 1,
+    nonnegative: tuple[slice, ...] = (),
 ) -> np.ndarray:
     """Advance ``x`` by one minute in ``substeps`` equal RK4 steps.
+
+    The rows in ``nonnegative`` are clamped at zero after every step. Under maximum
+    insulin plasma glucose falls so fast that a fixed-step RK4 step overshoots it below
+    zero (by up to 0.3 mg/kg), which simglucose's adaptive dopri5 does not do; its model
+    then freezes a negative state (``dx *= x >= 0``), so the overshoot would persist.
 
     Raises:
         ValueError: if ``substeps`` is not a positive integer.
@@ -61,4 +70,6 @@ def integrate_minute(
     dt = 1.0 / substeps
     for _ in range(int(substeps)):
         x = rk4_step(f, x, dt, args)
+        for rows in nonnegative:
+            np.maximum(x[rows], 0.0, out=x[rows])
     return x

@@ -53,8 +53,9 @@ BW = _P["BW"]  #: row of the body weight [kg]
 U_TO_PMOL = 6000.0  #: [pmol/U] insulin unit conversion used by simglucose
 MG_PER_G = 1000.0  #: [mg/g]
 
-#: States whose derivative simglucose zeroes while they are negative (``dx *= x >= 0``).
-_CLAMPED = (slice(3, 6), slice(9, 13))
+#: States whose derivative simglucose zeroes while they are negative (``dx *= x >= 0``):
+#: the glucose and insulin masses that its adaptive solver keeps (all but) non-negative.
+CLAMPED = (slice(3, 6), slice(9, 13))
 
 #: For each row, the state feeding its one linear inflow (rows 0, 2 and 10 have none: gain 0).
 #: 1 <- 0 (kmax), 3 <- 4 (k2), 4 <- 3 (k1), 5 <- 9 (m1), 6 <- 5 (p2u/Vi), 7 <- 5 (ki/Vi),
@@ -199,7 +200,7 @@ def rhs(x: np.ndarray, c: MinuteCoefficients) -> np.ndarray:
     dx[4] -= (p[_P["Vm0"]] + p[_P["Vmx"]] * x[6]) * x[4] / (p[_P["Km0"]] + x[4])
 
     # Clamp only when needed: the clamped compartments are almost always non-negative.
-    for rows in _CLAMPED:
+    for rows in CLAMPED:
         block = x[rows]
         if block.min() < 0:
             dx[rows] *= block >= 0

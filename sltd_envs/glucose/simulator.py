@@ -270,7 +270,7 @@ class BatchSimulator:
             last_food = np.where(onset, 0.0, last_food) + to_eat
             last_cho = to_eat
             coef = model.minute_coefficients(mixed, to_eat, insulin, last_qsto, last_food, inflow)
-            x = integrate_minute(model.rhs, x, coef, self.substeps)
+            x = integrate_minute(model.rhs, x, coef, self.substeps, model.CLAMPED)
             minute = minute + 1
             bg = model.blood_glucose(x, coef.p)
             trace.bg[j, idx] = bg

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
+from sltd_envs.core.checks import check_bool_array
 from sltd_envs.core.vector import BatchVectorEnv
 from sltd_envs.glucose import task
 from sltd_envs.glucose.env import DEFAULT_SPEED, RESET_OPTIONS, DiabetesTask, check_speed, pair_from_option
@@ -92,7 +93,7 @@ class DiabetesDriftVectorEnv(DiabetesTask, BatchVectorEnv):
         n = self.num_envs
         speed = np.broadcast_to(np.asarray(options.get("speed", self.speed), dtype=object), (n,))
         self._episode_speed = np.array([check_speed(s) for s in speed])
-        self._episode_drift = np.broadcast_to(np.asarray(options.get("drift", self.drift), dtype=bool), (n,)).copy()
+        self._episode_drift = check_bool_array(options.get("drift", self.drift), "options['drift']", n)
         if "patients" in options:
             value = options["patients"]
             arr = np.asarray(value, dtype=object)

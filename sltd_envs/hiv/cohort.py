@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sltd_envs.core.checks import check_bool
 from sltd_envs.core.sampling import categorical_one
 from sltd_envs.hiv import integrate
 from sltd_envs.hiv.cases import (
@@ -50,7 +51,7 @@ class Cohort:
     def __init__(self, case: Case, n: int, *, mutation: bool = True, reward: RewardWeights | None = None):
         self.case = case
         self.n = int(n)
-        self.mutation = bool(mutation)
+        self.mutation = check_bool(mutation, "mutation")
         self.reward = reward or RewardWeights()
         self.n_loci = len(LOCI) if mutation else 0
         self.n_strains = 2**self.n_loci

@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sltd_envs.core.checks import check_bool
 from sltd_envs.hiv import policies
 from sltd_envs.hiv.cases import HORIZON, VISIT_DAYS, GridDiscretizer, get_case
 from sltd_envs.hiv.cohort import OBS_HIGH, OBS_LOW, OBS_NAMES, Cohort
@@ -33,7 +34,7 @@ class HIVTask:
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
         self.observation = observation
-        self.mutation = bool(mutation)
+        self.mutation = check_bool(mutation, "mutation")
         self.horizon = HORIZON
         self.discretizer = GridDiscretizer()
         self.obs_names = OBS_NAMES
