@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import zipfile
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
 
-from agents import DATASET_FORMAT_VERSION, EpisodeDataset, collect
+from agents import DATASET_FORMAT_VERSION, DeferralPolicy, EpisodeDataset, collect, exact_value
 from sltd_envs.core.io import METADATA_KEY
 from tests.conftest import ENV_IDS
 
@@ -123,8 +122,8 @@ def test_save_load_round_trip(tmp_path, make, synthetic_data):
     assert loaded == data
     assert loaded.metadata == data.metadata
     assert EpisodeDataset.load(tmp_path / "d") == data  # the suffix may be omitted
-    with zipfile.ZipFile(path) as zf:  # no pickled members
-        assert all(not name.endswith(".pkl") for name in zf.namelist())
+    with np.load(path, allow_pickle=False) as npz:  # every member reads without pickle, none is an object array
+        assert all(npz[name].dtype != object for name in npz.files)
     with np.load(path, allow_pickle=False) as npz:
         meta = json.loads(str(npz[METADATA_KEY]))
     assert meta["format_version"] == DATASET_FORMAT_VERSION
@@ -243,17 +242,41 @@ def test_vector_and_loop_collect_agree(env_id):
             assert ep.terminations[-1] or ep.truncations[-1]
 
 
+def _returns(d):
+    return np.add.reduceat(d.rewards, np.concatenate([[0], np.cumsum(d.episode_lengths)[:-1]]))
+
+
 def test_vector_collect_matches_behaviour_returns():
+    """Each collect path's mean return is the expert's exact value (5.495) within 3 s.e."""
     env = gym.make("sltd/Synthetic-v0")
-    pol = env.unwrapped.expert_policy
-    a = collect(env, pol, n_episodes=3000, seed=0)
-    b = collect(env, pol, n_episodes=3000, seed=1, vectorized=False)
-
-    def returns(d):
-        return np.add.reduceat(d.rewards, np.concatenate([[0], np.cumsum(d.episode_lengths)[:-1]]))
-
-    ra, rb = returns(a), returns(b)
-    se = np.hypot(ra.std() / np.sqrt(ra.size), rb.std() / np.sqrt(rb.size))
-    assert abs(ra.mean() - rb.mean()) < 4 * se
+    u = env.unwrapped
+    P, R = u.transition_model()
+    exact = exact_value(P, R, u.target_policy, u.expert_policy, DeferralPolicy.always(15, 8)).value_mean
+    assert exact == pytest.approx(5.495, abs=5e-4)
+    for vectorized, seed in ((None, 0), (False, 1)):
+        r = _returns(collect(env, u.expert_policy, n_episodes=3000, seed=seed, vectorized=vectorized))
+        assert abs(r.mean() - exact) < 3 * r.std(ddof=1) / np.sqrt(r.size)
+        # Power: the target's exact value (-1.793) is far outside that band.
+        assert abs(r.mean() + 1.793) > 3 * r.std(ddof=1) / np.sqrt(r.size)
     with pytest.raises(ValueError, match="vector_entry_point"):
         collect(ContinuousToy(), Uniform(3), 2, seed=0, vectorized=True)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs", "n"),
+    [
+        ("sltd/HIV-CaseI-v0", {"observation": "grid"}, 40),
+        pytest.param("sltd/DiabetesDrift-v0", {}, 100, marks=pytest.mark.slow),
+    ],
+)
+def test_vector_and_loop_returns_have_one_distribution(env_id, kwargs, n):
+    """Two-sample Kolmogorov-Smirnov test of the two paths' returns, with a power check."""
+    from scipy import stats
+
+    env = gym.make(env_id, **kwargs)
+    u = env.unwrapped
+    vec = _returns(collect(env, u.expert_policy, n, seed=0))
+    loop = _returns(collect(env, u.expert_policy, n, seed=1, vectorized=False))
+    other = _returns(collect(env, u.target_policy, n, seed=2))
+    assert stats.ks_2samp(vec, loop).pvalue > 0.01
+    assert stats.ks_2samp(loop, other).pvalue < 0.05  # the test tells two policies apart

@@ -87,28 +87,50 @@ def test_public_attributes(env_id):
     assert info["t"] == 1
 
 
+#: Envs whose docstring says "Termination: never": every episode must run the full horizon.
+NEVER_TERMINATE = {"sltd/Synthetic-v0", "sltd/HIV-CaseI-v0", "sltd/HIV-CaseII-v0"}
+
+
 def test_full_episode_truncates_at_horizon(env_id):
     env = gym.make(env_id)
     env.reset(seed=0)
+    rng = np.random.default_rng(0)
     steps = 0
     while True:
-        _, _, term, trunc, info = env.step(env.action_space.start)
+        _, _, term, trunc, info = env.step(env.action_space.start + int(rng.integers(env.action_space.n)))
         steps += 1
         if term or trunc:
             break
     assert steps <= env.unwrapped.horizon
-    if trunc:
-        assert info["t"] == env.unwrapped.horizon
+    assert info["t"] == steps
+    if env_id in NEVER_TERMINATE:
+        assert steps == env.unwrapped.horizon and trunc and not term
+    elif trunc:
+        assert steps == env.unwrapped.horizon and not term
+
+
+#: What each render mode returns: an RGB frame (H, W, 3) of uint8, or a line of text.
+FRAME_TYPES = {"rgb_array": np.ndarray, "ansi": str}
 
 
 def test_render_modes(env_id):
     modes = gym.make(env_id).unwrapped.metadata.get("render_modes", [])
+    assert modes, "every env renders in at least one mode"
     for mode in modes:
         env = gym.make(env_id, render_mode=mode)
         env.reset(seed=0)
+        env.step(env.action_space.start)
         frame = env.render()
-        assert frame is not None
-    with pytest.raises(ValueError, match="render_mode"), pytest.warns(UserWarning, match="render_mode"):
+        assert isinstance(frame, FRAME_TYPES[mode])
+        if mode == "rgb_array":
+            assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+            assert frame.shape[0] > 50 and frame.shape[1] > 50 and frame.std() > 0  # a picture, not a blank
+        else:
+            assert frame.strip()
+        plain = gym.make(env_id)
+        plain.reset(seed=0)
+        assert plain.render() is None  # no render mode: nothing drawn
+    with pytest.raises(ValueError, match="render_mode must be one of"), pytest.warns(UserWarning, match="render_mode"):
         gym.make(env_id, render_mode="no-such-mode")
 
 

@@ -41,7 +41,7 @@ def test_monte_carlo_agrees_with_exact(setup, which, vectorized):
     # "Within two standard errors" is a 95% statement, so check it as one: over six
     # independent evaluations at least four must fall within 2 s.e. (a calibrated MC fails
     # this with probability 0.2%), and none may be off by 3.5 s.e.
-    within = 0
+    within, means, se2s = 0, [], []
     for seed in range(6):
         mc = evaluate(env, tar, exp, policy, n_episodes=1000, seed=100 + seed, vectorized=vectorized)
         err = abs(mc.value_mean - exact.value_mean)
@@ -50,7 +50,20 @@ def test_monte_carlo_agrees_with_exact(setup, which, vectorized):
         assert abs(mc.defer_frequency - exact.defer_frequency) < 0.03
         if exact.first_deferral is not None:
             assert mc.first_deferral == pytest.approx(exact.first_deferral, abs=0.3)
+        means.append(mc.value_mean)
+        se2s.append(mc.value_se2)
     assert within >= 4
+    # Power: the 6000 pooled episodes sit within 2.5 s.e. of the rule's exact value (a 99%
+    # band) and more than 2 s.e. from a slightly wrong rule's (shifted one step later, or
+    # per-step <-> permanent), wherever the two exact values differ by more than 0.5.
+    pooled, pooled_se2 = float(np.mean(means)), float(np.sqrt(np.sum(np.square(se2s))) / len(se2s))
+    assert abs(pooled - exact.value_mean) < 1.25 * pooled_se2
+    d = policy.decisions
+    perturbed = [exact_value(P, R, tar, exp, np.roll(d, 1, axis=0)), exact_value(P, R, tar, exp, d, permanent=True)]
+    distinct = [w for w in perturbed if abs(w.value_mean - exact.value_mean) > 0.5]
+    assert distinct or which in ("never", "always")  # the test has power where it matters
+    for wrong in distinct:
+        assert abs(pooled - wrong.value_mean) > pooled_se2
 
 
 @pytest.mark.parametrize("vectorized", [None, False])
