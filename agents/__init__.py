@@ -1,5 +1,6 @@
 """Offline deferral agents, batch data and evaluation for sequential learning-to-defer."""
 
+from agents.base import DeferralAgent
 from agents.baselines import AugmentedMDP, MadrasDefer, MozannarDefer, OnlineDeferral
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
@@ -12,6 +13,7 @@ __all__ = [
     "POLICY_FORMAT_VERSION",
     "SLTD",
     "AugmentedMDP",
+    "DeferralAgent",
     "DeferralPolicy",
     "Episode",
     "EpisodeDataset",

@@ -115,14 +115,19 @@ class DeferralPolicy:
         """Write ``.npz`` + JSON metadata (never pickle) and return the path written."""
         arrays = {"probabilities": self.probabilities, "decisions": self.decisions}
         arrays.update({f"extra_{k}": v for k, v in self.arrays.items()})
-        meta = {"threshold": self.threshold, "method": self.method, "params": self.params, "permanent": self.permanent}
-        return save_npz(path, arrays, meta, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
+        return save_npz(path, arrays, self._metadata(), kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
+
+    def _metadata(self) -> dict[str, Any]:
+        """The JSON metadata :meth:`save` writes; subclasses add their own keys."""
+        return {"threshold": self.threshold, "method": self.method, "params": self.params, "permanent": self.permanent}
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DeferralPolicy:
         """Read a policy written by :meth:`save` (any of :data:`READABLE_POLICY_VERSIONS`).
 
         Version-1 files predate the ``permanent`` flag and load as per-step rules.
+        ``DeferralPolicy.load`` reads any policy file as a plain tabular policy; a
+        subclass's ``load`` also restores what its :meth:`_metadata` added.
 
         Raises:
             ValueError: for a corrupt file, a wrong format version or bad content.
@@ -136,7 +141,9 @@ class DeferralPolicy:
         if arrays["decisions"].dtype != bool:
             raise ValueError(f"{path} is corrupt: decisions must be boolean")
         extras = {k[len("extra_") :]: v for k, v in arrays.items() if k.startswith("extra_")}
-        return cls(
+        return cls._from_file(
+            path,
+            meta,
             arrays["probabilities"],
             arrays["decisions"],
             threshold=meta.get("threshold", 0.5),
@@ -145,6 +152,12 @@ class DeferralPolicy:
             arrays=extras,
             permanent=permanent,
         )
+
+    @classmethod
+    def _from_file(cls, path: str | os.PathLike, meta: dict[str, Any], *args: Any, **kwargs: Any) -> DeferralPolicy:
+        """The policy of a checked file: ``cls(*args, **kwargs)``; subclasses read their ``meta`` keys."""
+        del path, meta  # the base class needs nothing more from the file
+        return cls(*args, **kwargs)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, DeferralPolicy):

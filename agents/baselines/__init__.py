@@ -1,4 +1,4 @@
-"""Baseline deferral agents, each with SLTD's ``fit(dataset, target_policy, expert_policy)`` contract.
+"""Baseline deferral agents, each a :class:`~agents.DeferralAgent` (``fit`` and ``fit_grid``) like SLTD.
 
 * :class:`AugmentedMDP`: value iteration with a permanent hand-over action (``augmented_mdp``);
 * :class:`MozannarDefer`: the L_CE^α surrogate of Mozannar & Sontag 2020, myopic (``mozannar``);

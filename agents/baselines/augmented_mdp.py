@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd.posterior import TabularPosterior
@@ -91,7 +92,7 @@ def behavior_policy(dataset: EpisodeDataset) -> np.ndarray:
     return np.divide(n, tot, out=np.full((T, S, A), 1.0 / A), where=tot > 0)
 
 
-class AugmentedMDP:
+class AugmentedMDP(DeferralAgent):
     """Value iteration on the MDP augmented with a permanent hand-over action ⊥.
 
     It plans on the **posterior-mean per-step model** of the batch data: for every step
@@ -132,15 +133,28 @@ class AugmentedMDP:
             raise ValueError(f"expert_model must be one of {EXPERT_MODELS}, got {expert_model!r}")
         self.expert_model = expert_model
 
-    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Plan on the posterior-mean model of ``dataset``.
+    def fit_grid(
+        self,
+        dataset: EpisodeDataset,
+        target_policy: Any,
+        expert_policy: Any,
+        costs: Iterable[float] | None = None,
+        /,
+        *,
+        cost: Iterable[float] | None = None,
+    ) -> dict[Any, DeferralPolicy]:
+        """Plan on the posterior-mean model of ``dataset`` for every cost of a grid.
+
+        The model and the expert's value are computed once.
 
         Args:
             dataset: Episodes with Discrete observations.
             target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
+            costs: The older positional form, keyed by the scalar cost: ``{c: policy}``.
+            cost: The costs c >= 0, keyed ``{(c,): policy}`` (:class:`~agents.DeferralAgent`).
 
         Returns:
-            A permanent :class:`~agents.DeferralPolicy`; ``probabilities`` are the 0/1
+            Permanent :class:`~agents.DeferralPolicy` objects; ``probabilities`` are the 0/1
             decisions (the DP is deterministic) and ``arrays`` hold ``defer_value``
             (``V^0 - c``) and ``continue_value`` (``C``).
 
@@ -148,38 +162,23 @@ class AugmentedMDP:
             TypeError, ValueError: as :meth:`agents.SLTD.fit` does, for a bad dataset or
                 policies whose sizes disagree with it.
         """
-        return self.fit_grid(dataset, target_policy, expert_policy, [self.cost])[self.cost]
-
-    def fit_grid(
-        self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, costs: Iterable[float]
-    ) -> dict[float, DeferralPolicy]:
-        """Fit every cost of a grid; the model and the expert's value are computed once.
-
-        Returns:
-            ``{c: DeferralPolicy}``.
-        """
         target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        costs = [check_cost(c, "costs") for c in costs]
+        points = self._cost_grid(costs, cost)
         if self.expert_model == "behavior":
             expert = behavior_policy(dataset)
         post = TabularPosterior.from_dataset(dataset, prior=self.prior)
         T = dataset.horizon
         P = np.stack([post.mean_transitions(t) for t in range(T)])
         R = np.stack([post.mean_rewards(t) for t in range(T)])
-        res = plan_augmented(P, R, target, expert, costs)
+        res = plan_augmented(P, R, target, expert, [c for c, in points])
         out = {}
-        for i, c in enumerate(costs):
+        for i, (c,) in enumerate(points):
             d = res["decisions"][i]
-            out[c] = DeferralPolicy(
-                d.astype(np.float64),
-                d,
-                threshold=0.5,
-                method=self.name,
-                params={"cost": c, "prior": self.prior, "expert_model": self.expert_model},
-                arrays={"defer_value": res["defer_value"] - c, "continue_value": res["continue_value"][i]},
-                permanent=True,
+            arrays = {"defer_value": res["defer_value"] - c, "continue_value": res["continue_value"][i]}
+            out[c if costs is not None else (c,)] = self._policy(
+                (c,), d.astype(np.float64), d, arrays=arrays, permanent=True
             )
         return out
 
-    def __repr__(self) -> str:
-        return f"AugmentedMDP(cost={self.cost}, prior={self.prior}, expert_model={self.expert_model!r})"
+    def _params(self) -> dict[str, Any]:
+        return {"cost": self.cost, "prior": self.prior, "expert_model": self.expert_model}

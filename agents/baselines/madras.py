@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
+from agents.base import DeferralAgent
 from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
@@ -77,7 +78,7 @@ def fit_rejector(
     return features @ res.x
 
 
-class MadrasDefer:
+class MadrasDefer(DeferralAgent):
     """Learning to defer with a separate rejector (Madras et al. 2018), myopic and per step.
 
     See :mod:`agents.baselines.madras` for the exact losses. The predictor is the fixed
@@ -112,31 +113,32 @@ class MadrasDefer:
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
-    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Train the rejector on the batch data.
+    def fit_grid(
+        self,
+        dataset: EpisodeDataset,
+        target_policy: Any,
+        expert_policy: Any,
+        costs: Iterable[float] | None = None,
+        /,
+        *,
+        cost: Iterable[float] | None = None,
+    ) -> dict[Any, DeferralPolicy]:
+        """Train the rejector on the batch data for every cost of a grid; the immediate losses are computed once.
 
         Args:
             dataset: Episodes with Discrete observations, logged by the expert.
             target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
+            costs: The older positional form, keyed by the scalar cost: ``{c: policy}``.
+            cost: The costs c >= 0, keyed ``{(c,): policy}`` (:class:`~agents.DeferralAgent`).
 
         Returns:
-            A :class:`~agents.DeferralPolicy` with ``probabilities = r(s, t)``.
+            :class:`~agents.DeferralPolicy` objects with ``probabilities = r(s, t)``.
 
         Raises:
             TypeError, ValueError: as :meth:`agents.SLTD.fit` does.
         """
-        return self.fit_grid(dataset, target_policy, expert_policy, [self.cost])[self.cost]
-
-    def fit_grid(
-        self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, costs: Iterable[float]
-    ) -> dict[float, DeferralPolicy]:
-        """Fit every cost of a grid; the immediate losses are computed once.
-
-        Returns:
-            ``{c: DeferralPolicy}``.
-        """
         target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        costs = [check_cost(c, "costs") for c in costs]
+        points = self._cost_grid(costs, cost)
         T, S = dataset.horizon, dataset.n_states
         r_hat = myopic_rewards(dataset)
         d = logged_steps(dataset)
@@ -147,17 +149,10 @@ class MadrasDefer:
         gain0 = np.bincount(cell, weights=loss_exp - loss_tar, minlength=T * S)
         phi = feature_matrix(T, S, self.features)
         out = {}
-        for c in costs:
+        for (c,) in points:
             z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
-            out[c] = DeferralPolicy(
-                _sigmoid(z),
-                z > LOGIT_TOL,
-                threshold=0.5,
-                method=self.name,
-                params={"cost": c, "features": self.features, "l2": self.l2},
-                arrays={"logit": z},
-            )
+            out[c if costs is not None else (c,)] = self._policy((c,), _sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
         return out
 
-    def __repr__(self) -> str:
-        return f"MadrasDefer(cost={self.cost}, features={self.features!r}, l2={self.l2})"
+    def _params(self) -> dict[str, Any]:
+        return {"cost": self.cost, "features": self.features, "l2": self.l2}

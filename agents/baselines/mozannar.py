@@ -35,13 +35,13 @@ with a good immediate reward leads somewhere bad later.
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
 
+from agents.base import DeferralAgent
 from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
@@ -202,7 +202,7 @@ def fit_softmax_per_cell(cell_weights: np.ndarray, l2: float, *, tol: float = 1e
     raise RuntimeError(f"the per-cell softmax fit did not converge in {max_iter} Newton iterations")
 
 
-class MozannarDefer:
+class MozannarDefer(DeferralAgent):
     """L_CE^α learning-to-defer (Mozannar & Sontag 2020), myopic and per step.
 
     See :mod:`agents.baselines.mozannar` for the exact labels and costs. The model is a
@@ -232,6 +232,7 @@ class MozannarDefer:
     """
 
     name = "Mozannar"
+    grid_params = ("cost", "alpha")
 
     def __init__(self, cost: float = 0.0, alpha: float = 1.0, *, features: str = "onehot", l2: float = 1e-3) -> None:
         self.cost = check_cost(cost)
@@ -240,42 +241,34 @@ class MozannarDefer:
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
-    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Train on the batch data.
-
-        Args:
-            dataset: Episodes with Discrete observations, logged by the expert.
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A));
-                they fix the sizes; the loss itself uses the logged expert actions.
-
-        Returns:
-            A :class:`~agents.DeferralPolicy` whose ``probabilities`` are
-            ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly where ⊥ is the largest
-            logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
-
-        Raises:
-            TypeError, ValueError: as :meth:`agents.SLTD.fit` does.
-        """
-        grid = self.fit_grid(dataset, target_policy, expert_policy, [self.cost], [self.alpha])
-        return grid[(self.cost, self.alpha)]
-
     def fit_grid(
         self,
         dataset: EpisodeDataset,
         target_policy: Any,
         expert_policy: Any,
-        costs: Iterable[float],
-        alphas: Iterable[float],
+        cost: Iterable[float] | None = None,
+        alpha: Iterable[float] | None = None,
     ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Fit every (c, α) of a grid; the myopic costs are computed once.
+        """Train on the batch data for every (c, α) of a grid; the myopic costs are computed once.
+
+        ``fit_grid(data, tar, exp, costs, alphas)`` (positional) is the same call.
+
+        Args:
+            dataset: Episodes with Discrete observations, logged by the expert.
+            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A));
+                they fix the sizes; the loss itself uses the logged expert actions.
+            cost, alpha: The grid's costs c >= 0 and α >= 0; an omitted one is the agent's own.
 
         Returns:
-            ``{(c, α): DeferralPolicy}`` over the Cartesian product of the grid.
+            ``{(c, α): DeferralPolicy}`` over the Cartesian product of the grid. The
+            policies' ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly
+            where ⊥ is the largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
+
+        Raises:
+            TypeError, ValueError: as :meth:`agents.SLTD.fit` does.
         """
         check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        pairs = list(
-            itertools.product([check_cost(c, "costs") for c in costs], [check_real(a, "alphas", minimum=0) for a in alphas])
-        )
+        pairs = self._grid(cost=cost, alpha=alpha)
         T, S, A = dataset.horizon, dataset.n_states, dataset.n_actions
         r_hat = myopic_rewards(dataset)
         d = logged_steps(dataset)
@@ -283,26 +276,21 @@ class MozannarDefer:
         cell = d["t"] * S + d["s"]
         phi = feature_matrix(T, S, self.features)
         out = {}
-        for c, alpha in pairs:
-            w = ce_alpha_weights(costs_i, d["a"], c, alpha)
+        for pair in pairs:
+            w = ce_alpha_weights(costs_i, d["a"], *pair)
             cell_w = np.zeros((T * S, A + 1))
             np.add.at(cell_w, cell, w)
-            z = fit_softmax(phi, cell_w, self.l2, len(cell))
-            out[(c, alpha)] = self._policy(z.reshape(T, S, A + 1), c, alpha)
+            z = fit_softmax(phi, cell_w, self.l2, len(cell)).reshape(T, S, A + 1)
+            margin = z[..., -1] - z[..., :-1].max(axis=-1)
+            p = np.exp(z - z.max(axis=-1, keepdims=True))
+            p /= p.sum(axis=-1, keepdims=True)
+            out[pair] = self._policy(
+                pair,
+                0.5 * (1 + np.tanh(margin / 2)),  # the logistic sigmoid, without overflow
+                margin > MARGIN_TOL,
+                arrays={"p_defer": p[..., -1], "margin": margin},
+            )
         return out
 
-    def _policy(self, z: np.ndarray, cost: float, alpha: float) -> DeferralPolicy:
-        margin = z[..., -1] - z[..., :-1].max(axis=-1)
-        p = np.exp(z - z.max(axis=-1, keepdims=True))
-        p /= p.sum(axis=-1, keepdims=True)
-        return DeferralPolicy(
-            0.5 * (1 + np.tanh(margin / 2)),  # the logistic sigmoid, without overflow
-            margin > MARGIN_TOL,
-            threshold=0.5,
-            method=self.name,
-            params={"cost": cost, "alpha": alpha, "features": self.features, "l2": self.l2},
-            arrays={"p_defer": p[..., -1], "margin": margin},
-        )
-
-    def __repr__(self) -> str:
-        return f"MozannarDefer(cost={self.cost}, alpha={self.alpha}, features={self.features!r}, l2={self.l2})"
+    def _params(self) -> dict[str, Any]:
+        return {"cost": self.cost, "alpha": self.alpha, "features": self.features, "l2": self.l2}

@@ -15,11 +15,13 @@ only when an :class:`OnlineDeferral` is fitted.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_cost, check_int, check_seed
@@ -65,7 +67,7 @@ def _import_algo(algo: str) -> Any:
     return getattr(stable_baselines3, algo)
 
 
-class OnlineDeferral:
+class OnlineDeferral(DeferralAgent):
     """Model-free online deferral: train a stable-baselines3 model, export it as g(s, t).
 
     Unlike the other agents it learns from interaction with ``env`` (through
@@ -84,7 +86,7 @@ class OnlineDeferral:
             :data:`DEFAULT_KWARGS`.
 
     Attributes:
-        model: The trained SB3 model, after :meth:`fit`.
+        model: The trained SB3 model, after :meth:`fit` (the last cost's, after :meth:`fit_grid`).
 
     Example:
         >>> from agents import OnlineDeferral
@@ -124,19 +126,31 @@ class OnlineDeferral:
         """Display name, e.g. ``"Online-DQN"``."""
         return f"Online-{self.algo}"
 
-    def fit(self, dataset: EpisodeDataset | None, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Train online and export the deferral rule.
+    def fit_grid(
+        self,
+        dataset: EpisodeDataset | None,
+        target_policy: Any,
+        expert_policy: Any,
+        *,
+        cost: Iterable[float] | None = None,
+    ) -> dict[tuple[float], DeferralPolicy]:
+        """Train online once per cost of a grid and export each deferral rule.
+
+        Each cost trains its own model from :attr:`seed` (nothing is shared: the cost is
+        part of the training reward), on a fresh env made from the id (or on the env given).
 
         Args:
             dataset: Ignored for learning; when given, checked against the policies'
                 sizes like the offline agents do. ``None`` is accepted.
             target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A))
                 of the env.
+            cost: The costs c >= 0; omitted, the agent's own.
 
         Returns:
-            A :class:`~agents.DeferralPolicy`: for DQN ``probabilities`` are
+            ``{(c,): DeferralPolicy}``: for DQN ``probabilities`` are
             ``sigmoid(Q_defer - Q_follow)``, for PPO the policy's probability of
-            deferring; ``decisions`` are the model's greedy actions.
+            deferring; ``decisions`` are the model's greedy actions. :attr:`model` is the
+            last cost's model.
 
         Raises:
             ImportError: without stable-baselines3.
@@ -148,17 +162,23 @@ class OnlineDeferral:
             target = policy_table(target_policy, "target_policy")
             if policy_table(expert_policy, "expert_policy").shape != target.shape:
                 raise ValueError("target and expert policy tables differ in shape")
+        points = self._grid(cost=cost)
         algo_cls = _import_algo(self.algo)
-        env = gym.make(self.env) if isinstance(self.env, str) else self.env
-        wrapped = TargetOrDeferWrapper(env, target_policy, expert_policy, cost=self.cost, horizon=target.shape[0])
-        if (wrapped.horizon, wrapped.n_states) != target.shape[:2]:
-            raise ValueError(f"the env has {wrapped.n_states} states but the policies' table has shape {target.shape}")
-        kwargs = {**DEFAULT_KWARGS[self.algo], **self.algo_kwargs}
-        self.model = algo_cls("MlpPolicy", wrapped, seed=self.seed, device="cpu", verbose=0, **kwargs)
-        self.model.learn(total_timesteps=self.total_timesteps)
-        return self._export(wrapped)
+        out = {}
+        for (c,) in points:
+            env = gym.make(self.env) if isinstance(self.env, str) else self.env
+            wrapped = TargetOrDeferWrapper(env, target_policy, expert_policy, cost=c, horizon=target.shape[0])
+            if (wrapped.horizon, wrapped.n_states) != target.shape[:2]:
+                raise ValueError(
+                    f"the env has {wrapped.n_states} states but the policies' table has shape {target.shape}"
+                )
+            kwargs = {**DEFAULT_KWARGS[self.algo], **self.algo_kwargs}
+            self.model = algo_cls("MlpPolicy", wrapped, seed=self.seed, device="cpu", verbose=0, **kwargs)
+            self.model.learn(total_timesteps=self.total_timesteps)
+            out[(c,)] = self._export(wrapped, (c,))
+        return out
 
-    def _export(self, wrapped: TargetOrDeferWrapper) -> DeferralPolicy:
+    def _export(self, wrapped: TargetOrDeferWrapper, point: tuple[float]) -> DeferralPolicy:
         import torch  # stable-baselines3 depends on it
 
         T, S = wrapped.horizon, wrapped.n_states
@@ -175,17 +195,15 @@ class OnlineDeferral:
                 margin = probs[:, DEFER] - probs[:, FOLLOW]
                 score = probs[:, DEFER]
                 arrays = {}
-        return DeferralPolicy(
+        return self._policy(
+            point,
             np.clip(score, 0.0, 1.0).reshape(T, S),
             (margin > 0).reshape(T, S),  # the greedy action; ties follow the target
-            threshold=0.5,
-            method=self.name,
-            params={"cost": self.cost, "algo": self.algo, "total_timesteps": self.total_timesteps, "seed": self.seed},
             arrays=arrays,
         )
 
+    def _params(self) -> dict[str, Any]:
+        return {"cost": self.cost, "algo": self.algo, "total_timesteps": self.total_timesteps, "seed": self.seed}
+
     def __repr__(self) -> str:
-        return (
-            f"OnlineDeferral(env={self.env!r}, cost={self.cost}, algo={self.algo!r}, "
-            f"total_timesteps={self.total_timesteps}, seed={self.seed})"
-        )
+        return super().__repr__().replace("(", f"(env={self.env!r}, ", 1)  # the env is no policy parameter

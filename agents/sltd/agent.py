@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-import itertools
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
+from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd import _kernels
-from agents.sltd.planner import VARIANTS, PlanResult, plan
+from agents.sltd.planner import VARIANTS, plan
 from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
 from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
 from sltd_envs.core.policies import check_fit_inputs
@@ -19,7 +20,7 @@ from sltd_envs.core.policies import check_fit_inputs
 SAMPLERS = ("auto", "numba", "numpy")
 
 
-class SLTD:
+class SLTD(DeferralAgent):
     """Sequential Learning-to-Defer (Algorithm 1 of the paper), for discrete states.
 
     SLTD keeps a posterior over the per-step MDPs of the batch data, draws K joint
@@ -84,6 +85,8 @@ class SLTD:
         (15, 8)
     """
 
+    grid_params = ("cost", "threshold")
+
     def __init__(
         self,
         cost: float = 0.0,
@@ -130,36 +133,35 @@ class SLTD:
         base = {"full": "SLTD", "stationary": "SLTD-stationary", "one_step": "SLTD-one_step"}[self.variant]
         return base + (" (K=1)" if self.n_samples == 1 else "")
 
-    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Learn the deferral policy from batch data.
+    def fit_grid(
+        self,
+        dataset: EpisodeDataset,
+        target_policy: Any,
+        expert_policy: Any,
+        cost: Iterable[float] | None = None,
+        threshold: Iterable[float] | None = None,
+    ) -> dict[tuple[float, float], DeferralPolicy]:
+        """Fit every (c, tau) of a grid from one set of posterior draws.
+
+        All grid points share the same draws (common random numbers), and the sampling,
+        which dominates the cost, is paid once. ``fit_grid(data, tar, exp, costs,
+        thresholds)`` (positional) is the same call.
 
         Args:
             dataset: Episodes with Discrete observations (e.g. from :func:`agents.collect`).
             target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
+            cost, threshold: The grid's costs c >= 0 and thresholds tau in [0, 1]; an
+                omitted one is the agent's own.
 
         Returns:
-            The :class:`~agents.DeferralPolicy` for ``(self.cost, self.threshold)``.
+            ``{(c, tau): DeferralPolicy}`` over the Cartesian product of the grid.
 
         Raises:
             ValueError: if the dataset's horizon, state count or action count disagrees
                 with the policies, or a policy's rows do not sum to one.
         """
-        grid = self.fit_grid(dataset, target_policy, expert_policy, [self.cost], [self.threshold])
-        return grid[(self.cost, self.threshold)]
-
-    def fit_grid(
-        self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, costs: Any, thresholds: Any
-    ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Fit every (c, tau) of a grid from one set of posterior draws.
-
-        All grid points share the same draws (common random numbers), and the sampling,
-        which dominates the cost, is paid once.
-
-        Returns:
-            ``{(c, tau): DeferralPolicy}`` over the Cartesian product of the grid.
-        """
         target, expert, posteriors, seeds = self._prepare(dataset, target_policy, expert_policy)
-        pairs = list(itertools.product([check_real(c, "cost") for c in costs], [check_real(x, "threshold") for x in thresholds]))
+        pairs = self._grid(cost=cost, threshold=threshold)
         if any(c < 0 for c, _ in pairs) or any(not 0 <= x <= 1 for _, x in pairs):
             raise ValueError("costs must be >= 0 and thresholds must lie in [0, 1]")
         samplers = [self._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
@@ -172,56 +174,66 @@ class SLTD:
             variant=self.variant,
             charge_future_costs=self.charge_future_costs,
         )
-        return {pair: self._policy(res, i, pair) for i, pair in enumerate(pairs)}
+        arrays = [{"value_mean": res.value_mean[i], "value_std": res.value_std[i]} for i in range(len(pairs))]
+        return {
+            pair: self._policy(pair, res.probabilities[i], res.decisions[i], threshold=pair[1], arrays=arrays[i])
+            for i, pair in enumerate(pairs)
+        }
 
-    # --- internals ----------------------------------------------------------------------
+    # --- hooks (ContinuousSLTD overrides _check_inputs, _posterior and _draw_sampler) -----
     def _prepare(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
+        """The policy tables, one posterior per bootstrap resample, and the seeds of the draws."""
         if not isinstance(dataset, EpisodeDataset):
             raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
-        if not isinstance(dataset.observation_space, spaces.Discrete):
-            # Hook for continuous states: agents.sltd.continuous.ContinuousSLTD overrides _prepare.
-            raise ValueError(
-                "SLTD needs Discrete observations; for Box observations use "
-                "agents.sltd.ContinuousSLTD(discretizer=...) or discretize the states first"
-            )
-        target, expert = check_fit_inputs(dataset, target_policy, expert_policy)
-        root = np.random.SeedSequence(self.seed)
-        boot_seq, sample_seq = root.spawn(2)
+        target, expert = self._check_inputs(dataset, target_policy, expert_policy)
+        boot_seq, sample_seq = np.random.SeedSequence(self.seed).spawn(2)
         boot_rng = np.random.default_rng(boot_seq)
         datasets = (
             [dataset] if self.n_bootstraps == 1 else [dataset.bootstrap(boot_rng) for _ in range(self.n_bootstraps)]
         )
         # One state space for every bootstrap: a resample may miss every terminating episode.
         terminal = bool(dataset.terminations.any())
-        posteriors = [
-            TabularPosterior.from_dataset(
-                d,
-                prior=self.prior,
-                reward_prior=self.reward_prior,
-                reward_model=self.reward_model,
-                stationary=self.variant == "stationary",
-                terminal=terminal,
+        return target, expert, [self._posterior(d, terminal) for d in datasets], sample_seq
+
+    def _check_inputs(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
+        """The (T, S, A) target and expert tables, after checking them against the dataset."""
+        if not isinstance(dataset.observation_space, spaces.Discrete):
+            raise ValueError(
+                "SLTD needs Discrete observations; for Box observations use "
+                "agents.sltd.ContinuousSLTD(discretizer=...) or discretize the states first"
             )
-            for d in datasets
-        ]
-        return target, expert, posteriors, sample_seq
+        return check_fit_inputs(dataset, target_policy, expert_policy)
 
-    def _use_numba(self) -> bool:
-        return self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA)
+    def _posterior(self, data: EpisodeDataset, terminal: bool) -> TabularPosterior:
+        """The posterior of one bootstrap resample (``terminal``: model the absorbing state)."""
+        return TabularPosterior.from_dataset(
+            data,
+            prior=self.prior,
+            reward_prior=self.reward_prior,
+            reward_model=self.reward_model,
+            stationary=self.variant == "stationary",
+            terminal=terminal,
+        )
 
-    def _sampler(self, posterior: TabularPosterior, b: int, seeds: np.random.SeedSequence):
+    def _sampler(self, posterior: Any, b: int, seeds: np.random.SeedSequence):
+        """The sampler of bootstrap ``b``: the posterior mean for K = 1, else :meth:`_draw_sampler`."""
         if self.n_samples == 1:
             return MeanSampler(posterior)
-        child = np.random.SeedSequence(seeds.entropy, spawn_key=(*seeds.spawn_key, b))
-        if self._use_numba():
-            return NumbaSampler(posterior, self.n_samples, int(child.generate_state(1, np.uint64)[0]), b)
-        return NumpySampler(posterior, self.n_samples, child)
+        return self._draw_sampler(posterior, b, np.random.SeedSequence(seeds.entropy, spawn_key=(*seeds.spawn_key, b)))
 
-    def _policy(self, res: PlanResult, i: int, pair: tuple[float, float]) -> DeferralPolicy:
-        cost, threshold = pair
-        params = {
-            "cost": cost,
-            "threshold": threshold,
+    def _draw_sampler(self, posterior: TabularPosterior, b: int, seed: np.random.SeedSequence):
+        """K posterior draws for bootstrap ``b`` from its own ``seed``."""
+        if self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA):
+            return NumbaSampler(posterior, self.n_samples, int(seed.generate_state(1, np.uint64)[0]), b)
+        return NumpySampler(posterior, self.n_samples, seed)
+
+    def _check_grid(self, name: str, value: Any) -> float:
+        return check_real(value, name)
+
+    def _params(self) -> dict[str, Any]:
+        return {
+            "cost": self.cost,
+            "threshold": self.threshold,
             "n_samples": self.n_samples,
             "n_bootstraps": self.n_bootstraps,
             "variant": self.variant,
@@ -231,17 +243,3 @@ class SLTD:
             "charge_future_costs": self.charge_future_costs,
             "seed": self.seed,
         }
-        return DeferralPolicy(
-            res.probabilities[i],
-            res.decisions[i],
-            threshold=threshold,
-            method=self.name,
-            params=params,
-            arrays={"value_mean": res.value_mean[i], "value_std": res.value_std[i]},
-        )
-
-    def __repr__(self) -> str:
-        return (
-            f"SLTD(cost={self.cost}, threshold={self.threshold}, n_samples={self.n_samples}, "
-            f"n_bootstraps={self.n_bootstraps}, variant={self.variant!r}, seed={self.seed})"
-        )

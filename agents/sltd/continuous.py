@@ -50,173 +50,28 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
-from scipy.special import ndtr
 
 from agents.data import EpisodeDataset
-from agents.deferral import POLICY_KIND, POLICY_FORMAT_VERSION, DeferralPolicy
+from agents.deferral import DeferralPolicy
 from agents.sltd.agent import SLTD
-from agents.sltd.planner import PlanResult
 from agents.sltd.posterior import (
-    MAX_DISCRETE_REWARD_VALUES,
     CategoricalRewards,
-    MeanSampler,
     NormalGammaRewards,
     NumpySampler,
+    StepPosterior,
     contract_mixtures,
-    normal_gamma_rewards,
+    reward_posterior,
 )
-from sltd_envs.core.io import load_npz, save_npz
+from sltd_envs.core.discretize import BoxGrid, as_box_grid
 from sltd_envs.core.policies import check_fit_inputs
 
 #: Samples whose grid masses are materialized at once in :meth:`ContinuousSampler.expected_next`
 #: (bounds memory at about CHUNK · S · A · S_next · 8 bytes).
 CHUNK = 16
-#: Smallest standard deviation used when a Normal is mapped onto the grid [feature units];
-#: keeps a degenerate (zero-variance) draw a point mass instead of a division by zero.
-MIN_SD = 1e-9
-
-
-# --- the grid ------------------------------------------------------------------------
-@dataclass(frozen=True)
-class BoxGrid:
-    """A product grid over some columns of a continuous observation.
-
-    Cell index is row-major over the gridded features (the first feature varies
-    slowest), with the bins of feature ``f`` defined by its inner ``edges[f]`` (a value
-    equal to an edge goes to the upper bin, as ``np.searchsorted(..., side="right")``).
-    This is the layout of :class:`sltd_envs.hiv.GridDiscretizer`.
-
-    Args:
-        edges: Strictly increasing inner edges per gridded feature.
-        features: Observation column of each gridded feature (default ``0, 1, ...``).
-
-    Example:
-        >>> import numpy as np
-        >>> g = BoxGrid(edges=((0.0,), (1.0, 2.0)))
-        >>> g.n_states, g(np.array([0.5, 1.5])), g.transform(np.array([[-1.0, 3.0]])).tolist()
-        (6, 4, [2])
-    """
-
-    edges: tuple[tuple[float, ...], ...]
-    features: tuple[int, ...] | None = None
-
-    def __post_init__(self) -> None:
-        edges = tuple(tuple(float(e) for e in np.atleast_1d(np.asarray(f, dtype=np.float64))) for f in self.edges)
-        if not edges:
-            raise ValueError("a BoxGrid needs at least one gridded feature")
-        for f, e in enumerate(edges):
-            if len(e) == 0 or not np.all(np.isfinite(e)) or np.any(np.diff(e) <= 0):
-                raise ValueError(f"edges of feature {f} must be finite and strictly increasing, got {e}")
-        feats = tuple(range(len(edges))) if self.features is None else tuple(int(i) for i in self.features)
-        if len(feats) != len(edges) or len(set(feats)) != len(feats) or min(feats) < 0:
-            raise ValueError(f"features must be {len(edges)} distinct column indices >= 0, got {self.features}")
-        object.__setattr__(self, "edges", edges)
-        object.__setattr__(self, "features", feats)
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        """Bins per gridded feature."""
-        return tuple(len(e) + 1 for e in self.edges)
-
-    @property
-    def n_states(self) -> int:
-        """Number of grid cells."""
-        return int(np.prod(self.shape))
-
-    @property
-    def n_features(self) -> int:
-        """Number of gridded features F."""
-        return len(self.edges)
-
-    def select(self, obs: np.ndarray) -> np.ndarray:
-        """The gridded feature columns of a batch of observations, (N, D) -> (N, F)."""
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[1] <= max(self.features):
-            raise ValueError(
-                f"observations must have shape (N, D) with D > {max(self.features)} "
-                f"(the grid reads columns {self.features}), got {obs.shape}"
-            )
-        return obs[:, list(self.features)]
-
-    def transform(self, obs: np.ndarray) -> np.ndarray:
-        """Grid cells of a batch of observations, (N, D) -> (N,) int64."""
-        x = self.select(obs)
-        bins = [np.searchsorted(np.asarray(e), x[:, f], side="right") for f, e in enumerate(self.edges)]
-        return np.ravel_multi_index(bins, self.shape).astype(np.int64)
-
-    def __call__(self, obs: Any) -> int:
-        """Grid cell of one observation."""
-        return int(self.transform(np.asarray(obs, dtype=np.float64).reshape(1, -1))[0])
-
-    def feature_masses(self, mean: np.ndarray, sd: np.ndarray, f: int) -> np.ndarray:
-        """Exact mass of ``N(mean, sd²)`` in each bin of feature ``f``: (...,) -> (..., bins)."""
-        e = np.asarray(self.edges[f])
-        mean = np.asarray(mean, dtype=np.float64)
-        cdf = np.empty((*mean.shape, len(e) + 2))
-        cdf[..., 0], cdf[..., -1] = 0.0, 1.0  # the outer bins are open to -inf and +inf
-        cdf[..., 1:-1] = ndtr((e - mean[..., None]) / np.maximum(np.asarray(sd), MIN_SD)[..., None])
-        return np.maximum(np.diff(cdf, axis=-1), 0.0)
-
-    def cell_probabilities(self, mean: np.ndarray, sd: np.ndarray, *, normalize: bool = True) -> np.ndarray:
-        """Mass of independent Normals per feature in every grid cell.
-
-        Args:
-            mean, sd: Shape (..., F): per-feature means and standard deviations.
-            normalize: Divide by the total, removing the rounding of the CDF differences
-                (about 1e-16; the hot loop of the sampler skips it).
-
-        Returns:
-            Shape (..., n_states), summing to one over the last axis, in cell order.
-        """
-        mean, sd = np.asarray(mean, dtype=np.float64), np.asarray(sd, dtype=np.float64)
-        if mean.shape[-1] != self.n_features or sd.shape != mean.shape:
-            raise ValueError(f"mean and sd must have shape (..., {self.n_features}), got {mean.shape} and {sd.shape}")
-        joint = self.feature_masses(mean[..., 0], sd[..., 0], 0)
-        for f in range(1, self.n_features):
-            m = self.feature_masses(mean[..., f], sd[..., f], f)
-            joint = (joint[..., :, None] * m[..., None, :]).reshape(*joint.shape[:-1], -1)
-        # Rounding of the CDF differences only; the bins partition the real line.
-        return joint / joint.sum(axis=-1, keepdims=True) if normalize else joint
-
-    def to_json(self) -> dict[str, Any]:
-        """JSON-ready description (for policy files)."""
-        return {"edges": [list(e) for e in self.edges], "features": list(self.features)}
-
-    @classmethod
-    def from_json(cls, desc: Any) -> BoxGrid:
-        """Inverse of :meth:`to_json`; raises ValueError on a malformed description."""
-        if not isinstance(desc, dict) or "edges" not in desc:
-            raise ValueError(f"a BoxGrid description needs 'edges', got {desc!r}")
-        try:
-            return cls(tuple(tuple(e) for e in desc["edges"]), desc.get("features"))
-        except TypeError as err:
-            raise ValueError(f"malformed BoxGrid description: {err}") from None
-
-
-def as_box_grid(discretizer: Any) -> BoxGrid:
-    """A :class:`BoxGrid` from a BoxGrid or any product-grid discretizer with ``.edges``.
-
-    Raises:
-        TypeError: if ``discretizer`` describes no product grid (no ``edges``).
-    """
-    if isinstance(discretizer, BoxGrid):
-        return discretizer
-    edges = getattr(discretizer, "edges", None)
-    if edges is None:
-        raise TypeError(
-            "discretizer must be a BoxGrid or have per-feature inner .edges (and optionally .features), "
-            f"got {type(discretizer).__name__}"
-        )
-    grid = BoxGrid(tuple(edges), getattr(discretizer, "features", None))
-    n = getattr(discretizer, "n_states", grid.n_states)
-    if n != grid.n_states:
-        raise ValueError(f"the discretizer has {n} states but its edges define {grid.n_states}")
-    return grid
 
 
 # --- posterior -----------------------------------------------------------------------
@@ -267,7 +122,7 @@ def normal_gamma_update(
 
 
 @dataclass(frozen=True)
-class ContinuousPosterior:
+class ContinuousPosterior(StepPosterior):
     """Normal-Gamma dynamics per (t, cell, action, feature) and tabular rewards per (t, cell, action).
 
     It offers the posterior interface the samplers and :func:`agents.sltd.planner.plan`
@@ -283,6 +138,7 @@ class ContinuousPosterior:
         stationary: Whether one model serves every step.
     """
 
+    _cells: ClassVar[str] = "mu"
     mu: np.ndarray
     kappa: np.ndarray
     alpha: np.ndarray
@@ -294,16 +150,6 @@ class ContinuousPosterior:
     stationary: bool
 
     @property
-    def n_states(self) -> int:
-        """Grid cells S."""
-        return self.mu.shape[1]
-
-    @property
-    def n_actions(self) -> int:
-        """Actions A."""
-        return self.mu.shape[2]
-
-    @property
     def n_next(self) -> int:
         """Next-state columns: S (episodes never terminate here)."""
         return self.n_states
@@ -313,19 +159,11 @@ class ContinuousPosterior:
         """Always False: no absorbing terminal state is modeled."""
         return False
 
-    def model_step(self, t: int) -> int:
-        """Index of the model that governs step ``t``."""
-        return 0 if self.stationary else t
-
     def mean_transitions(self, t: int) -> np.ndarray:
         """Grid transitions of the posterior-mean model (``mu'``, mean precision), (S, A, S)."""
         m = self.model_step(t)
         sd = np.sqrt(self.beta[m] / self.alpha[m])
         return self.grid.cell_probabilities(self.mu[m], sd)
-
-    def mean_rewards(self, t: int) -> np.ndarray:
-        """Posterior-mean expected rewards, (S, A)."""
-        return self.rewards.mean(self.model_step(t))
 
     @classmethod
     def from_dataset(
@@ -363,25 +201,8 @@ class ContinuousPosterior:
         mu, kappa, alpha, beta = (
             v.reshape(Tm, S, A, grid.n_features) for v in normal_gamma_update(x2, group, Tm * S * A, prior)
         )
-        rewards = _reward_posterior(tr["reward"], m, s, a, (Tm, S, A), reward_prior, reward_model)
+        rewards = reward_posterior(tr["reward"], m, s, a, (Tm, S, A), reward_prior, reward_model)
         return cls(mu, kappa, alpha, beta, rewards, grid, prior, T, stationary)
-
-
-def _reward_posterior(r, m, s, a, shape, reward_prior, reward_model):
-    """The reward posterior of :meth:`TabularPosterior.from_dataset`, on grid cells."""
-    values = np.unique(r)
-    if reward_model == "auto":
-        reward_model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
-    if reward_model == "categorical":
-        if len(values) == 0:
-            values = np.zeros(1)
-        rc = np.zeros((*shape, len(values)))
-        np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
-        pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
-        return CategoricalRewards(values, rc + pseudo)
-    if reward_model == "normal_gamma":
-        return normal_gamma_rewards(r, m, s, a, shape)
-    raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
 
 
 # --- sampler -------------------------------------------------------------------------
@@ -461,8 +282,8 @@ class DiscretizedDeferralPolicy(DeferralPolicy):
     ``defer(obs, t)`` maps a Box observation through :attr:`grid` (an integer is taken
     as a cell index already, so the policy also serves the grid variant of an env).
     :meth:`save` writes the grid's edges into the JSON metadata (no pickle);
-    :meth:`load` restores them, and :meth:`DeferralPolicy.load` still reads the file as a
-    plain tabular policy.
+    :meth:`load` restores them (a file without a grid raises ValueError), and
+    :meth:`DeferralPolicy.load` still reads the file as a plain tabular policy.
 
     Args:
         grid: The discretizer (a :class:`BoxGrid` or anything :func:`as_box_grid` takes).
@@ -489,40 +310,16 @@ class DiscretizedDeferralPolicy(DeferralPolicy):
         """Vectorized :meth:`defer` for (N, D) observations or (N,) cells."""
         return super().defer_batch(self._cells(obs), t)
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write ``.npz`` + JSON metadata, the grid included (never pickle)."""
-        arrays = {"probabilities": self.probabilities, "decisions": self.decisions}
-        arrays.update({f"extra_{k}": v for k, v in self.arrays.items()})
-        meta = {
-            "threshold": self.threshold,
-            "method": self.method,
-            "params": self.params,
-            "permanent": self.permanent,
-            "discretizer": self.grid.to_json(),
-        }
-        return save_npz(path, arrays, meta, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
+    def _metadata(self) -> dict[str, Any]:
+        return {**super()._metadata(), "discretizer": self.grid.to_json()}
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> DiscretizedDeferralPolicy:
-        """Read a policy written by :meth:`save`.
-
-        Raises:
-            ValueError: for a corrupt file, a wrong version or a file without a grid.
-        """
-        base = DeferralPolicy.load(path)
-        _, meta = load_npz(path, kind=POLICY_KIND, version=POLICY_FORMAT_VERSION)
+    def _from_file(
+        cls, path: str | os.PathLike, meta: dict[str, Any], *args: Any, **kwargs: Any
+    ) -> DiscretizedDeferralPolicy:
         if "discretizer" not in meta:
             raise ValueError(f"{path} has no discretizer: load it with DeferralPolicy.load")
-        return cls(
-            BoxGrid.from_json(meta["discretizer"]),
-            base.probabilities,
-            base.decisions,
-            threshold=base.threshold,
-            method=base.method,
-            params=base.params,
-            arrays=base.arrays,
-            permanent=base.permanent,
-        )
+        return cls(BoxGrid.from_json(meta["discretizer"]), *args, **kwargs)
 
     def __eq__(self, other: object) -> bool:
         same = super().__eq__(other)
@@ -572,9 +369,7 @@ class ContinuousSLTD(SLTD):
         super().__init__(*args, **kwargs)
         self.grid = as_box_grid(discretizer)
 
-    def _prepare(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
-        if not isinstance(dataset, EpisodeDataset):
-            raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
+    def _check_inputs(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
         if not isinstance(dataset.observation_space, spaces.Box):
             raise ValueError(
                 "ContinuousSLTD needs Box observations; use SLTD for Discrete ones, got "
@@ -586,43 +381,30 @@ class ContinuousSLTD(SLTD):
                 f"the discretizer reads observation columns {self.grid.features} but the dataset's "
                 f"observations have {obs_dim} column(s)"
             )
-        target, expert = check_fit_inputs(dataset, target_policy, expert_policy, n_states=self.grid.n_states)
-        root = np.random.SeedSequence(self.seed)
-        boot_seq, sample_seq = root.spawn(2)
-        boot_rng = np.random.default_rng(boot_seq)
-        datasets = (
-            [dataset] if self.n_bootstraps == 1 else [dataset.bootstrap(boot_rng) for _ in range(self.n_bootstraps)]
+        return check_fit_inputs(dataset, target_policy, expert_policy, n_states=self.grid.n_states)
+
+    def _posterior(self, data: EpisodeDataset, terminal: bool) -> ContinuousPosterior:
+        del terminal  # the continuous posterior rejects terminating episodes instead
+        return ContinuousPosterior.from_dataset(
+            data,
+            self.grid,
+            reward_prior=self.reward_prior,
+            reward_model=self.reward_model,
+            stationary=self.variant == "stationary",
         )
-        posteriors = [
-            ContinuousPosterior.from_dataset(
-                d,
-                self.grid,
-                n_actions=dataset.n_actions,
-                reward_prior=self.reward_prior,
-                reward_model=self.reward_model,
-                stationary=self.variant == "stationary",
-            )
-            for d in datasets
-        ]
-        return target, expert, posteriors, sample_seq
 
-    def _sampler(self, posterior: ContinuousPosterior, b: int, seeds: np.random.SeedSequence):
-        if self.n_samples == 1:
-            return MeanSampler(posterior)
-        child = np.random.SeedSequence(seeds.entropy, spawn_key=(*seeds.spawn_key, b))
-        return ContinuousSampler(posterior, self.n_samples, child)
+    def _draw_sampler(self, posterior: ContinuousPosterior, b: int, seed: np.random.SeedSequence):
+        return ContinuousSampler(posterior, self.n_samples, seed)
 
-    def _policy(self, res: PlanResult, i: int, pair: tuple[float, float]) -> DiscretizedDeferralPolicy:
-        base = super()._policy(res, i, pair)
+    def _policy(self, point: tuple[float, ...], *args: Any, **kwargs: Any) -> DiscretizedDeferralPolicy:
+        extra = {"discretizer": self.grid.to_json(), "dynamics": "normal_gamma"}
+        g = super()._policy(point, *args, params=extra, **kwargs)
         return DiscretizedDeferralPolicy(
             self.grid,
-            base.probabilities,
-            base.decisions,
-            threshold=base.threshold,
-            method=base.method,
-            params={**base.params, "discretizer": self.grid.to_json(), "dynamics": "normal_gamma"},
-            arrays=base.arrays,
+            g.probabilities,
+            g.decisions,
+            threshold=g.threshold,
+            method=g.method,
+            params=g.params,
+            arrays=g.arrays,
         )
-
-    def __repr__(self) -> str:
-        return super().__repr__().replace("SLTD(", "ContinuousSLTD(", 1)

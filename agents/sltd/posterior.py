@@ -25,7 +25,7 @@ for K sampled models. Three samplers share one interface:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -63,8 +63,36 @@ class NormalGammaRewards:
         return self.mu[m]
 
 
+class StepPosterior:
+    """What every posterior shares: sizes, the model of each step and the mean rewards.
+
+    Subclasses are frozen dataclasses with ``rewards``, ``horizon`` and ``stationary``
+    and a parameter array, named by :attr:`_cells`, whose leading axes are (Tm, S, A).
+    """
+
+    _cells: ClassVar[str]
+
+    @property
+    def n_states(self) -> int:
+        """Number of (non-terminal) states S."""
+        return getattr(self, self._cells).shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return getattr(self, self._cells).shape[2]
+
+    def model_step(self, t: int) -> int:
+        """Index of the model that governs step ``t``."""
+        return 0 if self.stationary else t
+
+    def mean_rewards(self, t: int) -> np.ndarray:
+        """Posterior-mean expected rewards ``R_t``, shape (S, A)."""
+        return self.rewards.mean(self.model_step(t))
+
+
 @dataclass(frozen=True)
-class TabularPosterior:
+class TabularPosterior(StepPosterior):
     """Conjugate posterior over a (possibly stationary) sequence of tabular MDPs.
 
     Attributes:
@@ -75,20 +103,11 @@ class TabularPosterior:
         stationary: Whether one model serves every step.
     """
 
+    _cells: ClassVar[str] = "alpha"
     alpha: np.ndarray
     rewards: CategoricalRewards | NormalGammaRewards
     horizon: int
     stationary: bool
-
-    @property
-    def n_states(self) -> int:
-        """Number of (non-terminal) states S."""
-        return self.alpha.shape[1]
-
-    @property
-    def n_actions(self) -> int:
-        """Number of actions A."""
-        return self.alpha.shape[2]
 
     @property
     def n_next(self) -> int:
@@ -100,18 +119,10 @@ class TabularPosterior:
         """Whether an absorbing terminal state is appended."""
         return self.n_next == self.n_states + 1
 
-    def model_step(self, t: int) -> int:
-        """Index of the model that governs step ``t``."""
-        return 0 if self.stationary else t
-
     def mean_transitions(self, t: int) -> np.ndarray:
         """Posterior-mean ``P_t``, shape (S, A, S_next)."""
         a = self.alpha[self.model_step(t)]
         return a / a.sum(axis=-1, keepdims=True)
-
-    def mean_rewards(self, t: int) -> np.ndarray:
-        """Posterior-mean ``R_t``, shape (S, A)."""
-        return self.rewards.mean(self.model_step(t))
 
     @classmethod
     def from_dataset(
@@ -152,26 +163,48 @@ class TabularPosterior:
         counts = np.zeros((Tm, S, A, n_next))
         np.add.at(counts, (m, s, a, s2), 1.0)
         alpha = counts + prior
-
-        r = tr["reward"]
-        values = np.unique(r)
-        if reward_model == "auto":
-            reward_model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
-        if reward_model == "categorical":
-            if len(values) == 0:
-                values = np.zeros(1)
-            rc = np.zeros((Tm, S, A, len(values)))
-            np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
-            pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
-            rewards: CategoricalRewards | NormalGammaRewards = CategoricalRewards(values, rc + pseudo)
-        elif reward_model == "normal_gamma":
-            rewards = normal_gamma_rewards(r, m, s, a, (Tm, S, A))
-        else:
-            raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
+        rewards = reward_posterior(tr["reward"], m, s, a, (Tm, S, A), reward_prior, reward_model)
         return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary)
 
 
-def normal_gamma_rewards(r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple) -> NormalGammaRewards:
+def reward_posterior(
+    r: np.ndarray,
+    m: np.ndarray,
+    s: np.ndarray,
+    a: np.ndarray,
+    shape: tuple[int, int, int],
+    reward_prior: float | None = None,
+    reward_model: str = "auto",
+) -> CategoricalRewards | NormalGammaRewards:
+    """The reward posterior per (model step, state, action) cell, for every posterior.
+
+    Args:
+        r: Logged rewards, shape (N,).
+        m, s, a: Model step, state (or grid cell) and action of each reward, shape (N,).
+        shape: ``(Tm, S, A)``.
+        reward_prior, reward_model: As for :meth:`TabularPosterior.from_dataset`.
+
+    Raises:
+        ValueError: for an unknown ``reward_model``.
+    """
+    values = np.unique(r)
+    if reward_model == "auto":
+        reward_model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
+    if reward_model == "categorical":
+        if len(values) == 0:
+            values = np.zeros(1)
+        rc = np.zeros((*shape, len(values)))
+        np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
+        pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
+        return CategoricalRewards(values, rc + pseudo)
+    if reward_model == "normal_gamma":
+        return normal_gamma_rewards(r, m, s, a, shape)
+    raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
+
+
+def normal_gamma_rewards(
+    r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple[int, int, int]
+) -> NormalGammaRewards:
     """Normal-Gamma update per cell, with an empirical-Bayes prior from the pooled rewards.
 
     Prior: ``mu0`` = pooled mean, ``kappa0 = 1`` (worth one observation), ``alpha0 = 1``

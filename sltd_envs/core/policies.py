@@ -127,6 +127,36 @@ class TabularPolicy:
         return f"TabularPolicy(name={self.name!r}, T={T}, S={S}, A={A})"
 
 
+class DiscretizedPolicy:
+    """A tabular policy over the cells of a discretizer, acting on continuous observations.
+
+    It maps each observation to a cell with ``discretizer`` (any callable ``obs -> cell``,
+    e.g. a :class:`~sltd_envs.core.discretize.BoxGrid`) and has no ``.table`` (its states
+    are not the env's observations); the tabular policy is ``.tabular``.
+
+    Args:
+        tabular: The policy over cells.
+        discretizer: Maps one observation to a cell.
+    """
+
+    def __init__(self, tabular: TabularPolicy, discretizer: Any) -> None:
+        self.tabular = tabular
+        self.discretizer = discretizer
+        self.name = tabular.name
+        self.n_actions = tabular.n_actions
+
+    def action_probs(self, obs: Any, t: int) -> np.ndarray:
+        """Probabilities (A,) of the observation's cell at step ``t``."""
+        return self.tabular.action_probs(self.discretizer(np.asarray(obs)), t)
+
+    def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
+        """Draw one action with the caller's generator."""
+        return self.tabular.sample(self.discretizer(np.asarray(obs)), t, rng)
+
+    def __repr__(self) -> str:
+        return f"DiscretizedPolicy({self.tabular!r})"
+
+
 def policy_table(policy: Any, name: str) -> np.ndarray:
     """The (T, S, A) table of a tabular policy object (or of an array), validated."""
     table = getattr(policy, "table", policy)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sltd_envs.core.discretize import BoxGrid
 from sltd_envs.hiv.drugs import LOCI, efficacy_table, regimen_toxicity
 from sltd_envs.hiv.model import UNHEALTHY_STATE, Adams2004
 from sltd_envs.hiv.resistance import DEFAULT_FITNESS_COST, DEFAULT_MUTATION_RATE
@@ -126,17 +127,22 @@ def get_case(case: str | Case) -> Case:
     return CASES[case]
 
 
+#: Inner bin edges of the HIV grid: log10 viral load [log10 copies/mL] and CD4 [cells/µL].
+LOG10_VL_EDGES = (1.85, 2.30, 3.00, 3.50, 4.00, 4.50, 5.00, 5.50, 6.00)
+CD4_EDGES = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 750.0, 900.0, 1100.0)
+
+
 @dataclass(frozen=True)
-class GridDiscretizer:
-    """Maps HIV observations to a grid of log10 viral load × CD4 count cells.
+class GridDiscretizer(BoxGrid):
+    """The :class:`~sltd_envs.core.discretize.BoxGrid` of log10 viral load × CD4 count cells.
 
     ``state = vl_bin * len(cd4 bins) + cd4_bin`` with the bins defined by the inner edges
-    (a value equal to an edge goes to the upper bin). The default 10 × 10 grid has 100
-    states; viral-load bin 0 is "suppressed" (below 1.85 log10 ≈ 70 copies/mL, so the
-    assay floor 1.699 = log10 50 sits well inside it rather than 0.001 below an edge,
-    which matters to models that spread a Normal next-state distribution over the
-    grid, :mod:`agents.sltd.continuous`), bins 0–2 are "not failing" (< 1000 copies/mL).
-    :attr:`edges` and :attr:`features` describe the grid to such models.
+    (a value equal to an edge goes to the upper bin), read from observation columns 0 (log10
+    viral load) and 1 (CD4). The default 10 × 10 grid has 100 states; viral-load bin 0 is
+    "suppressed" (below 1.85 log10 ≈ 70 copies/mL, so the assay floor 1.699 = log10 50 sits
+    well inside it rather than 0.001 below an edge, which matters to models that spread a
+    Normal next-state distribution over the grid, :mod:`agents.sltd.continuous`), bins 0–2
+    are "not failing" (< 1000 copies/mL).
 
     Example:
         >>> import numpy as np
@@ -147,52 +153,19 @@ class GridDiscretizer:
         [61, 90]
     """
 
-    log10_vl_edges: tuple[float, ...] = (1.85, 2.30, 3.00, 3.50, 4.00, 4.50, 5.00, 5.50, 6.00)
-    cd4_edges: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 750.0, 900.0, 1100.0)
-
-    @property
-    def edges(self) -> tuple[tuple[float, ...], ...]:
-        """Inner bin edges per gridded feature: (log10 viral load, CD4)."""
-        return (self.log10_vl_edges, self.cd4_edges)
-
-    @property
-    def features(self) -> tuple[int, ...]:
-        """Observation columns the grid reads: 0 = log10 viral load, 1 = CD4."""
-        return (0, 1)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """(viral-load bins, CD4 bins)."""
-        return len(self.log10_vl_edges) + 1, len(self.cd4_edges) + 1
-
-    @property
-    def n_states(self) -> int:
-        """Number of grid cells."""
-        return self.shape[0] * self.shape[1]
-
-    def transform(self, obs: np.ndarray) -> np.ndarray:
-        """Grid cells of a batch of observations, shape (N, ≥2) -> (N,) int64."""
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[1] < 2:
-            raise ValueError(f"observations must have shape (N, >=2), got {obs.shape}")
-        vl = np.searchsorted(np.asarray(self.log10_vl_edges), obs[:, 0], side="right")
-        cd4 = np.searchsorted(np.asarray(self.cd4_edges), obs[:, 1], side="right")
-        return (vl * self.shape[1] + cd4).astype(np.int64)
-
-    def __call__(self, obs: np.ndarray) -> int:
-        """Grid cell of one observation (log10 viral load, CD4 cells/µL, ...)."""
-        return int(self.transform(np.asarray(obs, dtype=np.float64).reshape(1, -1))[0])
+    edges: tuple[tuple[float, ...], ...] = (LOG10_VL_EDGES, CD4_EDGES)
+    features: tuple[int, ...] | None = (0, 1)
 
     def failing(self) -> np.ndarray:
         """Boolean mask (n_states,) of cells with viral load >= 1000 copies/mL."""
         vl_bin = np.arange(self.n_states) // self.shape[1]
-        lo = np.concatenate([[-np.inf], self.log10_vl_edges])[vl_bin]
+        lo = np.concatenate([[-np.inf], self.edges[0]])[vl_bin]
         return lo >= np.log10(FAILURE_VL) - 1e-12
 
     def cd4_low(self, threshold: float = 200.0) -> np.ndarray:
         """Boolean mask (n_states,) of cells whose CD4 bin lies below ``threshold`` cells/µL."""
         cd4_bin = np.arange(self.n_states) % self.shape[1]
-        hi = np.concatenate([self.cd4_edges, [np.inf]])[cd4_bin]
+        hi = np.concatenate([self.edges[1], [np.inf]])[cd4_bin]
         return hi <= threshold
 
 

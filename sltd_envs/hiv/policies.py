@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from sltd_envs.core.io import load_npz
-from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.policies import DiscretizedPolicy, TabularPolicy  # noqa: F401 (DiscretizedPolicy: re-exported)
 from sltd_envs.hiv.cases import HORIZON, GridDiscretizer
 
 N_ACTIONS = 25
@@ -95,36 +95,6 @@ def tabular_policies(case: str) -> tuple[TabularPolicy, TabularPolicy]:
     else:
         raise ValueError(f"unknown case {case!r}; expected one of ['I', 'II']")
     return target, expert
-
-
-class DiscretizedPolicy:
-    """A tabular policy over grid cells, acting on continuous Box observations.
-
-    It discretizes each observation with its :class:`GridDiscretizer` and has no
-    ``.table`` (its states are not the env's observations); the tabular policy is
-    ``.tabular``.
-
-    Args:
-        tabular: The policy over grid cells.
-        discretizer: Maps an observation to a cell.
-    """
-
-    def __init__(self, tabular: TabularPolicy, discretizer: GridDiscretizer) -> None:
-        self.tabular = tabular
-        self.discretizer = discretizer
-        self.name = tabular.name
-        self.n_actions = tabular.n_actions
-
-    def action_probs(self, obs: Any, t: int) -> np.ndarray:
-        """Probabilities (25,) of the observation's grid cell at step ``t``."""
-        return self.tabular.action_probs(self.discretizer(np.asarray(obs)), t)
-
-    def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
-        """Draw one action with the caller's generator."""
-        return self.tabular.sample(self.discretizer(np.asarray(obs)), t, rng)
-
-    def __repr__(self) -> str:
-        return f"DiscretizedPolicy({self.tabular!r})"
 
 
 def q_learning_table(
