@@ -10,7 +10,7 @@ make the per-step counts that model-based agents need a single vectorized pass.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,9 @@ from sltd_envs.core.io import load_npz, save_npz
 #: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
 DATASET_FORMAT_VERSION = 1
 _KIND = "sltd.EpisodeDataset"
+#: The per-step arrays of an episode (the :class:`Episode` fields), then the dataset's episode lengths.
+_STEP_ARRAYS = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations")
+_ARRAYS = (*_STEP_ARRAYS, "episode_lengths")
 
 
 def space_to_json(space: spaces.Space) -> dict[str, Any]:
@@ -197,13 +200,7 @@ class EpisodeDataset:
         i %= self.n_episodes
         step_start, obs_start = self._offsets()
         s0, o0, L = step_start[i], obs_start[i], self.episode_lengths[i]
-        views = [
-            self.observations[o0 : o0 + L + 1],
-            *(
-                getattr(self, n)[s0 : s0 + L]
-                for n in ("actions", "rewards", "timesteps", "terminations", "truncations")
-            ),
-        ]
+        views = [self.observations[o0 : o0 + L + 1], *(getattr(self, n)[s0 : s0 + L] for n in _STEP_ARRAYS[1:])]
         for v in views:
             v.flags.writeable = False
         return Episode(*views)
@@ -260,21 +257,68 @@ class EpisodeDataset:
         """Resample whole episodes with replacement (same number of episodes)."""
         return self.select(rng.integers(0, self.n_episodes, size=self.n_episodes))
 
+    # --- builders ---------------------------------------------------------------
+    @classmethod
+    def from_episodes(
+        cls,
+        episodes: Iterable[Episode | Mapping[str, Any]],
+        *,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        horizon: int,
+        metadata: dict[str, Any] | None = None,
+    ) -> EpisodeDataset:
+        """A dataset of whole episodes, each an :class:`Episode` or a mapping of its fields.
+
+        Args:
+            episodes: Per-episode arrays (or lists): ``observations`` (L + 1 rows),
+                ``actions``, ``rewards``, ``timesteps``, ``terminations``, ``truncations``.
+            observation_space, action_space, horizon, metadata: As the dataset's attributes.
+
+        Raises:
+            ValueError: for no episodes, or arrays the dataset's checks reject.
+        """
+        eps = [e if isinstance(e, Episode) else Episode(*(np.asarray(e[n]) for n in _STEP_ARRAYS)) for e in episodes]
+        if not eps:
+            raise ValueError("a dataset needs at least one episode")
+        return cls(
+            **{k: np.concatenate([getattr(ep, k) for ep in eps]) for k in _STEP_ARRAYS},
+            episode_lengths=np.array([len(ep) for ep in eps]),
+            observation_space=observation_space,
+            action_space=action_space,
+            horizon=horizon,
+            metadata=dict(metadata or {}),
+        )
+
+    @classmethod
+    def concatenate(cls, parts: Iterable[EpisodeDataset], metadata: dict[str, Any] | None = None) -> EpisodeDataset:
+        """The episodes of several datasets, in order, as one dataset.
+
+        Raises:
+            ValueError: for no parts, or parts whose spaces or horizons differ.
+        """
+        parts = list(parts)
+        if not parts:
+            raise ValueError("concatenate needs at least one dataset")
+        first = parts[0]
+        if any(p.horizon != first.horizon or not p._same_spaces(first) for p in parts[1:]):
+            raise ValueError("datasets to concatenate must share their spaces and horizon")
+        return cls(
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in _ARRAYS},
+            observation_space=first.observation_space,
+            action_space=first.action_space,
+            horizon=first.horizon,
+            metadata=dict(metadata or {}),
+        )
+
+    def _same_spaces(self, other: EpisodeDataset) -> bool:
+        spaces_of = ("observation_space", "action_space")
+        return all(space_to_json(getattr(self, k)) == space_to_json(getattr(other, k)) for k in spaces_of)
+
     # --- files -----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write the dataset as ``.npz`` with JSON metadata (no pickle); return the path."""
-        arrays = {
-            name: getattr(self, name)
-            for name in (
-                "observations",
-                "actions",
-                "rewards",
-                "timesteps",
-                "terminations",
-                "truncations",
-                "episode_lengths",
-            )
-        }
+        arrays = {name: getattr(self, name) for name in _ARRAYS}
         meta = {
             "observation_space": space_to_json(self.observation_space),
             "action_space": space_to_json(self.action_space),
@@ -292,8 +336,7 @@ class EpisodeDataset:
                 NaN values, out-of-range states or actions, or ragged episodes.
         """
         arrays, meta = load_npz(path, kind=_KIND, version=DATASET_FORMAT_VERSION)
-        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
-        missing = [n for n in names if n not in arrays]
+        missing = [n for n in _ARRAYS if n not in arrays]
         if missing:
             raise ValueError(f"{path} is corrupt: missing arrays {missing}")
         try:
@@ -303,7 +346,7 @@ class EpisodeDataset:
         except (KeyError, TypeError) as err:
             raise ValueError(f"{path} is corrupt: bad metadata ({err})") from err
         return cls(
-            **{n: arrays[n] for n in names},
+            **{n: arrays[n] for n in _ARRAYS},
             observation_space=obs_space,
             action_space=act_space,
             horizon=horizon,
@@ -313,11 +356,9 @@ class EpisodeDataset:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, EpisodeDataset):
             return NotImplemented
-        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
         return (
-            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in names)
-            and space_to_json(self.observation_space) == space_to_json(other.observation_space)
-            and space_to_json(self.action_space) == space_to_json(other.action_space)
+            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in _ARRAYS)
+            and self._same_spaces(other)
             and self.horizon == other.horizon
         )
 
@@ -439,11 +480,11 @@ def collect(
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     n_actions, start = int(env.action_space.n), int(env.action_space.start)
-    obs_rows, acts, rews, ts, terms, truncs, lengths = [], [], [], [], [], [], []
+    episodes = []
     for ep in range(n_episodes):
         obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
         t = int(info.get("t", 0))
-        obs_rows.append(obs)
+        obs_rows, acts, rews, ts, terms, truncs = [obs], [], [], [], [], []
         length = 0
         while True:
             a = start + _sample_action(policy, obs, t, rng, n_actions)
@@ -459,16 +500,10 @@ def collect(
             obs_rows.append(obs)
             if terminated or truncated:
                 break
-        lengths.append(length)
+        episodes.append(dict(zip(_STEP_ARRAYS, (obs_rows, acts, rews, ts, terms, truncs), strict=True)))
     spec_id = env.spec.id if env.spec is not None else None
-    return EpisodeDataset(
-        observations=np.asarray(obs_rows),
-        actions=np.asarray(acts),
-        rewards=np.asarray(rews),
-        timesteps=np.asarray(ts),
-        terminations=np.asarray(terms),
-        truncations=np.asarray(truncs),
-        episode_lengths=np.asarray(lengths),
+    return EpisodeDataset.from_episodes(
+        episodes,
         observation_space=env.observation_space,
         action_space=env.action_space,
         horizon=horizon if horizon is not None else cap,
@@ -517,7 +552,7 @@ def _collect_vector(
             obs, info = envs.reset(seed=int(env_seq.generate_state(1)[0]) if first else None)
             first = False
             t = np.asarray(info.get("t", np.zeros(n_envs, dtype=np.int64)), dtype=np.int64)
-            batch = [{"obs": [obs[i]], "act": [], "rew": [], "t": [], "term": [], "trunc": []} for i in range(k)]
+            batch = [{"observations": [obs[i]], **{n: [] for n in _STEP_ARRAYS[1:]}} for i in range(k)]
             active = np.zeros(n_envs, dtype=bool)
             active[:k] = True
             steps = 0
@@ -530,25 +565,19 @@ def _collect_vector(
                 truncated = np.asarray(truncated) | ((steps >= cap) & ~np.asarray(terminated))
                 for i in np.flatnonzero(active):
                     ep = batch[i]
-                    ep["obs"].append(obs[i])
-                    ep["act"].append(start + int(a[i]))
-                    ep["rew"].append(float(r[i]))
-                    ep["t"].append(int(t[i]))
-                    ep["term"].append(bool(terminated[i]))
-                    ep["trunc"].append(bool(truncated[i]))
+                    ep["observations"].append(obs[i])
+                    ep["actions"].append(start + int(a[i]))
+                    ep["rewards"].append(float(r[i]))
+                    ep["timesteps"].append(int(t[i]))
+                    ep["terminations"].append(bool(terminated[i]))
+                    ep["truncations"].append(bool(truncated[i]))
                 t = np.asarray(info["t"], dtype=np.int64) if "t" in info else t + 1
                 active &= ~(np.asarray(terminated) | truncated)
             episodes.extend(batch)
     finally:
         envs.close()
-    return EpisodeDataset(
-        observations=np.concatenate([np.asarray(ep["obs"]) for ep in episodes]),
-        actions=np.concatenate([ep["act"] for ep in episodes]),
-        rewards=np.concatenate([ep["rew"] for ep in episodes]),
-        timesteps=np.concatenate([ep["t"] for ep in episodes]),
-        terminations=np.concatenate([ep["term"] for ep in episodes]),
-        truncations=np.concatenate([ep["trunc"] for ep in episodes]),
-        episode_lengths=np.array([len(ep["act"]) for ep in episodes]),
+    return EpisodeDataset.from_episodes(
+        episodes,
         observation_space=env.observation_space,
         action_space=env.action_space,
         horizon=horizon if horizon is not None else cap,

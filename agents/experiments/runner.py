@@ -209,13 +209,7 @@ def screening_model(name: str, n_episodes: int = 1000) -> tuple[np.ndarray, np.n
         parts = [
             collect(env, pol, n_episodes, seed=987_654 + i) for i, pol in enumerate((u.target_policy, u.expert_policy))
         ]
-        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
-        both = EpisodeDataset(
-            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in names},
-            observation_space=parts[0].observation_space,
-            action_space=parts[0].action_space,
-            horizon=parts[0].horizon,
-        )
+        both = EpisodeDataset.concatenate(parts)
         if both.terminations.any():
             raise ValueError(f"{name}: MLE screening needs episodes that run to the horizon")
         tiny = 1e-9  # a vanishing prior: the posterior mean is the MLE where there is data

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.data import EpisodeDataset
+from agents.data import Episode, EpisodeDataset
 
 
 def _minari():
@@ -88,7 +88,7 @@ def from_minari(source: Any, *, horizon: int | None = None) -> EpisodeDataset:
     """
     minari, _ = _minari()
     ds = minari.load_dataset(source) if isinstance(source, str) else source
-    obs, acts, rews, ts, terms, truncs, lengths = [], [], [], [], [], [], []
+    episodes = []
     max_t = 0
     for ep in ds.iterate_episodes():
         L = len(ep.rewards)
@@ -98,28 +98,25 @@ def from_minari(source: Any, *, horizon: int | None = None) -> EpisodeDataset:
         t_info = ep.infos.get("t") if isinstance(ep.infos, dict) else None
         t = np.asarray(t_info)[:L] if t_info is not None else np.arange(L)
         max_t = max(max_t, int(t.max()) + 1)
-        obs.append(o)
-        acts.append(np.asarray(ep.actions))
-        rews.append(np.asarray(ep.rewards, dtype=np.float64))
-        ts.append(t)
-        terms.append(np.asarray(ep.terminations, dtype=bool))
-        truncs.append(np.asarray(ep.truncations, dtype=bool))
-        lengths.append(L)
-    if not lengths:
+        episodes.append(
+            Episode(
+                o,
+                np.asarray(ep.actions),
+                np.asarray(ep.rewards, dtype=np.float64),
+                t,
+                np.asarray(ep.terminations, dtype=bool),
+                np.asarray(ep.truncations, dtype=bool),
+            )
+        )
+    if not episodes:
         raise ValueError("the Minari dataset has no episodes")
     meta = {
         "env_id": getattr(ds.spec, "env_spec", None) and ds.spec.env_spec.id,
         "source": "minari",
         "dataset_id": ds.spec.dataset_id,
     }
-    return EpisodeDataset(
-        observations=np.concatenate(obs),
-        actions=np.concatenate(acts),
-        rewards=np.concatenate(rews),
-        timesteps=np.concatenate(ts),
-        terminations=np.concatenate(terms),
-        truncations=np.concatenate(truncs),
-        episode_lengths=np.asarray(lengths),
+    return EpisodeDataset.from_episodes(
+        episodes,
         observation_space=ds.observation_space,
         action_space=ds.action_space,
         horizon=horizon if horizon is not None else max_t,
