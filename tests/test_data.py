@@ -257,3 +257,25 @@ def test_vector_collect_matches_behaviour_returns():
     assert abs(ra.mean() - rb.mean()) < 4 * se
     with pytest.raises(ValueError, match="vector_entry_point"):
         collect(ContinuousToy(), Uniform(3), 2, seed=0, vectorized=True)
+
+
+def test_from_episodes_and_concatenate_round_trip(synthetic_data):
+    d = synthetic_data
+    kw = {"observation_space": d.observation_space, "action_space": d.action_space, "horizon": d.horizon}
+    assert EpisodeDataset.from_episodes(list(d), **kw) == d  # Episode objects
+    as_dicts = [{k: getattr(ep, k).tolist() for k in ep.__dataclass_fields__} for ep in d]  # mappings of lists
+    back = EpisodeDataset.from_episodes(as_dicts, **kw, metadata={"source": "test"})
+    assert back == d and back.metadata == {"source": "test"}
+    parts = [d.select(np.arange(0, 7)), d.select(np.arange(7, 8)), d.select(np.arange(8, d.n_episodes))]
+    assert EpisodeDataset.concatenate(parts) == d
+    assert EpisodeDataset.concatenate([d]) == d
+    ragged = collect(ContinuousToy(), Uniform(3), n_episodes=9, seed=2)
+    assert EpisodeDataset.concatenate([ragged.select(np.arange(4)), ragged.select(np.arange(4, 9))]) == ragged
+    spaces_of = {"observation_space": ragged.observation_space, "action_space": ragged.action_space}
+    assert EpisodeDataset.from_episodes(ragged, **spaces_of, horizon=ragged.horizon) == ragged
+    with pytest.raises(ValueError, match="at least one episode"):
+        EpisodeDataset.from_episodes([], **kw)
+    with pytest.raises(ValueError, match="at least one dataset"):
+        EpisodeDataset.concatenate([])
+    with pytest.raises(ValueError, match="share their spaces and horizon"):
+        EpisodeDataset.concatenate([d, ragged])

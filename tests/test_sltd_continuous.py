@@ -206,3 +206,48 @@ def test_bad_input_raises_clear_errors(tmp_path):
     plain = DeferralPolicy(np.zeros((T, 6))).save(tmp_path / "plain")
     with pytest.raises(ValueError, match="no discretizer"):
         DiscretizedDeferralPolicy.load(plain)
+
+
+def test_grid_discretizer_is_the_old_hiv_grid():
+    """GridDiscretizer is a BoxGrid now; its cells, masks and edges are those of the former class."""
+    from sltd_envs.core.discretize import BoxGrid as CoreBoxGrid
+    from sltd_envs.core.policies import DiscretizedPolicy
+    from sltd_envs.hiv import policies as hiv_policies
+
+    vl_edges = (1.85, 2.30, 3.00, 3.50, 4.00, 4.50, 5.00, 5.50, 6.00)
+    cd4_edges = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 750.0, 900.0, 1100.0)
+
+    def old_transform(obs):  # the former GridDiscretizer.transform, verbatim
+        obs = np.asarray(obs, dtype=np.float64)
+        vl = np.searchsorted(np.asarray(vl_edges), obs[:, 0], side="right")
+        cd4 = np.searchsorted(np.asarray(cd4_edges), obs[:, 1], side="right")
+        return (vl * 10 + cd4).astype(np.int64)
+
+    d = GridDiscretizer()
+    assert BoxGrid is CoreBoxGrid and isinstance(d, BoxGrid) and d.edges == (vl_edges, cd4_edges)
+    assert d.features == (0, 1) and d.shape == (10, 10) and d.n_states == 100
+    rng = np.random.default_rng(11)
+    obs = np.column_stack([rng.uniform(0, 7, 5000), rng.uniform(0, 2000, 5000), rng.normal(size=(5000, 2))])
+    obs[:9, 0], obs[9:18, 1] = vl_edges, cd4_edges  # values on an edge go to the upper bin
+    for x in (obs, obs.astype(np.float32)):
+        np.testing.assert_array_equal(d.transform(x), old_transform(x))
+        assert [d(o) for o in x[:50]] == old_transform(x[:50]).tolist()
+    vl_bin, cd4_bin = np.divmod(np.arange(100), 10)
+    np.testing.assert_array_equal(d.failing(), vl_bin >= 3)  # >= 1000 copies/mL
+    np.testing.assert_array_equal(d.cd4_low(), cd4_bin <= 1)
+    # Files hold a plain BoxGrid, so fitted policies compare equal after a round trip.
+    assert type(as_box_grid(d)) is BoxGrid and as_box_grid(d) == BoxGrid((vl_edges, cd4_edges), (0, 1))
+    assert hiv_policies.DiscretizedPolicy is DiscretizedPolicy
+
+
+def test_discretized_policy_file_is_read_once(tmp_path, monkeypatch):
+    import agents.deferral
+
+    g = DiscretizedDeferralPolicy(GRID, np.linspace(0, 1, T * 6).reshape(T, 6), method="m", params={"cost": 0.1})
+    path = g.save(tmp_path / "g")
+    reads = []
+    real = agents.deferral.load_npz
+    monkeypatch.setattr(agents.deferral, "load_npz", lambda *a, **k: reads.append(a) or real(*a, **k))
+    back = DiscretizedDeferralPolicy.load(path)
+    assert back == g and back.grid == GRID and len(reads) == 1
+    assert type(DeferralPolicy.load(path)) is DeferralPolicy

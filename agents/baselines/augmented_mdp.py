@@ -170,7 +170,7 @@ class AugmentedMDP(DeferralAgent):
         T = dataset.horizon
         P = np.stack([post.mean_transitions(t) for t in range(T)])
         R = np.stack([post.mean_rewards(t) for t in range(T)])
-        res = plan_augmented(P, R, target, expert, [c for c, in points])
+        res = plan_augmented(P, R, target, expert, [c for (c,) in points])
         out = {}
         for i, (c,) in enumerate(points):
             d = res["decisions"][i]
