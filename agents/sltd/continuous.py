@@ -60,10 +60,12 @@ from agents.deferral import DeferralPolicy
 from agents.sltd.agent import SLTD
 from agents.sltd.posterior import (
     CategoricalRewards,
+    NormalGammaPrior,
     NormalGammaRewards,
     NumpySampler,
     StepPosterior,
     contract_mixtures,
+    normal_gamma_update,
     reward_posterior,
 )
 from sltd_envs.core.discretize import BoxGrid, as_box_grid
@@ -75,52 +77,6 @@ CHUNK = 16
 
 
 # --- posterior -----------------------------------------------------------------------
-@dataclass(frozen=True)
-class NormalGammaPrior:
-    """One Normal-Gamma prior per feature, shared by every (t, s, a)."""
-
-    mu0: np.ndarray  #: (F,)
-    kappa0: float
-    alpha0: float
-    beta0: np.ndarray  #: (F,)
-
-    @classmethod
-    def empirical(cls, x: np.ndarray) -> NormalGammaPrior:
-        """Empirical-Bayes prior from the pooled next-state features ``x`` (N, F) (see module doc)."""
-        x = np.asarray(x, dtype=np.float64)
-        mu0 = x.mean(axis=0) if len(x) else np.zeros(x.shape[1])
-        var = x.var(axis=0) if len(x) > 1 else np.ones(x.shape[1])
-        return cls(mu0=mu0, kappa0=1.0, alpha0=1.0, beta0=np.maximum(var, 1e-12))
-
-
-def normal_gamma_update(
-    x: np.ndarray, group: np.ndarray, n_groups: int, prior: NormalGammaPrior
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Conjugate Normal-Gamma posterior of each group's features.
-
-    Args:
-        x: Observations, shape (N, F).
-        group: Group index of each observation in ``[0, n_groups)``, shape (N,).
-        n_groups: Number of groups G.
-        prior: The shared prior.
-
-    Returns:
-        ``(mu, kappa, alpha, beta)``, each of shape (G, F) (kappa and alpha broadcast).
-    """
-    x = np.asarray(x, dtype=np.float64)
-    F = x.shape[1]
-    n = np.bincount(group, minlength=n_groups).astype(np.float64)[:, None]
-    tot = np.stack([np.bincount(group, weights=x[:, f], minlength=n_groups) for f in range(F)], axis=1)
-    mean = np.divide(tot, n, out=np.broadcast_to(prior.mu0, tot.shape).copy(), where=n > 0)
-    dev = x - mean[group]
-    m2 = np.stack([np.bincount(group, weights=dev[:, f] ** 2, minlength=n_groups) for f in range(F)], axis=1)
-    kappa = prior.kappa0 + n
-    mu = (prior.kappa0 * prior.mu0 + n * mean) / kappa
-    alpha = prior.alpha0 + n / 2.0
-    beta = prior.beta0 + 0.5 * m2 + prior.kappa0 * n * (mean - prior.mu0) ** 2 / (2.0 * kappa)
-    return mu, np.broadcast_to(kappa, mu.shape).copy(), np.broadcast_to(alpha, mu.shape).copy(), beta
-
-
 @dataclass(frozen=True)
 class ContinuousPosterior(StepPosterior):
     """Normal-Gamma dynamics per (t, cell, action, feature) and tabular rewards per (t, cell, action).

@@ -202,30 +202,68 @@ def reward_posterior(
     raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
 
 
+@dataclass(frozen=True)
+class NormalGammaPrior:
+    """One Normal-Gamma prior per feature, shared by every (t, s, a)."""
+
+    mu0: np.ndarray  #: (F,)
+    kappa0: float
+    alpha0: float
+    beta0: np.ndarray  #: (F,)
+
+    @classmethod
+    def empirical(cls, x: np.ndarray) -> NormalGammaPrior:
+        """Empirical-Bayes prior from pooled observations ``x`` (N, F): see :func:`normal_gamma_rewards`."""
+        x = np.asarray(x, dtype=np.float64)
+        mu0 = x.mean(axis=0) if len(x) else np.zeros(x.shape[1])
+        var = x.var(axis=0) if len(x) > 1 else np.ones(x.shape[1])
+        return cls(mu0=mu0, kappa0=1.0, alpha0=1.0, beta0=np.maximum(var, 1e-12))
+
+
+def normal_gamma_update(
+    x: np.ndarray, group: np.ndarray, n_groups: int, prior: NormalGammaPrior
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Conjugate Normal-Gamma posterior of each group's features (rewards, continuous dynamics).
+
+    The closed form is in :mod:`agents.sltd.continuous`; the sum of squared deviations is
+    computed in two passes (about the group means), which keeps it exact for data far from 0.
+
+    Args:
+        x: Observations, shape (N, F).
+        group: Group index of each observation in ``[0, n_groups)``, shape (N,).
+        n_groups: Number of groups G.
+        prior: The shared prior.
+
+    Returns:
+        ``(mu, kappa, alpha, beta)``, each of shape (G, F) (kappa and alpha broadcast).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    F = x.shape[1]
+    n = np.bincount(group, minlength=n_groups).astype(np.float64)[:, None]
+    tot = np.stack([np.bincount(group, weights=x[:, f], minlength=n_groups) for f in range(F)], axis=1)
+    mean = np.divide(tot, n, out=np.broadcast_to(prior.mu0, tot.shape).copy(), where=n > 0)
+    dev = x - mean[group]
+    m2 = np.stack([np.bincount(group, weights=dev[:, f] ** 2, minlength=n_groups) for f in range(F)], axis=1)
+    kappa = prior.kappa0 + n
+    mu = (prior.kappa0 * prior.mu0 + n * mean) / kappa
+    alpha = prior.alpha0 + n / 2.0
+    beta = prior.beta0 + 0.5 * m2 + prior.kappa0 * n * (mean - prior.mu0) ** 2 / (2.0 * kappa)
+    return mu, np.broadcast_to(kappa, mu.shape).copy(), np.broadcast_to(alpha, mu.shape).copy(), beta
+
+
 def normal_gamma_rewards(
     r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple[int, int, int]
 ) -> NormalGammaRewards:
-    """Normal-Gamma update per cell, with an empirical-Bayes prior from the pooled rewards.
+    """:func:`normal_gamma_update` of the rewards per cell, with an empirical-Bayes prior.
 
     Prior: ``mu0`` = pooled mean, ``kappa0 = 1`` (worth one observation), ``alpha0 = 1``
     and ``beta0`` = pooled variance, so the prior's scale matches the data's and an
     unvisited cell's expected reward is as uncertain as one observation.
     """
-    mu0 = float(r.mean()) if r.size else 0.0
-    var0 = float(r.var()) if r.size > 1 else 1.0
-    beta0 = max(var0, 1e-12)
-    n = np.zeros(shape)
-    tot = np.zeros(shape)
-    sq = np.zeros(shape)
-    np.add.at(n, (m, s, a), 1.0)
-    np.add.at(tot, (m, s, a), r)
-    np.add.at(sq, (m, s, a), r * r)
-    mean = np.divide(tot, n, out=np.full(shape, mu0), where=n > 0)
-    m2 = np.maximum(sq - n * mean * mean, 0.0)  # sum of squared deviations
-    kappa = 1.0 + n
-    mu = (mu0 + n * mean) / kappa
-    shape_ = 1.0 + n / 2
-    rate = beta0 + 0.5 * m2 + n * (mean - mu0) ** 2 / (2 * kappa)
+    x = np.asarray(r, dtype=np.float64)[:, None]
+    group = np.ravel_multi_index((m, s, a), shape)
+    post = normal_gamma_update(x, group, int(np.prod(shape)), NormalGammaPrior.empirical(x))
+    mu, kappa, shape_, rate = (v.reshape(shape) for v in post)
     return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
 
 
