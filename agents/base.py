@@ -17,21 +17,19 @@ GridPoint = tuple[float, ...]
 class DeferralAgent(ABC):
     """Base class of the deferral agents: ``fit``, ``fit_grid``, ``name`` and ``repr``.
 
-    An agent learns a :class:`~agents.DeferralPolicy` from batch data, a target policy and
-    an expert policy. Its *grid parameters* (:attr:`grid_params`, e.g. ``("cost",
-    "threshold")``) are the hyper-parameters that :meth:`fit_grid` sweeps in one call,
-    sharing the work that does not depend on them (posterior draws, models, losses). Each
-    is also an attribute of the instance: the agent's own grid point, which :meth:`fit` fits.
+    An agent learns a :class:`~agents.DeferralPolicy` from batch data, a target and an
+    expert policy. Its *grid parameters* (:attr:`grid_params`) are the hyper-parameters
+    that :meth:`fit_grid` sweeps in one call, sharing the work that does not depend on
+    them; each is also an attribute, the instance's own grid point, which :meth:`fit` fits.
 
     **The one form of** :meth:`fit_grid` **for new code** names the grid parameters, e.g.
-    ``SLTD().fit_grid(data, target, expert, cost=[0.0, 0.1], threshold=[0.5])``. It returns
-    ``{point: DeferralPolicy}``, ``point`` a tuple in :attr:`grid_params` order (``(c, tau)``,
-    ``(c, alpha)``, ``(c,)``), over the row-major Cartesian product of the lists, in that
-    order. An omitted grid parameter takes the instance's own value; a keyword the agent
-    does not have raises a TypeError naming it. (Older positional forms, documented by each
-    agent, keep working.)
+    ``SLTD().fit_grid(data, target, expert, cost=[0.0, 0.1], threshold=[0.5])``, and returns
+    ``{point: DeferralPolicy}`` with ``point`` a tuple in :attr:`grid_params` order (``(c, tau)``,
+    ``(c, alpha)``, ``(c,)``) over the row-major Cartesian product of the lists. An omitted
+    grid parameter takes the instance's own value; a keyword the agent does not have raises
+    a TypeError naming it. (Older positional forms, documented by each agent, keep working.)
 
-    Subclasses implement :meth:`fit_grid` and :meth:`_params` and set :attr:`name`.
+    Subclasses implement :meth:`fit_grid` and :meth:`_params` and may set :attr:`name`.
     """
 
     #: The grid parameters of :meth:`fit_grid`, in key order; each is an attribute of the instance.
@@ -43,9 +41,7 @@ class DeferralAgent(ABC):
         return type(self).__name__
 
     def fit(self, dataset: Any, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Learn the deferral policy at the instance's own grid point.
-
-        It is the :meth:`fit_grid` entry of that point, bit for bit.
+        """Learn the deferral policy at the instance's own grid point: its :meth:`fit_grid` entry.
 
         Args:
             dataset: The batch data (an :class:`~agents.EpisodeDataset`).
@@ -69,11 +65,7 @@ class DeferralAgent(ABC):
         """The JSON-ready hyper-parameters, grid parameters included, as the constructor names them."""
 
     def _grid(self, **values: Iterable[Any] | None) -> list[GridPoint]:
-        """The grid points of :meth:`fit_grid`: the row-major product over :attr:`grid_params`.
-
-        Each value goes through :meth:`_check_grid`; a parameter given as ``None`` (omitted)
-        takes the instance's own value.
-        """
+        """The row-major product of the checked values over :attr:`grid_params`; ``None`` is the own value."""
         lists = [
             [getattr(self, p)] if values.get(p) is None else [self._check_grid(p, v) for v in values[p]]
             for p in self.grid_params
@@ -90,14 +82,13 @@ class DeferralAgent(ABC):
             raise TypeError(f"{type(self).__name__}.fit_grid takes the costs positionally or as cost=, not both")
         return self._grid(cost=cost if costs is None else costs)
 
-    def _policy(self, point: GridPoint, *args: Any, **kwargs: Any) -> DeferralPolicy:
-        """A :class:`~agents.DeferralPolicy` of this agent at grid point ``point``.
+    def _policy(self, point: GridPoint, *args: Any, policy: type = DeferralPolicy, **kwargs: Any) -> DeferralPolicy:
+        """A ``policy`` (DeferralPolicy) with ``method`` :attr:`name`, ``params`` :meth:`_params` at ``point``.
 
-        ``method`` is :attr:`name` and ``params`` are :meth:`_params` at ``point``, updated
-        with ``kwargs["params"]`` if given; other arguments go to DeferralPolicy.
+        ``params=`` adds keys; every other argument goes to the policy's constructor.
         """
         params = {**self._params(), **dict(zip(self.grid_params, point, strict=True)), **kwargs.pop("params", {})}
-        return DeferralPolicy(*args, method=self.name, params=params, **kwargs)
+        return policy(*args, method=self.name, params=params, **kwargs)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self._params().items())})"

@@ -268,12 +268,7 @@ class EpisodeDataset:
         horizon: int,
         metadata: dict[str, Any] | None = None,
     ) -> EpisodeDataset:
-        """A dataset of whole episodes, each an :class:`Episode` or a mapping of its fields.
-
-        Args:
-            episodes: Per-episode arrays (or lists): ``observations`` (L + 1 rows),
-                ``actions``, ``rewards``, ``timesteps``, ``terminations``, ``truncations``.
-            observation_space, action_space, horizon, metadata: As the dataset's attributes.
+        """A dataset of whole episodes: :class:`Episode` objects or mappings of its fields to arrays or lists.
 
         Raises:
             ValueError: for no episodes, or arrays the dataset's checks reject.

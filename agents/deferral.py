@@ -125,9 +125,8 @@ class DeferralPolicy:
     def load(cls, path: str | os.PathLike) -> DeferralPolicy:
         """Read a policy written by :meth:`save` (any of :data:`READABLE_POLICY_VERSIONS`).
 
-        Version-1 files predate the ``permanent`` flag and load as per-step rules.
-        ``DeferralPolicy.load`` reads any policy file as a plain tabular policy; a
-        subclass's ``load`` also restores what its :meth:`_metadata` added.
+        Version-1 files predate the ``permanent`` flag and load as per-step rules. A
+        subclass's ``load`` also restores what its ``_metadata`` added (``_from_file``).
 
         Raises:
             ValueError: for a corrupt file, a wrong format version or bad content.
@@ -156,7 +155,6 @@ class DeferralPolicy:
     @classmethod
     def _from_file(cls, path: str | os.PathLike, meta: dict[str, Any], *args: Any, **kwargs: Any) -> DeferralPolicy:
         """The policy of a checked file: ``cls(*args, **kwargs)``; subclasses read their ``meta`` keys."""
-        del path, meta  # the base class needs nothing more from the file
         return cls(*args, **kwargs)
 
     def __eq__(self, other: object) -> bool:

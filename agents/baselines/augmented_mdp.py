@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from agents.base import DeferralAgent
+from agents.baselines._common import logged_steps
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd.posterior import TabularPosterior
@@ -83,11 +84,9 @@ def behavior_policy(dataset: EpisodeDataset) -> np.ndarray:
     States never visited at a step get the uniform distribution.
     """
     T, S, A = dataset.horizon, dataset.n_states, dataset.n_actions
-    tr = dataset.transitions()
+    d = logged_steps(dataset)
     n = np.zeros((T, S, A))
-    s = tr["obs"] - dataset.observation_space.start
-    a = tr["action"] - dataset.action_space.start
-    np.add.at(n, (tr["t"], s, a), 1.0)
+    np.add.at(n, (d["t"], d["s"], d["a"]), 1.0)
     tot = n.sum(axis=-1, keepdims=True)
     return np.divide(n, tot, out=np.full((T, S, A), 1.0 / A), where=tot > 0)
 
@@ -143,24 +142,12 @@ class AugmentedMDP(DeferralAgent):
         *,
         cost: Iterable[float] | None = None,
     ) -> dict[Any, DeferralPolicy]:
-        """Plan on the posterior-mean model of ``dataset`` for every cost of a grid.
+        """Plan on the posterior-mean model for every cost of a grid (the model and ``V^0`` once).
 
-        The model and the expert's value are computed once.
-
-        Args:
-            dataset: Episodes with Discrete observations.
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
-            costs: The older positional form, keyed by the scalar cost: ``{c: policy}``.
-            cost: The costs c >= 0, keyed ``{(c,): policy}`` (:class:`~agents.DeferralAgent`).
-
-        Returns:
-            Permanent :class:`~agents.DeferralPolicy` objects; ``probabilities`` are the 0/1
-            decisions (the DP is deterministic) and ``arrays`` hold ``defer_value``
-            (``V^0 - c``) and ``continue_value`` (``C``).
-
-        Raises:
-            TypeError, ValueError: as :meth:`agents.SLTD.fit` does, for a bad dataset or
-                policies whose sizes disagree with it.
+        Keys are ``(c,)`` (``cost=``, :class:`~agents.DeferralAgent`) or, in the older
+        positional form ``fit_grid(data, tar, exp, costs)``, the scalar ``c``. The policies
+        are permanent; ``probabilities`` are the 0/1 decisions (the DP is deterministic) and
+        ``arrays`` hold ``defer_value`` (``V^0 - c``) and ``continue_value`` (``C``).
         """
         target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         points = self._cost_grid(costs, cost)

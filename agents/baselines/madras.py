@@ -123,19 +123,11 @@ class MadrasDefer(DeferralAgent):
         *,
         cost: Iterable[float] | None = None,
     ) -> dict[Any, DeferralPolicy]:
-        """Train the rejector on the batch data for every cost of a grid; the immediate losses are computed once.
+        """Train the rejector for every cost of a grid (the immediate losses once).
 
-        Args:
-            dataset: Episodes with Discrete observations, logged by the expert.
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
-            costs: The older positional form, keyed by the scalar cost: ``{c: policy}``.
-            cost: The costs c >= 0, keyed ``{(c,): policy}`` (:class:`~agents.DeferralAgent`).
-
-        Returns:
-            :class:`~agents.DeferralPolicy` objects with ``probabilities = r(s, t)``.
-
-        Raises:
-            TypeError, ValueError: as :meth:`agents.SLTD.fit` does.
+        Keys are ``(c,)`` (``cost=``, :class:`~agents.DeferralAgent`) or, in the older
+        positional form ``fit_grid(data, tar, exp, costs)``, the scalar ``c``. The policies'
+        ``probabilities`` are ``r(s, t)``.
         """
         target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         points = self._cost_grid(costs, cost)

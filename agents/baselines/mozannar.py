@@ -249,23 +249,12 @@ class MozannarDefer(DeferralAgent):
         cost: Iterable[float] | None = None,
         alpha: Iterable[float] | None = None,
     ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Train on the batch data for every (c, α) of a grid; the myopic costs are computed once.
+        """Train for every (c, α) of a grid (the myopic costs once), keyed ``(c, α)``.
 
-        ``fit_grid(data, tar, exp, costs, alphas)`` (positional) is the same call.
-
-        Args:
-            dataset: Episodes with Discrete observations, logged by the expert.
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A));
-                they fix the sizes; the loss itself uses the logged expert actions.
-            cost, alpha: The grid's costs c >= 0 and α >= 0; an omitted one is the agent's own.
-
-        Returns:
-            ``{(c, α): DeferralPolicy}`` over the Cartesian product of the grid. The
-            policies' ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly
-            where ⊥ is the largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
-
-        Raises:
-            TypeError, ValueError: as :meth:`agents.SLTD.fit` does.
+        ``fit_grid(data, tar, exp, costs, alphas)`` (positional) is the same call. The target
+        policy only fixes the sizes: the loss uses the logged expert actions. The policies'
+        ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly where ⊥ is the
+        largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
         """
         check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         pairs = self._grid(cost=cost, alpha=alpha)

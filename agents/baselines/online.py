@@ -134,27 +134,13 @@ class OnlineDeferral(DeferralAgent):
         *,
         cost: Iterable[float] | None = None,
     ) -> dict[tuple[float], DeferralPolicy]:
-        """Train online once per cost of a grid and export each deferral rule.
+        """Train online once per cost (each from :attr:`seed`), keyed ``(c,)``; :attr:`model` is the last.
 
-        Each cost trains its own model from :attr:`seed` (nothing is shared: the cost is
-        part of the training reward), on a fresh env made from the id (or on the env given).
-
-        Args:
-            dataset: Ignored for learning; when given, checked against the policies'
-                sizes like the offline agents do. ``None`` is accepted.
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A))
-                of the env.
-            cost: The costs c >= 0; omitted, the agent's own.
-
-        Returns:
-            ``{(c,): DeferralPolicy}``: for DQN ``probabilities`` are
-            ``sigmoid(Q_defer - Q_follow)``, for PPO the policy's probability of
-            deferring; ``decisions`` are the model's greedy actions. :attr:`model` is the
-            last cost's model.
-
-        Raises:
-            ImportError: without stable-baselines3.
-            TypeError, ValueError: for a bad dataset, policies or env.
+        ``dataset`` is ignored for learning; when given (``None`` is accepted), it is checked
+        against the policies' sizes like the offline agents do. For DQN ``probabilities``
+        are ``sigmoid(Q_defer - Q_follow)``, for PPO the policy's probability of deferring;
+        ``decisions`` are the model's greedy actions. Without stable-baselines3 it raises
+        ImportError.
         """
         if dataset is not None:
             target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
@@ -162,20 +148,18 @@ class OnlineDeferral(DeferralAgent):
             target = policy_table(target_policy, "target_policy")
             if policy_table(expert_policy, "expert_policy").shape != target.shape:
                 raise ValueError("target and expert policy tables differ in shape")
-        points = self._grid(cost=cost)
-        algo_cls = _import_algo(self.algo)
+        algo_cls, kwargs = _import_algo(self.algo), {**DEFAULT_KWARGS[self.algo], **self.algo_kwargs}
         out = {}
-        for (c,) in points:
+        for point in self._grid(cost=cost):
             env = gym.make(self.env) if isinstance(self.env, str) else self.env
-            wrapped = TargetOrDeferWrapper(env, target_policy, expert_policy, cost=c, horizon=target.shape[0])
+            wrapped = TargetOrDeferWrapper(env, target_policy, expert_policy, cost=point[0], horizon=target.shape[0])
             if (wrapped.horizon, wrapped.n_states) != target.shape[:2]:
                 raise ValueError(
                     f"the env has {wrapped.n_states} states but the policies' table has shape {target.shape}"
                 )
-            kwargs = {**DEFAULT_KWARGS[self.algo], **self.algo_kwargs}
             self.model = algo_cls("MlpPolicy", wrapped, seed=self.seed, device="cpu", verbose=0, **kwargs)
             self.model.learn(total_timesteps=self.total_timesteps)
-            out[(c,)] = self._export(wrapped, (c,))
+            out[point] = self._export(wrapped, point)
         return out
 
     def _export(self, wrapped: TargetOrDeferWrapper, point: tuple[float]) -> DeferralPolicy:

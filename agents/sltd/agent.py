@@ -141,24 +141,13 @@ class SLTD(DeferralAgent):
         cost: Iterable[float] | None = None,
         threshold: Iterable[float] | None = None,
     ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Fit every (c, tau) of a grid from one set of posterior draws.
+        """Fit every (c, tau) of a grid from one set of posterior draws, keyed ``(c, tau)``.
 
         All grid points share the same draws (common random numbers), and the sampling,
         which dominates the cost, is paid once. ``fit_grid(data, tar, exp, costs,
-        thresholds)`` (positional) is the same call.
-
-        Args:
-            dataset: Episodes with Discrete observations (e.g. from :func:`agents.collect`).
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
-            cost, threshold: The grid's costs c >= 0 and thresholds tau in [0, 1]; an
-                omitted one is the agent's own.
-
-        Returns:
-            ``{(c, tau): DeferralPolicy}`` over the Cartesian product of the grid.
-
-        Raises:
-            ValueError: if the dataset's horizon, state count or action count disagrees
-                with the policies, or a policy's rows do not sum to one.
+        thresholds)`` (positional) is the same call; costs must be >= 0 and thresholds
+        lie in [0, 1]. The dataset needs Discrete observations (e.g. from
+        :func:`agents.collect`); a policy's rows must sum to one.
         """
         target, expert, posteriors, seeds = self._prepare(dataset, target_policy, expert_policy)
         pairs = self._grid(cost=cost, threshold=threshold)

@@ -157,7 +157,7 @@ class ContinuousPosterior(StepPosterior):
         mu, kappa, alpha, beta = (
             v.reshape(Tm, S, A, grid.n_features) for v in normal_gamma_update(x2, group, Tm * S * A, prior)
         )
-        rewards = reward_posterior(tr["reward"], m, s, a, (Tm, S, A), reward_prior, reward_model)
+        rewards = reward_posterior(tr["reward"], (m, s, a), (Tm, S, A), reward_prior, reward_model)
         return cls(mu, kappa, alpha, beta, rewards, grid, prior, T, stationary)
 
 
@@ -200,34 +200,31 @@ class ContinuousSampler(NumpySampler):
         mean, sd = self._params(t)
         return self.posterior.grid.cell_probabilities(mean, sd)
 
-    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
-        """``(G, K, S, A)`` expected next values from ``values`` of shape (G, K, S)."""
+    def _chunks(self, t: int):
+        """``(samples, grid transitions)`` per :data:`CHUNK` samples; the step's draws are dropped after."""
         mean, sd = self._params(t)
-        K, S, A, _ = mean.shape
-        G, J = values.shape[0], values.shape[2]
-        out = np.empty((G, K, S, A))
-        for k0 in range(0, K, CHUNK):
-            P = self.posterior.grid.cell_probabilities(mean[k0 : k0 + CHUNK], sd[k0 : k0 + CHUNK], normalize=False)
-            kc = P.shape[0]
-            # One BLAS matmul per sample: (S·A, J) @ (J, G).
-            res = P.reshape(kc, S * A, J) @ values[:, k0 : k0 + CHUNK].transpose(1, 2, 0)
-            out[:, k0 : k0 + CHUNK] = res.transpose(2, 0, 1).reshape(G, kc, S, A)
+        for k0 in range(0, self.n_samples, CHUNK):
+            k = slice(k0, k0 + CHUNK)
+            yield k, self.posterior.grid.cell_probabilities(mean[k], sd[k], normalize=False)
         if not self.posterior.stationary:
             self._cache.pop(("theta", self.posterior.model_step(t)), None)  # one step at a time
+
+    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
+        """``(G, K, S, A)`` expected next values from ``values`` of shape (G, K, S)."""
+        K, S, A = self.n_samples, self.posterior.n_states, self.posterior.n_actions
+        G, J = values.shape[0], values.shape[2]
+        out = np.empty((G, K, S, A))
+        for k, P in self._chunks(t):
+            # One BLAS matmul per sample: (S·A, J) @ (J, G).
+            res = P.reshape(P.shape[0], S * A, J) @ values[:, k].transpose(1, 2, 0)
+            out[:, k] = res.transpose(2, 0, 1).reshape(G, P.shape[0], S, A)
         return out
 
     def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
         """``(P, G, K, S)`` policy-averaged expected next values, in chunks of samples."""
-        mean, sd = self._params(t)
-        K, S, A, _ = mean.shape
-        G = values.shape[0]
-        out = np.empty((policies.shape[0], G, K, S))
-        for k0 in range(0, K, CHUNK):
-            P = self.posterior.grid.cell_probabilities(mean[k0 : k0 + CHUNK], sd[k0 : k0 + CHUNK], normalize=False)
-            mixed = np.einsum("ksaj,psa->kpsj", P, policies)
-            out[:, :, k0 : k0 + CHUNK] = contract_mixtures(mixed, values[:, k0 : k0 + CHUNK])
-        if not self.posterior.stationary:
-            self._cache.pop(("theta", self.posterior.model_step(t)), None)  # one step at a time
+        out = np.empty((policies.shape[0], values.shape[0], self.n_samples, self.posterior.n_states))
+        for k, P in self._chunks(t):
+            out[:, :, k] = contract_mixtures(np.einsum("ksaj,psa->kpsj", P, policies), values[:, k])
         return out
 
 
@@ -354,13 +351,4 @@ class ContinuousSLTD(SLTD):
 
     def _policy(self, point: tuple[float, ...], *args: Any, **kwargs: Any) -> DiscretizedDeferralPolicy:
         extra = {"discretizer": self.grid.to_json(), "dynamics": "normal_gamma"}
-        g = super()._policy(point, *args, params=extra, **kwargs)
-        return DiscretizedDeferralPolicy(
-            self.grid,
-            g.probabilities,
-            g.decisions,
-            threshold=g.threshold,
-            method=g.method,
-            params=g.params,
-            arrays=g.arrays,
-        )
+        return super()._policy(point, self.grid, *args, policy=DiscretizedDeferralPolicy, params=extra, **kwargs)

@@ -163,43 +163,42 @@ class TabularPosterior(StepPosterior):
         counts = np.zeros((Tm, S, A, n_next))
         np.add.at(counts, (m, s, a, s2), 1.0)
         alpha = counts + prior
-        rewards = reward_posterior(tr["reward"], m, s, a, (Tm, S, A), reward_prior, reward_model)
+        rewards = reward_posterior(tr["reward"], (m, s, a), (Tm, S, A), reward_prior, reward_model)
         return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary)
 
 
 def reward_posterior(
-    r: np.ndarray,
-    m: np.ndarray,
-    s: np.ndarray,
-    a: np.ndarray,
-    shape: tuple[int, int, int],
-    reward_prior: float | None = None,
-    reward_model: str = "auto",
+    r: np.ndarray, cells: tuple[np.ndarray, ...], shape: tuple[int, ...], prior: float | None, model: str
 ) -> CategoricalRewards | NormalGammaRewards:
-    """The reward posterior per (model step, state, action) cell, for every posterior.
+    """The reward posterior of every posterior, per (model step, state or grid cell, action).
 
-    Args:
-        r: Logged rewards, shape (N,).
-        m, s, a: Model step, state (or grid cell) and action of each reward, shape (N,).
-        shape: ``(Tm, S, A)``.
-        reward_prior, reward_model: As for :meth:`TabularPosterior.from_dataset`.
+    ``cells`` are the ``(m, s, a)`` indices of the rewards ``r`` into ``shape = (Tm, S, A)``.
+    ``model="categorical"`` is a Dirichlet over the observed values with ``prior``
+    pseudo-counts each (``None``: 1 / V); ``"normal_gamma"`` is :func:`normal_gamma_update`
+    under an empirical-Bayes prior (pooled mean, ``kappa0 = 1``, ``alpha0 = 1``, pooled
+    variance), so an unvisited cell's expected reward is as uncertain as one observation;
+    ``"auto"`` is categorical for at most :data:`MAX_DISCRETE_REWARD_VALUES` values.
 
     Raises:
-        ValueError: for an unknown ``reward_model``.
+        ValueError: for an unknown ``model``.
     """
     values = np.unique(r)
-    if reward_model == "auto":
-        reward_model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
-    if reward_model == "categorical":
+    if model == "auto":
+        model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
+    if model == "categorical":
         if len(values) == 0:
             values = np.zeros(1)
         rc = np.zeros((*shape, len(values)))
-        np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
-        pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
-        return CategoricalRewards(values, rc + pseudo)
-    if reward_model == "normal_gamma":
-        return normal_gamma_rewards(r, m, s, a, shape)
-    raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
+        np.add.at(rc, (*cells, np.searchsorted(values, r)), 1.0)
+        return CategoricalRewards(values, rc + (1.0 / len(values) if prior is None else prior))
+    if model == "normal_gamma":
+        x = np.asarray(r, dtype=np.float64)[:, None]
+        post = normal_gamma_update(
+            x, np.ravel_multi_index(cells, shape), int(np.prod(shape)), NormalGammaPrior.empirical(x)
+        )
+        mu, kappa, shape_, rate = (v.reshape(shape) for v in post)
+        return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
+    raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {model!r}")
 
 
 @dataclass(frozen=True)
@@ -213,7 +212,7 @@ class NormalGammaPrior:
 
     @classmethod
     def empirical(cls, x: np.ndarray) -> NormalGammaPrior:
-        """Empirical-Bayes prior from pooled observations ``x`` (N, F): see :func:`normal_gamma_rewards`."""
+        """Empirical-Bayes prior from pooled observations ``x`` (N, F): mean, 1, 1, variance."""
         x = np.asarray(x, dtype=np.float64)
         mu0 = x.mean(axis=0) if len(x) else np.zeros(x.shape[1])
         var = x.var(axis=0) if len(x) > 1 else np.ones(x.shape[1])
@@ -249,22 +248,6 @@ def normal_gamma_update(
     alpha = prior.alpha0 + n / 2.0
     beta = prior.beta0 + 0.5 * m2 + prior.kappa0 * n * (mean - prior.mu0) ** 2 / (2.0 * kappa)
     return mu, np.broadcast_to(kappa, mu.shape).copy(), np.broadcast_to(alpha, mu.shape).copy(), beta
-
-
-def normal_gamma_rewards(
-    r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple[int, int, int]
-) -> NormalGammaRewards:
-    """:func:`normal_gamma_update` of the rewards per cell, with an empirical-Bayes prior.
-
-    Prior: ``mu0`` = pooled mean, ``kappa0 = 1`` (worth one observation), ``alpha0 = 1``
-    and ``beta0`` = pooled variance, so the prior's scale matches the data's and an
-    unvisited cell's expected reward is as uncertain as one observation.
-    """
-    x = np.asarray(r, dtype=np.float64)[:, None]
-    group = np.ravel_multi_index((m, s, a), shape)
-    post = normal_gamma_update(x, group, int(np.prod(shape)), NormalGammaPrior.empirical(x))
-    mu, kappa, shape_, rate = (v.reshape(shape) for v in post)
-    return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
 
 
 # --- samplers -----------------------------------------------------------------------
