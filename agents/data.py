@@ -10,7 +10,7 @@ make the per-step counts that model-based agents need a single vectorized pass.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,9 @@ from sltd_envs.core.io import load_npz, save_npz
 #: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
 DATASET_FORMAT_VERSION = 1
 _KIND = "sltd.EpisodeDataset"
-_FIELDS = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
+#: The per-step arrays of an episode (the :class:`Episode` fields), then the dataset's episode lengths.
+_STEP_ARRAYS = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations")
+_ARRAYS = (*_STEP_ARRAYS, "episode_lengths")
 
 
 def space_to_json(space: spaces.Space) -> dict[str, Any]:
@@ -199,13 +201,7 @@ class EpisodeDataset:
         i %= self.n_episodes
         step_start, obs_start = self._offsets()
         s0, o0, L = step_start[i], obs_start[i], self.episode_lengths[i]
-        views = [
-            self.observations[o0 : o0 + L + 1],
-            *(
-                getattr(self, n)[s0 : s0 + L]
-                for n in ("actions", "rewards", "timesteps", "terminations", "truncations")
-            ),
-        ]
+        views = [self.observations[o0 : o0 + L + 1], *(getattr(self, n)[s0 : s0 + L] for n in _STEP_ARRAYS[1:])]
         for v in views:
             v.flags.writeable = False
         return Episode(*views)
@@ -262,21 +258,63 @@ class EpisodeDataset:
         """Resample whole episodes with replacement (same number of episodes)."""
         return self.select(rng.integers(0, self.n_episodes, size=self.n_episodes))
 
+    # --- builders ---------------------------------------------------------------
+    @classmethod
+    def from_episodes(
+        cls,
+        episodes: Iterable[Episode | Mapping[str, Any]],
+        *,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        horizon: int,
+        metadata: dict[str, Any] | None = None,
+    ) -> EpisodeDataset:
+        """A dataset of whole episodes: :class:`Episode` objects or mappings of its fields to arrays or lists.
+
+        Raises:
+            ValueError: for no episodes, or arrays the dataset's checks reject.
+        """
+        eps = [e if isinstance(e, Episode) else Episode(*(np.asarray(e[n]) for n in _STEP_ARRAYS)) for e in episodes]
+        if not eps:
+            raise ValueError("a dataset needs at least one episode")
+        return cls(
+            **{k: np.concatenate([getattr(ep, k) for ep in eps]) for k in _STEP_ARRAYS},
+            episode_lengths=np.array([len(ep) for ep in eps]),
+            observation_space=observation_space,
+            action_space=action_space,
+            horizon=horizon,
+            metadata=dict(metadata or {}),
+        )
+
+    @classmethod
+    def concatenate(cls, parts: Iterable[EpisodeDataset], metadata: dict[str, Any] | None = None) -> EpisodeDataset:
+        """The episodes of several datasets, in order, as one dataset.
+
+        Raises:
+            ValueError: for no parts, or parts whose spaces or horizons differ.
+        """
+        parts = list(parts)
+        if not parts:
+            raise ValueError("concatenate needs at least one dataset")
+        first = parts[0]
+        if any(p.horizon != first.horizon or not p._same_spaces(first) for p in parts[1:]):
+            raise ValueError("datasets to concatenate must share their spaces and horizon")
+        return cls(
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in _ARRAYS},
+            observation_space=first.observation_space,
+            action_space=first.action_space,
+            horizon=first.horizon,
+            metadata=dict(metadata or {}),
+        )
+
+    def _same_spaces(self, other: EpisodeDataset) -> bool:
+        spaces_of = ("observation_space", "action_space")
+        return all(space_to_json(getattr(self, k)) == space_to_json(getattr(other, k)) for k in spaces_of)
+
     # --- files -----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write the dataset as ``.npz`` with JSON metadata (no pickle); return the path."""
-        arrays = {
-            name: getattr(self, name)
-            for name in (
-                "observations",
-                "actions",
-                "rewards",
-                "timesteps",
-                "terminations",
-                "truncations",
-                "episode_lengths",
-            )
-        }
+        arrays = {name: getattr(self, name) for name in _ARRAYS}
         meta = {
             "observation_space": space_to_json(self.observation_space),
             "action_space": space_to_json(self.action_space),
@@ -294,8 +332,7 @@ class EpisodeDataset:
                 NaN values, out-of-range states or actions, or ragged episodes.
         """
         arrays, meta = load_npz(path, kind=_KIND, version=DATASET_FORMAT_VERSION)
-        names = ("observations", "actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")
-        missing = [n for n in names if n not in arrays]
+        missing = [n for n in _ARRAYS if n not in arrays]
         if missing:
             raise ValueError(f"{path} is corrupt: missing arrays {missing}")
         try:
@@ -305,7 +342,7 @@ class EpisodeDataset:
         except (KeyError, TypeError) as err:
             raise ValueError(f"{path} is corrupt: bad metadata ({err})") from err
         return cls(
-            **{n: arrays[n] for n in names},
+            **{n: arrays[n] for n in _ARRAYS},
             observation_space=obs_space,
             action_space=act_space,
             horizon=horizon,
@@ -316,9 +353,8 @@ class EpisodeDataset:
         if not isinstance(other, EpisodeDataset):
             return NotImplemented
         return (
-            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in _FIELDS)
-            and space_to_json(self.observation_space) == space_to_json(other.observation_space)
-            and space_to_json(self.action_space) == space_to_json(other.action_space)
+            all(np.array_equal(getattr(self, n), getattr(other, n)) for n in _ARRAYS)
+            and self._same_spaces(other)
             and self.horizon == other.horizon
         )
 
@@ -474,7 +510,7 @@ def _collect_loop(env: gym.Env, policy: Any, n_episodes: int, seed: int | None, 
                 break
         lengths.append(length)
     cols = (obs_rows, acts, rews, ts, terms, truncs, lengths)
-    return {name: np.asarray(col) for name, col in zip(_FIELDS, cols, strict=True)}
+    return {name: np.asarray(col) for name, col in zip(_ARRAYS, cols, strict=True)}
 
 
 def _collect_vector(
@@ -500,4 +536,4 @@ def _collect_vector(
             done += k
     finally:
         envs.close()
-    return {name: np.concatenate(col) for name, col in zip(_FIELDS, zip(*parts, strict=True), strict=True)}
+    return {name: np.concatenate(col) for name, col in zip(_ARRAYS, zip(*parts, strict=True), strict=True)}

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from agents.base import DeferralAgent
+from agents.baselines._common import logged_steps
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd.posterior import TabularPosterior
@@ -82,16 +84,14 @@ def behavior_policy(dataset: EpisodeDataset) -> np.ndarray:
     States never visited at a step get the uniform distribution.
     """
     T, S, A = dataset.horizon, dataset.n_states, dataset.n_actions
-    tr = dataset.transitions()
+    d = logged_steps(dataset)
     n = np.zeros((T, S, A))
-    s = tr["obs"] - dataset.observation_space.start
-    a = tr["action"] - dataset.action_space.start
-    np.add.at(n, (tr["t"], s, a), 1.0)
+    np.add.at(n, (d["t"], d["s"], d["a"]), 1.0)
     tot = n.sum(axis=-1, keepdims=True)
     return np.divide(n, tot, out=np.full((T, S, A), 1.0 / A), where=tot > 0)
 
 
-class AugmentedMDP:
+class AugmentedMDP(DeferralAgent):
     """Value iteration on the MDP augmented with a permanent hand-over action ⊥.
 
     It plans on the **posterior-mean per-step model** of the batch data: for every step
@@ -132,54 +132,40 @@ class AugmentedMDP:
             raise ValueError(f"expert_model must be one of {EXPERT_MODELS}, got {expert_model!r}")
         self.expert_model = expert_model
 
-    def fit(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
-        """Plan on the posterior-mean model of ``dataset``.
-
-        Args:
-            dataset: Episodes with Discrete observations.
-            target_policy, expert_policy: Tabular policies (``.table`` of shape (T, S, A)).
-
-        Returns:
-            A permanent :class:`~agents.DeferralPolicy`; ``probabilities`` are the 0/1
-            decisions (the DP is deterministic) and ``arrays`` hold ``defer_value``
-            (``V^0 - c``) and ``continue_value`` (``C``).
-
-        Raises:
-            TypeError, ValueError: as :meth:`agents.SLTD.fit` does, for a bad dataset or
-                policies whose sizes disagree with it.
-        """
-        return self.fit_grid(dataset, target_policy, expert_policy, [self.cost])[self.cost]
-
     def fit_grid(
-        self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, costs: Iterable[float]
-    ) -> dict[float, DeferralPolicy]:
-        """Fit every cost of a grid; the model and the expert's value are computed once.
+        self,
+        dataset: EpisodeDataset,
+        target_policy: Any,
+        expert_policy: Any,
+        costs: Iterable[float] | None = None,
+        /,
+        *,
+        cost: Iterable[float] | None = None,
+    ) -> dict[Any, DeferralPolicy]:
+        """Plan on the posterior-mean model for every cost of a grid (the model and ``V^0`` once).
 
-        Returns:
-            ``{c: DeferralPolicy}``.
+        Keys are ``(c,)`` (``cost=``, :class:`~agents.DeferralAgent`) or, in the older
+        positional form ``fit_grid(data, tar, exp, costs)``, the scalar ``c``. The policies
+        are permanent; ``probabilities`` are the 0/1 decisions (the DP is deterministic) and
+        ``arrays`` hold ``defer_value`` (``V^0 - c``) and ``continue_value`` (``C``).
         """
         target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        costs = [check_cost(c, "costs") for c in costs]
+        points = self._cost_grid(costs, cost)
         if self.expert_model == "behavior":
             expert = behavior_policy(dataset)
         post = TabularPosterior.from_dataset(dataset, prior=self.prior)
         T = dataset.horizon
         P = np.stack([post.mean_transitions(t) for t in range(T)])
         R = np.stack([post.mean_rewards(t) for t in range(T)])
-        res = plan_augmented(P, R, target, expert, costs)
+        res = plan_augmented(P, R, target, expert, [c for (c,) in points])
         out = {}
-        for i, c in enumerate(costs):
+        for i, (c,) in enumerate(points):
             d = res["decisions"][i]
-            out[c] = DeferralPolicy(
-                d.astype(np.float64),
-                d,
-                threshold=0.5,
-                method=self.name,
-                params={"cost": c, "prior": self.prior, "expert_model": self.expert_model},
-                arrays={"defer_value": res["defer_value"] - c, "continue_value": res["continue_value"][i]},
-                permanent=True,
+            arrays = {"defer_value": res["defer_value"] - c, "continue_value": res["continue_value"][i]}
+            out[c if costs is not None else (c,)] = self._policy(
+                (c,), d.astype(np.float64), d, arrays=arrays, permanent=True
             )
         return out
 
-    def __repr__(self) -> str:
-        return f"AugmentedMDP(cost={self.cost}, prior={self.prior}, expert_model={self.expert_model!r})"
+    def _params(self) -> dict[str, Any]:
+        return {"cost": self.cost, "prior": self.prior, "expert_model": self.expert_model}

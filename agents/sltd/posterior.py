@@ -25,7 +25,7 @@ for K sampled models. Three samplers share one interface:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -63,8 +63,36 @@ class NormalGammaRewards:
         return self.mu[m]
 
 
+class StepPosterior:
+    """What every posterior shares: sizes, the model of each step and the mean rewards.
+
+    Subclasses are frozen dataclasses with ``rewards``, ``horizon`` and ``stationary``
+    and a parameter array, named by :attr:`_cells`, whose leading axes are (Tm, S, A).
+    """
+
+    _cells: ClassVar[str]
+
+    @property
+    def n_states(self) -> int:
+        """Number of (non-terminal) states S."""
+        return getattr(self, self._cells).shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return getattr(self, self._cells).shape[2]
+
+    def model_step(self, t: int) -> int:
+        """Index of the model that governs step ``t``."""
+        return 0 if self.stationary else t
+
+    def mean_rewards(self, t: int) -> np.ndarray:
+        """Posterior-mean expected rewards ``R_t``, shape (S, A)."""
+        return self.rewards.mean(self.model_step(t))
+
+
 @dataclass(frozen=True)
-class TabularPosterior:
+class TabularPosterior(StepPosterior):
     """Conjugate posterior over a (possibly stationary) sequence of tabular MDPs.
 
     Attributes:
@@ -75,20 +103,11 @@ class TabularPosterior:
         stationary: Whether one model serves every step.
     """
 
+    _cells: ClassVar[str] = "alpha"
     alpha: np.ndarray
     rewards: CategoricalRewards | NormalGammaRewards
     horizon: int
     stationary: bool
-
-    @property
-    def n_states(self) -> int:
-        """Number of (non-terminal) states S."""
-        return self.alpha.shape[1]
-
-    @property
-    def n_actions(self) -> int:
-        """Number of actions A."""
-        return self.alpha.shape[2]
 
     @property
     def n_next(self) -> int:
@@ -100,18 +119,10 @@ class TabularPosterior:
         """Whether an absorbing terminal state is appended."""
         return self.n_next == self.n_states + 1
 
-    def model_step(self, t: int) -> int:
-        """Index of the model that governs step ``t``."""
-        return 0 if self.stationary else t
-
     def mean_transitions(self, t: int) -> np.ndarray:
         """Posterior-mean ``P_t``, shape (S, A, S_next)."""
         a = self.alpha[self.model_step(t)]
         return a / a.sum(axis=-1, keepdims=True)
-
-    def mean_rewards(self, t: int) -> np.ndarray:
-        """Posterior-mean ``R_t``, shape (S, A)."""
-        return self.rewards.mean(self.model_step(t))
 
     @classmethod
     def from_dataset(
@@ -152,48 +163,91 @@ class TabularPosterior:
         counts = np.zeros((Tm, S, A, n_next))
         np.add.at(counts, (m, s, a, s2), 1.0)
         alpha = counts + prior
-
-        r = tr["reward"]
-        values = np.unique(r)
-        if reward_model == "auto":
-            reward_model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
-        if reward_model == "categorical":
-            if len(values) == 0:
-                values = np.zeros(1)
-            rc = np.zeros((Tm, S, A, len(values)))
-            np.add.at(rc, (m, s, a, np.searchsorted(values, r)), 1.0)
-            pseudo = 1.0 / len(values) if reward_prior is None else reward_prior
-            rewards: CategoricalRewards | NormalGammaRewards = CategoricalRewards(values, rc + pseudo)
-        elif reward_model == "normal_gamma":
-            rewards = normal_gamma_rewards(r, m, s, a, (Tm, S, A))
-        else:
-            raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
+        rewards = reward_posterior(tr["reward"], (m, s, a), (Tm, S, A), reward_prior, reward_model)
         return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary)
 
 
-def normal_gamma_rewards(r: np.ndarray, m: np.ndarray, s: np.ndarray, a: np.ndarray, shape: tuple) -> NormalGammaRewards:
-    """Normal-Gamma update per cell, with an empirical-Bayes prior from the pooled rewards.
+def reward_posterior(
+    r: np.ndarray, cells: tuple[np.ndarray, ...], shape: tuple[int, ...], prior: float | None, model: str
+) -> CategoricalRewards | NormalGammaRewards:
+    """The reward posterior of every posterior, per (model step, state or grid cell, action).
 
-    Prior: ``mu0`` = pooled mean, ``kappa0 = 1`` (worth one observation), ``alpha0 = 1``
-    and ``beta0`` = pooled variance, so the prior's scale matches the data's and an
-    unvisited cell's expected reward is as uncertain as one observation.
+    ``cells`` are the ``(m, s, a)`` indices of the rewards ``r`` into ``shape = (Tm, S, A)``.
+    ``model="categorical"`` is a Dirichlet over the observed values with ``prior``
+    pseudo-counts each (``None``: 1 / V); ``"normal_gamma"`` is :func:`normal_gamma_update`
+    under an empirical-Bayes prior (pooled mean, ``kappa0 = 1``, ``alpha0 = 1``, pooled
+    variance), so an unvisited cell's expected reward is as uncertain as one observation;
+    ``"auto"`` is categorical for at most :data:`MAX_DISCRETE_REWARD_VALUES` values.
+
+    Raises:
+        ValueError: for an unknown ``model``.
     """
-    mu0 = float(r.mean()) if r.size else 0.0
-    var0 = float(r.var()) if r.size > 1 else 1.0
-    beta0 = max(var0, 1e-12)
-    n = np.zeros(shape)
-    tot = np.zeros(shape)
-    sq = np.zeros(shape)
-    np.add.at(n, (m, s, a), 1.0)
-    np.add.at(tot, (m, s, a), r)
-    np.add.at(sq, (m, s, a), r * r)
-    mean = np.divide(tot, n, out=np.full(shape, mu0), where=n > 0)
-    m2 = np.maximum(sq - n * mean * mean, 0.0)  # sum of squared deviations
-    kappa = 1.0 + n
-    mu = (mu0 + n * mean) / kappa
-    shape_ = 1.0 + n / 2
-    rate = beta0 + 0.5 * m2 + n * (mean - mu0) ** 2 / (2 * kappa)
-    return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
+    values = np.unique(r)
+    if model == "auto":
+        model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
+    if model == "categorical":
+        if len(values) == 0:
+            values = np.zeros(1)
+        rc = np.zeros((*shape, len(values)))
+        np.add.at(rc, (*cells, np.searchsorted(values, r)), 1.0)
+        return CategoricalRewards(values, rc + (1.0 / len(values) if prior is None else prior))
+    if model == "normal_gamma":
+        x = np.asarray(r, dtype=np.float64)[:, None]
+        post = normal_gamma_update(
+            x, np.ravel_multi_index(cells, shape), int(np.prod(shape)), NormalGammaPrior.empirical(x)
+        )
+        mu, kappa, shape_, rate = (v.reshape(shape) for v in post)
+        return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
+    raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {model!r}")
+
+
+@dataclass(frozen=True)
+class NormalGammaPrior:
+    """One Normal-Gamma prior per feature, shared by every (t, s, a)."""
+
+    mu0: np.ndarray  #: (F,)
+    kappa0: float
+    alpha0: float
+    beta0: np.ndarray  #: (F,)
+
+    @classmethod
+    def empirical(cls, x: np.ndarray) -> NormalGammaPrior:
+        """Empirical-Bayes prior from pooled observations ``x`` (N, F): mean, 1, 1, variance."""
+        x = np.asarray(x, dtype=np.float64)
+        mu0 = x.mean(axis=0) if len(x) else np.zeros(x.shape[1])
+        var = x.var(axis=0) if len(x) > 1 else np.ones(x.shape[1])
+        return cls(mu0=mu0, kappa0=1.0, alpha0=1.0, beta0=np.maximum(var, 1e-12))
+
+
+def normal_gamma_update(
+    x: np.ndarray, group: np.ndarray, n_groups: int, prior: NormalGammaPrior
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Conjugate Normal-Gamma posterior of each group's features (rewards, continuous dynamics).
+
+    The closed form is in :mod:`agents.sltd.continuous`; the sum of squared deviations is
+    computed in two passes (about the group means), which keeps it exact for data far from 0.
+
+    Args:
+        x: Observations, shape (N, F).
+        group: Group index of each observation in ``[0, n_groups)``, shape (N,).
+        n_groups: Number of groups G.
+        prior: The shared prior.
+
+    Returns:
+        ``(mu, kappa, alpha, beta)``, each of shape (G, F) (kappa and alpha broadcast).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    F = x.shape[1]
+    n = np.bincount(group, minlength=n_groups).astype(np.float64)[:, None]
+    tot = np.stack([np.bincount(group, weights=x[:, f], minlength=n_groups) for f in range(F)], axis=1)
+    mean = np.divide(tot, n, out=np.broadcast_to(prior.mu0, tot.shape).copy(), where=n > 0)
+    dev = x - mean[group]
+    m2 = np.stack([np.bincount(group, weights=dev[:, f] ** 2, minlength=n_groups) for f in range(F)], axis=1)
+    kappa = prior.kappa0 + n
+    mu = (prior.kappa0 * prior.mu0 + n * mean) / kappa
+    alpha = prior.alpha0 + n / 2.0
+    beta = prior.beta0 + 0.5 * m2 + prior.kappa0 * n * (mean - prior.mu0) ** 2 / (2.0 * kappa)
+    return mu, np.broadcast_to(kappa, mu.shape).copy(), np.broadcast_to(alpha, mu.shape).copy(), beta
 
 
 # --- samplers -----------------------------------------------------------------------

@@ -35,12 +35,11 @@ from __future__ import annotations
 
 from functools import cache
 from importlib import resources
-from typing import Any
 
 import numpy as np
 
 from sltd_envs.core.io import load_npz
-from sltd_envs.core.policies import TabularPolicy, epsilon_soft
+from sltd_envs.core.policies import DiscretizedPolicy, TabularPolicy, epsilon_soft  # noqa: F401 (DiscretizedPolicy: re-exported)
 from sltd_envs.hiv.cases import HORIZON, GridDiscretizer
 
 N_ACTIONS = 25
@@ -93,31 +92,3 @@ def tabular_policies(case: str) -> tuple[TabularPolicy, TabularPolicy]:
     return target, expert
 
 
-class DiscretizedPolicy:
-    """A tabular policy over grid cells, acting on continuous Box observations.
-
-    It discretizes each observation with its :class:`GridDiscretizer` and has no
-    ``.table`` (its states are not the env's observations); the tabular policy is
-    ``.tabular``.
-
-    Args:
-        tabular: The policy over grid cells.
-        discretizer: Maps an observation to a cell.
-    """
-
-    def __init__(self, tabular: TabularPolicy, discretizer: GridDiscretizer) -> None:
-        self.tabular = tabular
-        self.discretizer = discretizer
-        self.name = tabular.name
-        self.n_actions = tabular.n_actions
-
-    def action_probs(self, obs: Any, t: int) -> np.ndarray:
-        """Probabilities (25,) of the observation's grid cell at step ``t``."""
-        return self.tabular.action_probs(self.discretizer(np.asarray(obs)), t)
-
-    def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
-        """Draw one action with the caller's generator."""
-        return self.tabular.sample(self.discretizer(np.asarray(obs)), t, rng)
-
-    def __repr__(self) -> str:
-        return f"DiscretizedPolicy({self.tabular!r})"
