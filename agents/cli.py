@@ -13,6 +13,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 
@@ -20,7 +21,7 @@ import gymnasium as gym
 
 
 def _env_arg(name: str) -> str:
-    from agents.experiments.runner import resolve_env
+    from agents.experiments.registry import resolve_env
 
     try:
         return resolve_env(name)
@@ -59,22 +60,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from agents import EpisodeDataset
-    from agents.experiments.runner import METHODS, TaskConfig
+    from agents.experiments.registry import fit_method_grid, make_agent
 
     data = EpisodeDataset.load(args.data)
     tar, exp = _policies(args.env)
-    if args.method not in METHODS:
-        raise SystemExit(f"sltd fit: unknown method {args.method!r}; choose from {list(METHODS)}")
-    cfg = {
-        **TaskConfig().__dict__,
-        "n_samples": args.samples,
-        "n_bootstraps": args.bootstraps,
-        "costs": [args.cost],
-        "thresholds": [args.threshold],
-        "alphas": [args.alpha],
-    }
-    fitted = METHODS[args.method](data, tar, exp, cfg, args.seed)
-    params, policy = fitted[0]
+    try:
+        agent = make_agent(args.method, n_samples=args.samples, n_bootstraps=args.bootstraps, seed=args.seed)
+    except ValueError as err:
+        raise SystemExit(f"sltd fit: {err}") from err
+    grid = {"costs": [args.cost], "thresholds": [args.threshold], "alphas": [args.alpha]}
+    [(params, policy)] = fit_method_grid(agent, data, tar, exp, **grid)
     path = policy.save(args.out)
     print(f"wrote {policy} ({params}) to {path}")
     return 0
@@ -98,30 +93,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _sweep_config(args: argparse.Namespace):
-    from agents.experiments.reproduce import PROFILES
+    from agents.experiments.reproduce import STUDY
 
-    base = PROFILES[args.profile]["config"]
-    return base.__class__(
-        n_episodes=args.episodes if args.episodes else base.n_episodes,
-        n_samples=args.samples or base.n_samples,
-        n_bootstraps=args.bootstraps or base.n_bootstraps,
-        n_eval=args.eval_episodes or base.n_eval,
-        n_screen=args.screen_episodes or base.n_screen,
-        costs=base.costs,
-        thresholds=base.thresholds,
-        alphas=base.alphas,
-    )
+    flags = {
+        "n_episodes": args.episodes,
+        "n_samples": args.samples,
+        "n_bootstraps": args.bootstraps,
+        "n_eval": args.eval_episodes,
+        "n_screen": args.screen_episodes,
+    }
+    return dataclasses.replace(STUDY, **{k: v for k, v in flags.items() if v})
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from agents.experiments.backends import run_sweep
+    from agents.experiments.registry import METHODS, available_envs
     from agents.experiments.report import format_table, summarize
     from agents.experiments.reproduce import PROFILES
-    from agents.experiments.runner import available_envs, available_methods, make_tasks, run_sweep
+    from agents.experiments.tasks import make_tasks
 
     envs = available_envs() if args.env == ["all"] else args.env
-    seeds = range(args.seeds or PROFILES[args.profile]["seeds"])
+    seeds = range(args.seeds or PROFILES[args.profile])
     try:
-        tasks = make_tasks(envs, seeds, args.methods or available_methods(), _sweep_config(args))
+        tasks = make_tasks(envs, seeds, args.methods or list(METHODS), _sweep_config(args))
     except ValueError as err:
         raise SystemExit(f"sltd sweep: {err}") from err
     rows = run_sweep(
@@ -129,14 +123,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     )
     summary = summarize(rows)
     for env in envs:
-        print(format_table(summary, env))
+        print(format_table(summary.get(env, {}), env))
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     from agents.experiments import plots
     from agents.experiments.report import format_table, summarize
-    from agents.experiments.runner import load_results
+    from agents.experiments.results import load_results
 
     try:
         rows = load_results(args.results)
@@ -146,7 +140,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise SystemExit(f"sltd report: no complete results in {args.results}")
     summary = summarize(rows)
     for env in sorted(summary):
-        print(format_table(summary, env))
+        print(format_table(summary[env], env))
         if args.figures:
             print(f"wrote {plots.plot_tradeoff(rows, env, f'{args.figures}/{env}_tradeoff.png')}")
     return 0
@@ -257,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "full", False):
         args.profile = "full"
     if args.command == "reproduce" and args.env != "all":
-        from agents.experiments.runner import ENVS, available_envs
+        from agents.experiments.registry import ENVS, available_envs
 
         if args.env not in ENVS or args.env not in available_envs():
             raise SystemExit(

@@ -1,7 +1,19 @@
 """Reproduce the HIV columns (Case I and II) of the paper's Table "value_results".
 
-Protocol (paper, Section "Real-world: HIV Data" and Appendix "Value and Deferral
-Frequency Evaluation"), on the open simulator ``sltd/HIV-CaseI-v0`` / ``-CaseII-v0``:
+Two protocols, on the open simulator ``sltd/HIV-CaseI-v0`` / ``-CaseII-v0``:
+
+* **continuous** (:func:`reproduce_hiv`, ``examples/hiv_sltd.py``): Box batch data and
+  :class:`~agents.sltd.ContinuousSLTD`, grid points ranked by a Monte-Carlo screen
+  (``screen="mc"``, the example's default) or on the MLE model (``screen="mle"``, this
+  function's default), as below;
+* **grid** (``sltd reproduce --env hiv1`` / ``hiv2``, :mod:`agents.experiments.tasks`):
+  batch data on the env's 100-cell grid (``observation="grid"``) and tabular SLTD, every
+  method fitted per seed, grid points ranked on the MLE model (:func:`mle_model`, 1000
+  rollouts).
+
+Both share the pipeline (:mod:`agents.experiments.study`) and the ranking
+(:mod:`agents.experiments.ranking`). The continuous protocol (paper, Section "Real-world:
+HIV Data" and Appendix "Value and Deferral Frequency Evaluation"):
 
 1. **Batch data** (low-data regime): ``n_episodes`` patients (default
    :data:`DEFAULT_BATCH` = 20) with continuous (Box) observations, collected with the
@@ -16,25 +28,24 @@ Frequency Evaluation"), on the open simulator ``sltd/HIV-CaseI-v0`` / ``-CaseII-
 2. **Fits**: :class:`agents.sltd.ContinuousSLTD` (Normal-Gamma dynamics per cell, mapped
    onto the env's 100-cell grid; Appendix "Continuous State") for every variant, with
    K = ``n_samples`` and K = 1, on the paper's whole (c, tau) grid
-   (:data:`~agents.experiments.sweep.COSTS` × :data:`~agents.experiments.sweep.THRESHOLDS`)
+   (:data:`~agents.experiments.registry.COSTS` × :data:`~agents.experiments.registry.THRESHOLDS`)
    from one set of posterior draws each.
 3. **Screening** (``screen=``): ``"mc"`` ranks every grid point by a Monte-Carlo screen
    on the simulator (``n_screen`` episodes each, common random numbers,
-   :func:`agents.evaluate_many`; the default of ``examples/hiv_sltd.py``), or ``"mle"``
-   (this function's default, the paper's protocol for real records) by a maximum-likelihood model: a tabular
-   MLE model ``(P̂, R̂)`` over (visit, cell, action) is counted from ``n_model`` separate
-   rollouts through the native vector env under a behaviour policy that follows the
-   target or the expert with probability 1/2 at every visit (both are ε-soft, so every
-   action occurs). Unseen (t, s, a) fall back to the pooled-over-visits counts of (s, a),
-   then to those of s, then to a self-loop with zero reward. Every grid point is ranked
-   by its exact value under the MLE model (:func:`agents.exact_value`, start
-   distribution = the empirical visit-0 cells), ties broken by lower deferral frequency.
+   :func:`agents.evaluate_many`), or ``"mle"`` (the paper's protocol for real records)
+   by its exact value under a tabular MLE model ``(P̂, R̂)`` over (visit, cell, action),
+   counted from ``n_model`` separate rollouts through the native vector env under a
+   behaviour policy that follows the target or the expert with probability 1/2 at every
+   visit (:func:`agents.experiments.ranking.mle_model`: unseen (t, s, a) fall back to the
+   pooled-over-visits counts of (s, a), then to a self-loop with zero reward; start
+   distribution = the empirical visit-0 cells). Ties go to the lower deferral frequency.
 4. **Report**: the chosen point of each method is evaluated by Monte-Carlo in the env
    (``n_eval`` = 1000 episodes, through the vector env, grid observations: the same MDP
    as the Box env seen through the discretizer): value ± 2 s.e. and deferral frequency,
-   beside the paper's numbers (:data:`agents.experiments.paper.PAPER`). Target and
-   expert are the never- and always-deferring rules. Our reward scale differs from the
-   paper's, so compare orderings, not values.
+   beside the paper's numbers (:data:`agents.experiments.paper.PAPER`), with the
+   ranking's score ("MLE" or "screen"). Target and expert are the never- and
+   always-deferring rules. Our reward scale differs from the paper's, so compare
+   orderings, not values.
 """
 
 from __future__ import annotations
@@ -47,13 +58,13 @@ import gymnasium as gym
 import numpy as np
 
 from agents._rollout import rollout_blocks
-from agents.data import EpisodeDataset, collect
+from agents.data import collect
 from agents.deferral import DeferralPolicy
-from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
-from agents.experiments.paper import PAPER
-from agents.experiments.sweep import COSTS, THRESHOLDS
+from agents.evaluation import EvalResult
+from agents.experiments.ranking import Ranking, mle_model
+from agents.experiments.registry import COSTS, THRESHOLDS, sltd_method
+from agents.experiments.study import Reproduction, fit_methods, run_study
 from agents.sltd import VARIANTS
-from agents.sltd.continuous import ContinuousSLTD
 
 if TYPE_CHECKING:
     from sltd_envs.hiv.cases import GridDiscretizer
@@ -63,114 +74,6 @@ PAPER_KEYS = {"I": "hiv1", "II": "hiv2"}
 DEFAULT_BATCH = 20  #: patients of batch data (the low-data regime; measured choice, see the module docstring)
 DEFAULT_SAMPLES = 50  #: K; the paper's 200 costs ~4x the time for the same ranking (documented choice)
 DEFAULT_BOOTSTRAPS = 3
-MODEL_BATCH = 1000  #: sub-envs per vector-env batch when fitting the MLE model
-_NAMES = {"full": "SLTD", "stationary": "SLTD-stationary", "one_step": "SLTD-one_step"}
-
-
-@dataclass
-class HIVResult:
-    """One method's chosen grid point: exact MLE-model value and Monte-Carlo value."""
-
-    method: str
-    params: dict[str, float]
-    policy: DeferralPolicy
-    mle: EvalResult
-    mc: EvalResult
-
-
-@dataclass
-class HIVReproduction:
-    """Everything one case's reproduction measured."""
-
-    case: str
-    dataset: EpisodeDataset
-    model: tuple[np.ndarray, np.ndarray] = field(repr=False)
-    results: dict[str, HIVResult] = field(default_factory=dict)
-    screened: dict[str, list[tuple[dict[str, float], EvalResult]]] = field(default_factory=dict, repr=False)
-
-    def table(self) -> str:
-        """The results table, with the paper's numbers beside ours."""
-        paper = PAPER[PAPER_KEYS[self.case]]
-        lines = [
-            f"HIV Case {self.case} ({self.dataset.n_episodes} batch patients)",
-            f"{'method':<24}{'value ± 2 s.e.':>20}{'defer':>8}{'MLE value':>11}   {'paper':>16}{'defer':>7}   params",
-            "-" * 108,
-        ]
-        for name, r in self.results.items():
-            pv = paper.get(name)
-            ptxt = f"{pv[0]:.3f} ± {pv[1]:.3f}" if pv else "—"
-            pdef = f"{pv[2]:.3f}" if pv and pv[2] is not None else "N/A"
-            odef = f"{r.mc.defer_frequency:.3f}" if name not in ("target", "expert") else "N/A"
-            params = ", ".join(f"{k}={v:g}" for k, v in r.params.items()) or "—"
-            ours = f"{r.mc.value_mean:>11.3f} ± {r.mc.value_se2:<6.3f}"
-            lines.append(f"{name:<24}{ours}{odef:>8}{r.mle.value_mean:>11.3f}   {ptxt:>16}{pdef:>7}   {params}")
-        return "\n".join(lines)
-
-
-@dataclass
-class _CoinFlip:
-    """The behaviour mix of :func:`mle_model` as a rule: defer to the expert with probability 1/2."""
-
-    rng: np.random.Generator
-
-    def defer_batch(self, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
-        return self.rng.random(len(obs)) >= 0.5
-
-
-def mle_model(
-    case: str, n_episodes: int, seed: int, *, batch: int = MODEL_BATCH
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Maximum-likelihood tabular model of a case's grid MDP from vector-env rollouts.
-
-    Args:
-        case: ``"I"`` or ``"II"``.
-        n_episodes: Rollouts to count.
-        seed: Seeds the env batches and the behaviour draws (distinct streams).
-        batch: Sub-envs per vector-env batch.
-
-    Returns:
-        ``(P, R, d0)``: transitions (T, S, A, S), expected rewards (T, S, A) and the
-        empirical distribution of visit-0 cells (S,).
-    """
-    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
-    rng = np.random.default_rng(act_seq)
-    coin = _CoinFlip(rng)  # drawn before each step's action uniforms, from the same generator
-    counts = r_sum = d0 = None
-    done = 0
-    while done < n_episodes:
-        n = min(batch, n_episodes - done)
-        envs = gym.make_vec(ENV_IDS[case], num_envs=n, vectorization_mode="vector_entry_point", observation="grid")
-        u = envs.unwrapped
-        T, S, A = u.target_policy.table.shape
-        if counts is None:
-            counts, r_sum, d0 = np.zeros((T, S, A, S)), np.zeros((T, S, A)), np.zeros(S)
-        seed_k = int(env_seq.generate_state(1, np.uint32)[0]) + done
-        roll = rollout_blocks(envs, u.target_policy, u.expert_policy, [coin], n, n, seed_k, None, rng, record=True)
-        envs.close()
-        obs, a = roll.record["observations"], roll.record["actions"]
-        d0 += np.bincount(obs[:, 0], minlength=S)
-        # Every patient stays for all T visits; a cell's additions keep their patient order.
-        steps = np.broadcast_to(np.arange(T), a.shape)
-        np.add.at(counts, (steps, obs[:, :-1], a, obs[:, 1:]), 1.0)
-        np.add.at(r_sum, (steps, obs[:, :-1], a), roll.record["rewards"])
-        done += n
-    n_sa = counts.sum(axis=-1)
-    P = np.zeros_like(counts)
-    R = np.zeros_like(r_sum)
-    seen = n_sa > 0
-    P[seen] = counts[seen] / n_sa[seen][:, None]
-    R[seen] = r_sum[seen] / n_sa[seen]
-    # Fallbacks for unseen (t, s, a): pooled over visits, then over actions, then a self-loop.
-    pooled_sa, pooled_r_sa = counts.sum(axis=0), r_sum.sum(axis=0)
-    pooled_s, pooled_r_s = pooled_sa.sum(axis=1), pooled_r_sa.sum(axis=1)
-    for t, s, a in zip(*np.nonzero(~seen), strict=True):
-        if pooled_sa[s, a].sum() > 0:
-            P[t, s, a], R[t, s, a] = pooled_sa[s, a] / pooled_sa[s, a].sum(), pooled_r_sa[s, a] / pooled_sa[s, a].sum()
-        elif pooled_s[s].sum() > 0:
-            P[t, s, a], R[t, s, a] = pooled_s[s] / pooled_s[s].sum(), pooled_r_s[s] / pooled_s[s].sum()
-        else:
-            P[t, s, a, s] = 1.0
-    return P, R, d0 / d0.sum()
 
 
 def reproduce_hiv(
@@ -188,15 +91,15 @@ def reproduce_hiv(
     screen: str = "mle",
     n_screen: int = 200,
     seed: int = 0,
-) -> HIVReproduction:
-    """Collect batch data, fit SLTD variants on the grid, screen by the MLE model, evaluate.
+) -> Reproduction:
+    """The continuous protocol: Box batch data, ContinuousSLTD on the grid, ranked, evaluated.
 
     Args:
         case: ``"I"`` or ``"II"``.
         n_episodes: Batch-data patients, collected with the expert.
         n_samples: K of the full versions; the ablations use K = 1.
         n_bootstraps: Bootstraps per fit.
-        n_model: Rollouts for the MLE model.
+        n_model: Rollouts for the MLE model (``screen="mle"``).
         n_eval: Monte-Carlo episodes of the reported evaluation (paper: 1000).
         costs, thresholds: The (c, tau) grid (paper: COSTS x THRESHOLDS).
         variants: SLTD variants to run.
@@ -220,38 +123,16 @@ def reproduce_hiv(
     u = env.unwrapped
     tar, exp = u.target_policy.tabular, u.expert_policy.tabular
     data = collect(env, u.expert_policy, n_episodes=n_episodes, seed=data_seed)
-    P, R, d0 = mle_model(case, n_model, model_seed)
-    costs, thresholds = list(costs), list(thresholds)
+    model = mle_model(ENV_IDS[case], n_model, model_seed, observation="grid") if screen == "mle" else None
+    sltd = [sltd_method(v, k1) for v in variants for k1 in ((False, True) if ablations else (False,))]
+    budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": fit_seed % 2**31}
+    grid = {"costs": costs, "thresholds": thresholds}
+    fitted = fit_methods([*sltd, "target", "expert"], data, tar, exp, **budget, discretizer=u.discretizer, **grid)
+    # Scored and evaluated on the grid env: the same MDP seen through the discretizer.
     grid_env = gym.make(ENV_IDS[case], observation="grid")
-    rep = HIVReproduction(case=case, dataset=data, model=(P, R))
-
-    def mc(policy: DeferralPolicy) -> EvalResult:
-        # One evaluation seed for every method: common random numbers across the table.
-        return evaluate(grid_env, tar, exp, policy, n_episodes=n_eval, seed=eval_seed)
-
-    for variant in variants:
-        for k in (n_samples, 1) if ablations else (n_samples,):
-            agent = ContinuousSLTD(
-                discretizer=u.discretizer,
-                n_samples=k,
-                n_bootstraps=n_bootstraps,
-                variant=variant,
-                seed=fit_seed % 2**31,
-            )
-            grid = agent.fit_grid(data, tar, exp, costs, thresholds)
-            if screen == "mc":
-                pols = list(grid.values())
-                scores = evaluate_many(grid_env, tar, exp, pols, n_episodes=n_screen, seed=screen_seed)
-            else:
-                scores = [exact_value(P, R, tar, exp, pol, d0) for pol in grid.values()]
-            scored = [({"c": c, "tau": x}, pol, sc) for ((c, x), pol), sc in zip(grid.items(), scores, strict=True)]
-            rep.screened[agent.name] = [(p, e) for p, _, e in scored]
-            params, policy, best = max(scored, key=lambda s: (s[2].value_mean, -s[2].defer_frequency))
-            rep.results[agent.name] = HIVResult(agent.name, params, policy, best, mc(policy))
-    T, S = tar.table.shape[:2]
-    for name, policy in (("target", DeferralPolicy.never(T, S)), ("expert", DeferralPolicy.always(T, S))):
-        rep.results[name] = HIVResult(name, {}, policy, exact_value(P, R, tar, exp, policy, d0), mc(policy))
-    return rep
+    ranking = Ranking(screen, model, n_screen, screen_seed, 1, n_eval, eval_seed)
+    title = f"== {PAPER_KEYS[case]}: HIV Case {case} ({data.n_episodes} batch patients, ranked by {screen})"
+    return run_study(grid_env, data, tar, exp, fitted, ranking, paper_key=PAPER_KEYS[case], title=title, model=model)
 
 
 @dataclass
@@ -318,16 +199,14 @@ def paired_difference(a: EvalResult, b: EvalResult) -> tuple[float, float]:
     return float(d.mean()), float(2.0 * d.std(ddof=1) / np.sqrt(len(d)))
 
 
-def ablation_gap(rep: HIVReproduction, variant: str = "full") -> tuple[float, float]:
+def ablation_gap(rep: Reproduction, variant: str = "full") -> tuple[float, float]:
     """(value of SLTD − value of its K=1 ablation, two s.e. of that difference), Monte-Carlo."""
-    full, k1 = rep.results[_NAMES[variant]].mc, rep.results[_NAMES[variant] + " (K=1)"].mc
+    full, k1 = rep.results[sltd_method(variant)].mc, rep.results[sltd_method(variant, k1=True)].mc
     return full.value_mean - k1.value_mean, float(np.hypot(full.value_se2, k1.value_se2))
 
 
 __all__ = [
     "ENV_IDS",
-    "HIVReproduction",
-    "HIVResult",
     "SubtypeDiagnostic",
     "ablation_gap",
     "case2_diagnostics",

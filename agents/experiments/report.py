@@ -1,65 +1,110 @@
-"""Summaries of sweep results: the paper's Table "value_results", per env."""
+"""One result type and one table: the paper's Table "value_results", per env."""
 
 from __future__ import annotations
 
 from collections import Counter, defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from agents.deferral import DeferralPolicy
+from agents.evaluation import EvalResult
 from agents.experiments.paper import PAPER
-from agents.experiments.runner import METHODS
+from agents.experiments.registry import METHODS
+
+#: Column heading of a ranking's score in the table.
+SCORE_LABELS = {"exact": "exact", "mle": "MLE", "mc": "screen"}
 
 
-def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+@dataclass
+class MethodResult:
+    """One method's chosen grid point: its ranking score and its Monte-Carlo evaluation.
+
+    Attributes:
+        method: Display name (``"SLTD (K=1)"``, ``"Mozannar"``, ``"target"``, ...).
+        params: The chosen grid point, spelled ``c``, ``tau``, ``alpha``.
+        mc: The reported Monte-Carlo evaluation (pooled over seeds in a sweep summary).
+        score: The value the ranking chose it by (``how``: exact, MLE model or screen).
+        how: The ranking (:data:`agents.experiments.ranking.HOW`).
+        policy: The chosen policy (``None`` in a sweep summary).
+        n_seeds: Seeds behind the numbers.
+    """
+
+    method: str
+    params: dict[str, float]
+    mc: EvalResult
+    score: EvalResult | None = None
+    how: str = "exact"
+    policy: DeferralPolicy | None = None
+    n_seeds: int = 1
+
+    @property
+    def exact(self) -> EvalResult | None:
+        """The exact value under the true model, where the ranking used it."""
+        return self.score if self.how == "exact" else None
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, MethodResult]]:
     """Per env and method: the mean over seeds of each seed's best grid point.
 
     Returns:
-        ``{env: {method: {"value", "se2", "defer", "exact", "params", "n_seeds"}}}``; the
-        two standard errors pool the seeds' (``sqrt(sum se2_i^2) / n``), and ``params`` is
-        the most frequent best grid point.
+        ``{env: {method: MethodResult}}``; the two standard errors pool the seeds'
+        (``sqrt(sum se2_i^2) / n``), ``score`` is the mean exact value (where there is
+        one), and ``params`` the most frequent best grid point.
     """
     finals: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         if r["stage"] == "final":
             finals[(r["env"], r["method"])].append(r)
-    out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
+    out: dict[str, dict[str, MethodResult]] = defaultdict(dict)
     for (env, method), rs in finals.items():
         se2 = np.array([r["value_se2"] for r in rs])
         exact = [r["exact"]["value"] for r in rs if r.get("exact")]
         params = Counter(tuple(sorted(r["params"].items())) for r in rs).most_common(1)[0][0]
-        out[env][method] = {
-            "value": float(np.mean([r["value_mean"] for r in rs])),
-            "se2": float(np.sqrt(np.sum(se2**2)) / len(rs)),
-            "defer": float(np.mean([r["defer_frequency"] for r in rs])),
-            "exact": float(np.mean(exact)) if exact else None,
-            "params": dict(params),
-            "n_seeds": len(rs),
-        }
+        mc = EvalResult(
+            float(np.mean([r["value_mean"] for r in rs])),
+            float(np.sqrt(np.sum(se2**2)) / len(rs)),
+            float(np.mean([r["defer_frequency"] for r in rs])),
+        )
+        score = EvalResult(float(np.mean(exact)), 0.0, float("nan")) if exact else None
+        out[env][method] = MethodResult(method, dict(params), mc, score, n_seeds=len(rs))
     return dict(out)
 
 
-def format_table(summary: dict[str, dict[str, Any]], env: str) -> str:
-    """One env's table, methods in the paper's order, with the paper's numbers beside ours."""
-    paper = PAPER.get(env, {})
-    rows = summary.get(env, {})
+def format_table(
+    results: dict[str, MethodResult] | Iterable[MethodResult],
+    paper_key: str,
+    *,
+    title: str | None = None,
+    how: str = "exact",
+) -> str:
+    """One env's table, methods in the paper's order, with the paper's numbers beside ours.
+
+    Args:
+        results: One :class:`MethodResult` per method.
+        paper_key: The env's key in :data:`agents.experiments.paper.PAPER`.
+        title: First line (default ``"== paper_key"``).
+        how: The ranking, which names the score column.
+    """
+    rows = results if isinstance(results, dict) else {r.method: r for r in results}
+    paper = PAPER.get(paper_key, {})
     head = (
-        f"{'method':<24}{'value ± 2 s.e.':>19}{'exact':>9}{'defer':>8}   {'paper':>16}{'defer':>7}  seeds  best params"
+        f"{'method':<24}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}   {'paper':>16}{'defer':>7}"
+        "  seeds  best params"
     )
-    lines = [f"== {env}", head, "-" * len(head)]
-    for name in METHODS:
-        if name not in rows:
-            continue
+    lines = [title or f"== {paper_key}", head, "-" * len(head)]
+    for name in [m for m in METHODS if m in rows] + [m for m in rows if m not in METHODS]:
         r = rows[name]
         pv = paper.get(name)
         paper_s = f"{pv[0]:.3f} ± {pv[1]:.3f}" if pv else "—"
         pdef = f"{pv[2]:.3f}" if pv and pv[2] is not None else "N/A"
-        fixed = name in ("target", "expert")
-        ours_def = "N/A" if fixed else f"{r['defer']:.3f}"
-        exact = f"{r['exact']:.3f}" if r["exact"] is not None else "—"
-        params = ", ".join(f"{k}={v:g}" for k, v in r["params"].items()) or "—"
+        ours_def = "N/A" if name in ("target", "expert") else f"{r.mc.defer_frequency:.3f}"
+        score = f"{r.score.value_mean:.3f}" if r.score is not None else "—"
+        params = ", ".join(f"{k}={v:g}" for k, v in r.params.items()) or "—"
         lines.append(
-            f"{name:<24}{r['value']:>9.3f} ± {r['se2']:<7.3f}{exact:>9}{ours_def:>8}   {paper_s:>16}{pdef:>7}"
-            f"  {r['n_seeds']:>5}  {params}"
+            f"{name:<24}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}   {paper_s:>16}"
+            f"{pdef:>7}  {r.n_seeds:>5}  {params}"
         )
     return "\n".join(lines)

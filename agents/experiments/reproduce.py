@@ -9,26 +9,22 @@ from typing import Any
 import numpy as np
 
 from agents.data import collect
+from agents.deferral import DeferralPolicy
 from agents.experiments import plots
+from agents.experiments.backends import run_sweep
+from agents.experiments.registry import ENVS, METHODS, available_envs, make_env
 from agents.experiments.report import format_table, summarize
-from agents.experiments.runner import (
-    ENVS,
-    TaskConfig,
-    available_envs,
-    available_methods,
-    make_env,
-    make_tasks,
-    run_sweep,
-)
+from agents.experiments.study import deferral_maps
+from agents.experiments.tasks import TaskConfig, make_tasks
 from agents.experiments.trajectories import rollouts
 from agents.sltd import SLTD
 from agents.uncertainty import decompose_uncertainty
 
-#: Budgets: "fast" is the README's main command (minutes on 2 cores), "full" the paper's protocol.
-PROFILES = {
-    "fast": {"seeds": 2, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=100)},
-    "full": {"seeds": 5, "config": TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=100)},
-}
+#: Seeds per profile: "fast" is the README's main command (minutes on 2 cores), "full" the paper's protocol.
+PROFILES = {"fast": 2, "full": 5}
+#: The budget of both profiles: the paper's K, bootstraps and evaluation episodes; a
+#: 100-episode screen per grid point where there is no exact value.
+STUDY = TaskConfig(n_samples=200, n_bootstraps=5, n_eval=1000, n_screen=100)
 
 
 def reproduce(
@@ -53,15 +49,12 @@ def reproduce(
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
     envs = available_envs() if envs == ["all"] else envs
-    prof = PROFILES[profile]
-    cfg = config or prof["config"]
-    n_seeds = seeds or prof["seeds"]
-    methods = methods or available_methods()
+    cfg = config or STUDY
     out = Path(out)
-    tasks = make_tasks(envs, range(n_seeds), methods, cfg)
+    tasks = make_tasks(envs, range(seeds or PROFILES[profile]), methods or list(METHODS), cfg)
     rows = run_sweep(tasks, out / "results.jsonl", backend=backend, workers=workers, address=address, progress=progress)
     summary = summarize(rows)
-    tables = {env: format_table(summary, env) for env in envs}
+    tables = {env: format_table(summary.get(env, {}), env) for env in envs}
     (out / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")
     paths: list[Path] = []
     if figures:
@@ -71,24 +64,17 @@ def reproduce(
 
 
 def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, cfg: TaskConfig) -> list[Path]:
-    from agents.deferral import DeferralPolicy
-
     e = make_env(env)
     u = e.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     paths = [plots.plot_tradeoff(rows, env, folder / f"{env}_tradeoff.png")]
     data = collect(e, exp, n_episodes=cfg.n_episodes or ENVS[env][1], seed=0)
-    maps = {}
-    for variant in ("full", "stationary", "one_step"):
-        agent = SLTD(
-            cost=0.0, threshold=0.0, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, variant=variant, seed=0
-        )
-        maps[agent.name] = agent.fit(data, tar, exp).probabilities
+    maps = deferral_maps(data, tar, exp, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
     paths.append(plots.plot_deferral_maps(maps, folder / f"{env}_deferral_maps.png", title=f"{env}, c = 0"))
     best = summary[env].get("SLTD")
     if best is None:
         return paths
-    p = best["params"]
+    p = best.params
     agent = SLTD(cost=p["c"], threshold=p["tau"], n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
     g = agent.fit(data, tar, exp)
     T, S = g.probabilities.shape

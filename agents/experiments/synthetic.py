@@ -1,61 +1,26 @@
-"""Reproduce the synthetic column of the paper's Table "value_results" (SLTD, variants, baselines)."""
+"""Reproduce the synthetic column of the paper's Table "value_results" (SLTD, variants, baselines).
+
+Protocol: ``n_episodes`` of expert batch data; every method fitted on the paper's grids
+(:mod:`agents.experiments.registry`); grid points ranked by their *exact* value under the
+true dynamics (no Monte-Carlo noise in the selection); the chosen points evaluated with
+``n_eval`` Monte-Carlo episodes. ``sltd reproduce --env synthetic`` runs the same
+protocol per seed.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import gymnasium as gym
-import numpy as np
 
 from agents.baselines import ALPHAS, OnlineDeferral
-from agents.data import EpisodeDataset, collect
-from agents.deferral import DeferralPolicy
-from agents.evaluation import EvalResult, evaluate, exact_value
+from agents.data import collect
 from agents.experiments.paper import PAPER
-from agents.experiments.sweep import BASELINES, COSTS, THRESHOLDS, SweepRow, best_rows, sweep_baselines, sweep_sltd
-from agents.sltd import SLTD, VARIANTS
+from agents.experiments.ranking import Ranking
+from agents.experiments.registry import BASELINES, COSTS, METHODS, THRESHOLDS
+from agents.experiments.study import Reproduction, deferral_maps, fit_methods, run_study
 
+ENV_ID = "sltd/Synthetic-v0"
 #: The paper's Table "value_results", Synthetic column: (value, 2 s.e., deferral frequency).
 PAPER_SYNTHETIC = PAPER["synthetic"]
-
-
-@dataclass
-class MethodResult:
-    """The best grid point of one method, evaluated."""
-
-    method: str
-    params: dict[str, float]
-    policy: DeferralPolicy
-    exact: EvalResult
-    mc: EvalResult
-
-
-@dataclass
-class SyntheticReproduction:
-    """Everything the synthetic reproduction measured."""
-
-    dataset: EpisodeDataset
-    results: dict[str, MethodResult]
-    rows: list[SweepRow] = field(repr=False)
-    maps: dict[str, np.ndarray] = field(repr=False)  #: g~ at c = 0, tau = 0 per variant (Figure def_policy_plot)
-
-    def table(self) -> str:
-        """The results table, with the paper's numbers beside ours."""
-        lines = [
-            f"{'method':<24}{'value ± 2 s.e.':>18}{'exact':>9}{'defer':>8}   {'paper':>16}{'defer':>7}   best params",
-            "-" * 110,
-        ]
-        for name, r in self.results.items():
-            pv = PAPER_SYNTHETIC.get(name)
-            paper = f"{pv[0]:.3f} ± {pv[1]:.3f}" if pv else "—"
-            pdef = f"{pv[2]:.3f}" if pv and pv[2] is not None else "N/A"
-            params = ", ".join(f"{k}={v:g}" for k, v in r.params.items()) or "—"
-            ours_def = f"{r.mc.defer_frequency:.3f}" if r.method not in ("target", "expert") else "N/A"
-            lines.append(
-                f"{name:<24}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<6.3f}{r.exact.value_mean:>9.3f}{ours_def:>8}"
-                f"   {paper:>16}{pdef:>7}   {params}"
-            )
-        return "\n".join(lines)
 
 
 def reproduce_synthetic(
@@ -71,7 +36,7 @@ def reproduce_synthetic(
     online_timesteps: int = 0,
     online_costs: tuple[float, ...] | None = None,
     seed: int = 0,
-) -> SyntheticReproduction:
+) -> Reproduction:
     """Collect expert batch data, sweep every SLTD variant, its K=1 ablation and the baselines, evaluate.
 
     Args:
@@ -81,48 +46,22 @@ def reproduce_synthetic(
         n_eval: Monte-Carlo evaluation episodes per reported policy.
         costs, thresholds: The sweep grid.
         alphas: Mozannar's alpha grid.
-        baselines: Batch-data baselines to sweep (any of ``agents.experiments.BASELINES``).
+        baselines: Batch-data baselines to sweep (any of ``registry.BASELINES``).
         online_timesteps: Training steps of the online DQN baseline per cost; 0 (the
             default) leaves it out (it needs stable-baselines3 and takes a while).
         online_costs: Its cost grid (default: ``costs``).
         seed: Seed for the data, the fits and the evaluations.
     """
-    env = gym.make("sltd/Synthetic-v0")
+    env = gym.make(ENV_ID)
     u = env.unwrapped
     tar, exp = u.target_policy, u.expert_policy
-    P, R = u.transition_model()
     data = collect(env, exp, n_episodes=n_episodes, seed=seed)
-    rows: list[SweepRow] = []
-    maps = {}
-    for variant in VARIANTS:
-        for k in (n_samples, 1):
-            rows += sweep_sltd(
-                env,
-                data,
-                tar,
-                exp,
-                variant=variant,
-                n_samples=k,
-                n_bootstraps=n_bootstraps,
-                costs=costs,
-                thresholds=thresholds,
-                seed=seed,
-            )
-        agent = SLTD(
-            cost=0.0, threshold=0.0, n_samples=n_samples, n_bootstraps=n_bootstraps, variant=variant, seed=seed
-        )
-        maps[agent.name] = agent.fit(data, tar, exp).probabilities
-    rows += sweep_baselines(env, data, tar, exp, methods=baselines, costs=costs, alphas=alphas)
+    methods = [m for m in METHODS if m not in BASELINES] + list(baselines)
+    budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": seed}
+    fitted = fit_methods(methods, data, tar, exp, **budget, costs=costs, thresholds=thresholds, alphas=alphas)
     if online_timesteps:
-        for c in costs if online_costs is None else online_costs:
-            online = OnlineDeferral("sltd/Synthetic-v0", cost=c, total_timesteps=online_timesteps, seed=seed)
-            policy = online.fit(data, tar, exp)
-            rows.append(SweepRow(online.name, {"c": c}, policy, exact_value(P, R, tar, exp, policy)))
-    results = {}
-    for name, row in best_rows(rows).items():
-        mc = evaluate(env, tar, exp, row.policy, n_episodes=n_eval, seed=seed + 1)
-        results[name] = MethodResult(name, row.params, row.policy, row.exact, mc)
-    for name, policy in (("target", DeferralPolicy.never(15, 8)), ("expert", DeferralPolicy.always(15, 8))):
-        mc = evaluate(env, tar, exp, policy, n_episodes=n_eval, seed=seed + 1)
-        results[name] = MethodResult(name, {}, policy, exact_value(P, R, tar, exp, policy), mc)
-    return SyntheticReproduction(dataset=data, results=results, rows=rows, maps=maps)
+        online = [OnlineDeferral(ENV_ID, c, total_timesteps=online_timesteps, seed=seed) for c in online_costs or costs]
+        fitted[online[0].name] = [({"c": a.cost}, a.fit(data, tar, exp)) for a in online]
+    maps = deferral_maps(data, tar, exp, n_samples=n_samples, n_bootstraps=n_bootstraps, seed=seed)
+    ranking = Ranking("exact", n_eval=n_eval, eval_seed=seed + 1)
+    return run_study(env, data, tar, exp, fitted, ranking, paper_key="synthetic", maps=maps)

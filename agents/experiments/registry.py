@@ -1,0 +1,145 @@
+"""What a study runs: the envs, the paper's grids and the methods.
+
+Every method is an agent with a ``fit_grid`` (SLTD and its variants with K samples and
+the K = 1 ablation, the three batch baselines) or a fixed rule (``target`` never
+defers, ``expert`` always does); :func:`fit_method_grid` fits one on its whole grid in
+one call, so each method shares its precomputation (SLTD: one set of posterior draws)
+over the grid. On envs with Box observations the SLTD methods are
+:class:`~agents.sltd.ContinuousSLTD` on the env's discretizer.
+
+Appendix "Hyperparameters and Settings": c in :data:`COSTS`, tau in :data:`THRESHOLDS`,
+Mozannar's alpha in :data:`ALPHAS`; K = 200 (K = 1 for the ablations), 5 bootstraps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+
+import sltd_envs
+from agents.baselines import ALPHAS, AugmentedMDP, MadrasDefer, MozannarDefer
+from agents.data import EpisodeDataset
+from agents.deferral import DeferralPolicy
+from agents.sltd import SLTD, VARIANTS, ContinuousSLTD
+
+COSTS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+THRESHOLDS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: The batch-data baselines, by display name.
+BASELINES = ("Augmented-MDP", "Mozannar", "Madras")
+
+#: Short env names used on the command line -> (env id, default batch episodes).
+ENVS: dict[str, tuple[str, int]] = {
+    "synthetic": ("sltd/Synthetic-v0", 1000),
+    "diabetes": ("sltd/DiabetesDrift-v0", 10),
+    "hiv1": ("sltd/HIV-CaseI-v0", 100),
+    "hiv2": ("sltd/HIV-CaseII-v0", 100),
+}
+#: Constructor arguments of the sweep's envs. The tabular methods need discrete states,
+#: so the HIV envs run on their 100-state grid.
+ENV_KWARGS: dict[str, dict[str, Any]] = {"hiv1": {"observation": "grid"}, "hiv2": {"observation": "grid"}}
+
+#: One grid point: its parameters (spelled ``c``, ``tau``, ``alpha``) and its policy.
+Fitted = list[tuple[dict[str, float], DeferralPolicy]]
+
+
+def available_envs() -> list[str]:
+    """Short names of the envs registered in this install."""
+    return [name for name, (env_id, _) in ENVS.items() if env_id in sltd_envs.ENV_IDS]
+
+
+def resolve_env(name: str) -> str:
+    """Short name or env id -> env id, with a clear error for unknown names."""
+    env_id = ENVS[name][0] if name in ENVS else name
+    if env_id not in sltd_envs.ENV_IDS:
+        raise ValueError(f"unknown or unavailable env {name!r}; choose from {available_envs()} or a registered id")
+    return env_id
+
+
+def make_env(name: str) -> gym.Env:
+    """The sweep's env for a short name (or an env id), with its sweep arguments."""
+    return gym.make(resolve_env(name), **ENV_KWARGS.get(name, {}))
+
+
+@dataclass(frozen=True)
+class FixedRule:
+    """A method without parameters: never defer (``target``) or always defer (``expert``)."""
+
+    name: str
+    always: bool
+
+    def policy(self, target_policy: Any) -> DeferralPolicy:
+        """The rule over the target's (T, S) table."""
+        T, S = target_policy.table.shape[:2]
+        return DeferralPolicy.always(T, S) if self.always else DeferralPolicy.never(T, S)
+
+
+def sltd_method(variant: str, k1: bool = False) -> str:
+    """The method name of an SLTD variant, e.g. ``"SLTD-stationary (K=1)"``."""
+    return SLTD(variant=variant, n_samples=1 if k1 else 2).name
+
+
+def _sltd(variant: str, k1: bool) -> Callable[..., SLTD]:
+    def build(*, n_samples: int, n_bootstraps: int, seed: int, discretizer: Any = None) -> SLTD:
+        kw = {"n_samples": 1 if k1 else n_samples, "n_bootstraps": n_bootstraps, "variant": variant, "seed": seed}
+        return SLTD(**kw) if discretizer is None else ContinuousSLTD(discretizer=discretizer, **kw)
+
+    return build
+
+
+def _plain(make: Callable[[], Any]) -> Callable[..., Any]:
+    return lambda **_: make()  # deterministic methods take no budget and no seed
+
+
+#: Method name -> builder ``(n_samples=, n_bootstraps=, seed=, discretizer=None) -> agent``,
+#: in the paper's table order.
+METHODS: dict[str, Callable[..., Any]] = {
+    **{sltd_method(v, k1): _sltd(v, k1) for k1 in (False, True) for v in VARIANTS},
+    "Augmented-MDP": _plain(AugmentedMDP),
+    "Mozannar": _plain(MozannarDefer),
+    "Madras": _plain(MadrasDefer),
+    "target": _plain(lambda: FixedRule("target", always=False)),
+    "expert": _plain(lambda: FixedRule("expert", always=True)),
+}
+
+
+def make_agent(method: str, *, n_samples: int = 200, n_bootstraps: int = 5, seed: int = 0, discretizer: Any = None):
+    """The agent (or fixed rule) of a registered method.
+
+    Raises:
+        ValueError: for an unknown method.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
+    return METHODS[method](n_samples=n_samples, n_bootstraps=n_bootstraps, seed=seed, discretizer=discretizer)
+
+
+def fit_method_grid(
+    agent: Any,
+    dataset: EpisodeDataset,
+    target_policy: Any,
+    expert_policy: Any,
+    *,
+    costs: Iterable[float] = COSTS,
+    thresholds: Iterable[float] = THRESHOLDS,
+    alphas: Iterable[float] = ALPHAS,
+) -> Fitted:
+    """Fit ``agent`` on its whole grid in one ``fit_grid`` call (the one place that calls it).
+
+    SLTD sweeps (c, tau), Mozannar (c, alpha), Augmented-MDP and Madras c; a
+    :class:`FixedRule` has one point without parameters.
+
+    Returns:
+        ``[(params, policy)]`` in the grid's row-major order.
+    """
+    if isinstance(agent, FixedRule):
+        return [({}, agent.policy(target_policy))]
+    if isinstance(agent, SLTD):
+        grid = agent.fit_grid(dataset, target_policy, expert_policy, list(costs), list(thresholds))
+        return [({"c": c, "tau": tau}, g) for (c, tau), g in grid.items()]
+    if isinstance(agent, MozannarDefer):
+        grid = agent.fit_grid(dataset, target_policy, expert_policy, list(costs), list(alphas))
+        return [({"c": c, "alpha": a}, g) for (c, a), g in grid.items()]
+    return [({"c": c}, g) for c, g in agent.fit_grid(dataset, target_policy, expert_policy, list(costs)).items()]
