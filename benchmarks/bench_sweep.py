@@ -18,8 +18,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from agents.experiments.reproduce import PROFILES
-from agents.experiments.runner import available_envs, available_methods, make_tasks, run_sweep
+from agents.experiments.backends import run_sweep
+from agents.experiments.registry import METHODS, available_envs
+from agents.experiments.reproduce import PROFILES, STUDY
+from agents.experiments.tasks import make_tasks
 
 TARGET_S = 30 * 60
 
@@ -27,15 +29,14 @@ TARGET_S = 30 * 60
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", nargs="+", default=None, help="default: every available env")
-    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--seeds", type=int, default=PROFILES["full"])
     parser.add_argument("--backend", choices=["local", "process", "ray"], default="process")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     envs = args.env or available_envs()
-    cfg = PROFILES["full"]["config"]
-    methods = available_methods()
+    methods = list(METHODS)
     print(f"envs {envs}; methods {methods}; {args.seeds} seeds; backend {args.backend} x {args.workers}")
-    tasks = make_tasks(envs, range(args.seeds), methods, cfg)
+    tasks = make_tasks(envs, range(args.seeds), methods, STUDY)
     with tempfile.TemporaryDirectory() as tmp:
         # One sweep for everything, as `sltd reproduce --env all --full` runs it: one pool,
         # longest tasks first.

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import sltd_envs  # noqa: F401
 from agents.experiments.diabetes import reproduce_diabetes
-from agents.experiments.sweep import COSTS, THRESHOLDS
+from agents.experiments.registry import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
 
 

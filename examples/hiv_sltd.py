@@ -25,7 +25,9 @@ Run:
 
 Measured with ``python examples/hiv_sltd.py`` (K=50, 3 bootstraps, 20 patients, 1000
 Monte-Carlo episodes, seed 0; value ± 2 s.e.; "MLE value" is the value under the MLE model;
-our reward scale differs from the paper's, compare orderings). Case I (160 s)::
+our reward scale differs from the paper's, compare orderings), before the tables took
+the one layout of ``agents.experiments.report.format_table`` (whose score column is the
+ranking's: "screen" for ``--screen mc``, "MLE" for ``--screen mle``). Case I (160 s)::
 
     method                 value ± 2 s.e.   defer  MLE value   paper             defer   params
     SLTD                   3.343 ± 0.191    0.597   3.655     14.792 ± 0.267    0.342   c=0.5, tau=0.2
@@ -56,7 +58,9 @@ ablation's best point is "never defer" (the target), below its K=200 version. Th
 margins over the target are small: with patients' returns spread from -8 (subtype C on
 the target) to +16 (subtype B), the unpaired intervals overlap.
 
-With ``--screen mle`` (the same fits), Case I (136 s)::
+With ``--screen mle`` (the same fits; measured before the one MLE model of
+``agents.experiments.ranking.mle_model``, whose never-seen (cell, action) pairs are
+self-loops rather than the pooled counts of the cell), Case I (136 s)::
 
     method                 value ± 2 s.e.   defer  MLE value   paper             defer
     SLTD                   3.343 ± 0.191    0.597   3.265      14.792 ± 0.267    0.342
@@ -105,7 +109,7 @@ from agents.experiments.hiv import (
     paired_difference,
     reproduce_hiv,
 )
-from agents.experiments.sweep import COSTS, THRESHOLDS
+from agents.experiments.registry import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
 
 SMALL_GRID = ((0.0, 0.1, 1.0), (0.0, 0.4))

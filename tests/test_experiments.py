@@ -13,8 +13,10 @@ from pathlib import Path
 import pytest
 
 from agents.cli import main
+from agents.experiments.backends import run_sweep
 from agents.experiments.report import format_table, summarize
-from agents.experiments.runner import TaskConfig, load_results, make_tasks, run_sweep
+from agents.experiments.results import load_results
+from agents.experiments.tasks import TaskConfig, make_tasks
 
 TINY = TaskConfig(
     n_episodes=60,
@@ -62,10 +64,10 @@ def test_local_sweep_rows(local_rows):
     sltd = [r for r in local_rows if r["method"] == "SLTD" and r["stage"] == "screen"]
     assert len(sltd) == 2 * 4  # 2 seeds x (2 costs x 2 thresholds)
     summary = summarize(local_rows)
-    table = format_table(summary, "synthetic")
+    table = format_table(summary["synthetic"], "synthetic")
     for name in METHODS:
         assert name in table
-    assert summary["synthetic"]["target"]["exact"] == pytest.approx(-1.793, abs=1e-3)
+    assert summary["synthetic"]["target"].exact.value_mean == pytest.approx(-1.793, abs=1e-3)
 
 
 def test_process_backend_matches_local(local_rows, tmp_path):
@@ -251,15 +253,52 @@ def test_rollouts_match_exact_value(vector):
 
 def test_mle_screening_on_hiv_grid():
     """Envs without a true model are screened on a fitted MLE model, then evaluated by MC."""
-    import numpy as np
+    from agents.experiments.tasks import Task, run_task
 
-    from agents.experiments.runner import Task, run_task, screening_model
-
-    P, R, d0 = screening_model("hiv1", n_episodes=12)
-    assert P.shape == (28, 100, 25, 100) and np.allclose(P.sum(axis=-1), 1.0)
-    assert np.all(np.isfinite(R)) and d0.sum() == pytest.approx(1.0)
     cfg = TaskConfig(n_episodes=8, n_samples=4, n_bootstraps=1, n_eval=8, n_model=12, costs=(0.5,), thresholds=(0.4,))
     rows = run_task(Task("hiv1", 0, "SLTD", cfg))
     assert [r["stage"] for r in rows] == ["screen", "final"]
     assert rows[0]["screen"] == "mle" and rows[0]["exact"] is None
     assert rows[1]["n_episodes"] == 8
+
+
+def test_pick_best_breaks_ties_by_value_then_deferral_then_grid_order():
+    from agents import EvalResult
+    from agents.experiments.ranking import pick_best
+
+    scores = [EvalResult(1.0, 0, 0.5), EvalResult(2.0, 0, 0.6), EvalResult(2.0, 0, 0.2), EvalResult(2.0, 0, 0.2)]
+    assert pick_best(scores, lambda i: scores[i]) == (2, scores[2])
+    # Finalists: the best three by score (2, 3, 1) are re-evaluated and the best final evaluation
+    # wins; equal finals go to the better-scored point.
+    finals = {1: EvalResult(3.0, 0, 0.6), 2: EvalResult(1.0, 0, 0.2), 3: EvalResult(3.0, 0, 0.6)}
+    assert pick_best(scores, finals.__getitem__, n_finalists=3) == (3, finals[3])
+
+
+def test_registry_fits_every_method_on_its_grid():
+    import gymnasium as gym
+
+    from agents import collect
+    from agents.experiments.ranking import score
+    from agents.experiments.registry import fit_method_grid, make_agent
+
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    data = collect(env, u.expert_policy, 60, seed=0)
+    grid = {"costs": (0.0, 0.5), "thresholds": (0.2,), "alphas": (0.0, 1.0)}
+    keys = {}
+    for method in ("SLTD (K=1)", "Mozannar", "Madras", "expert"):
+        fitted = fit_method_grid(
+            make_agent(method, n_bootstraps=1, seed=0), data, u.target_policy, u.expert_policy, **grid
+        )
+        keys[method] = [tuple(params) for params, _ in fitted]
+        assert len(score(env, u.target_policy, u.expert_policy, [g for _, g in fitted], "exact")) == len(fitted)
+    assert keys == {
+        "SLTD (K=1)": [("c", "tau")] * 2,
+        "Mozannar": [("c", "alpha")] * 4,
+        "Madras": [("c",)] * 2,
+        "expert": [()],
+    }
+    with pytest.raises(ValueError, match="how must be one of"):
+        score(env, u.target_policy, u.expert_policy, [], "best")
+    with pytest.raises(ValueError, match="needs model"):
+        score(env, u.target_policy, u.expert_policy, [], "mle")

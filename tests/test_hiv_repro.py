@@ -18,12 +18,14 @@ import pytest
 
 from agents.experiments.hiv import (
     DEFAULT_BATCH,
+    ENV_IDS,
     ablation_gap,
     case2_diagnostics,
     mle_model,
     paired_difference,
     reproduce_hiv,
 )
+from agents.experiments.ranking import model_from_counts
 
 
 def _small(n_episodes: int):
@@ -59,42 +61,56 @@ def test_small_reproduction_prints_the_table(small_default):
     for name in ("SLTD", "SLTD (K=1)", "target", "expert"):
         assert name in small_default.results and name in table
     assert "14.792" in table  # the paper's SLTD value sits beside ours
-    assert len(small_default.screened["SLTD"]) == 6  # every grid point was screened
+    assert sum(row.method == "SLTD" for row in small_default.rows) == 6  # every grid point was screened
 
 
 def test_mle_model_is_a_distribution():
-    P, R, d0 = mle_model("II", 20, seed=3)
+    P, R, d0 = mle_model(ENV_IDS["II"], 20, seed=3, observation="grid")
     assert P.shape == (28, 100, 25, 100) and R.shape == (28, 100, 25)
     np.testing.assert_allclose(P.sum(axis=-1), 1.0)
-    assert d0.sum() == pytest.approx(1.0)
+    assert np.all(np.isfinite(R)) and d0.sum() == pytest.approx(1.0)
+
+
+def test_mle_model_fallbacks():
+    """Unseen (t, s, a) take the counts of (s, a) pooled over t; a never-seen (s, a) is a zero-reward self-loop."""
+    counts, rewards = np.zeros((3, 2, 2, 2)), np.zeros((3, 2, 2))
+    counts[0, 0, 0] = [1, 3]  # (s=0, a=0) seen at t = 0 and 2 only
+    counts[2, 0, 0] = [1, 0]
+    rewards[0, 0, 0], rewards[2, 0, 0] = 4.0, 1.0
+    counts[:, 1, :] = [[0, 2], [1, 1]]  # s = 1 seen with both actions at every t
+    rewards[:, 1, :] = 1.0
+    P, R = model_from_counts(counts, rewards)
+    np.testing.assert_array_equal(P[0, 0, 0], [0.25, 0.75])
+    np.testing.assert_array_equal(P[1, 0, 0], [0.4, 0.6])  # pooled over t: (1 + 1, 3 + 0) / 5
+    assert R[1, 0, 0] == 1.0 and R[0, 0, 0] == 1.0  # (4 + 1) / 5 and 4 / 4
+    np.testing.assert_array_equal(P[:, 0, 1], [[1, 0]] * 3)  # (0, 1) never seen: stay, no reward
+    assert (R[:, 0, 1] == 0).all()
+    np.testing.assert_array_equal(P[:, 1, 0], [[0, 1]] * 3)
 
 
 def test_sltd_beats_target_and_expert_under_the_mle_model(small):
     res = small.results
-    assert res["SLTD"].mle.value_mean > max(res["target"].mle.value_mean, res["expert"].mle.value_mean)
+    assert res["SLTD"].score.value_mean > max(res["target"].score.value_mean, res["expert"].score.value_mean)
     # Neither base policy dominates in the redesigned Case I: the target is better overall.
-    assert res["target"].mle.value_mean > res["expert"].mle.value_mean
+    assert res["target"].score.value_mean > res["expert"].score.value_mean
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="measured: with 20 patients the reduced budget (K=10, one bootstrap, 3 x 2 grid) picks tau=1, "
-    "which never defers: SLTD 3.246 = target 3.246 under the MLE model; the full protocol (K=50, 3 "
-    "bootstraps, the paper's grid) beats both with 20 patients (the slow test)",
-)
 def test_sltd_beats_target_and_expert_under_the_mle_model_default_batch(small_default):
+    # Measured: SLTD 3.023 (c=0, tau=0.4) > target 3.001 > expert -0.176. Before the one MLE model
+    # (whose never-seen (s, a) are self-loops, not the pooled counts of s) this budget picked tau=1,
+    # which never defers (SLTD = target = 3.246).
     res = small_default.results
-    assert res["SLTD"].mle.value_mean > max(res["target"].mle.value_mean, res["expert"].mle.value_mean)
+    assert res["SLTD"].score.value_mean > max(res["target"].score.value_mean, res["expert"].score.value_mean)
 
 
 @pytest.mark.xfail(
     strict=False,
     reason="measured: in Case I the K=1 ablation is not worse than SLTD under the MLE model at reduced "
-    "budgets (4.42 vs 3.81 at K=10, 4.12 vs 3.68 at K=50 with 3 bootstraps); see the issue-6 report",
+    "budgets (4.03 vs 3.73 at K=10, one bootstrap, 50 patients); see the issue-6 report",
 )
 def test_k1_ablation_not_better_under_the_mle_model(small):
     res = small.results
-    assert res["SLTD"].mle.value_mean >= res["SLTD (K=1)"].mle.value_mean
+    assert res["SLTD"].score.value_mean >= res["SLTD (K=1)"].score.value_mean
 
 
 def test_case2_is_a_deferral_problem():

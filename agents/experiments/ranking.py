@@ -10,10 +10,11 @@ The paper picks the parameters with the highest value under the true dynamics. A
   common random numbers (:func:`agents.evaluate_many`).
 
 :func:`pick_best` then takes the ``n_finalists`` best by score, evaluates each with
-``n_eval`` Monte-Carlo episodes and reports the best of those; ties go to the higher
-value, then the lower deferral frequency, then the earlier grid point. With one
-finalist (the default, and the only sensible choice for the noise-free ``"exact"`` and
-``"mle"`` scores) that is the best-scored point.
+``n_eval`` Monte-Carlo episodes and reports the best of those. Ties go to the higher
+value, then the lower deferral frequency (deferring costs the expert's time, so at
+equal value less of it is better), then the earlier grid point (among finalists: the
+better-scored one). With one finalist (the default, and the only one for the
+noise-free ``"exact"`` and ``"mle"`` scores) that is the best-scored point.
 """
 
 from __future__ import annotations
@@ -102,7 +103,8 @@ def pick_best(
 
     Returns:
         ``(index, final evaluation)`` of the best finalist. Ties: higher value, then
-        lower deferral frequency, then the earlier grid point (for scores and finals).
+        lower deferral frequency, then the earlier grid point (among finals: the
+        better-scored one).
     """
     order = sorted(range(len(scores)), key=lambda i: _key(scores[i]), reverse=True)  # stable: ties keep grid order
     finals = {i: final(i) for i in order[: max(1, n_finalists)]}
@@ -202,16 +204,24 @@ def mle_model(
         np.add.at(counts, (steps, obs[:, :-1], a, obs[:, 1:]), 1.0)
         np.add.at(r_sum, (steps, obs[:, :-1], a), roll.record["rewards"])
         done += n
-    pooled, pooled_r = counts.sum(axis=0), r_sum.sum(axis=0)
+    P, R = model_from_counts(counts, r_sum)
+    return P, R, d0 / d0.sum()
+
+
+def model_from_counts(counts: np.ndarray, reward_sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood ``(P, R)`` from transition counts (T, S, A, S) and reward sums (T, S, A).
+
+    A (t, s, a) without counts takes the counts of (s, a) pooled over t; an (s, a) never
+    seen at all becomes a self-loop with zero reward.
+    """
+    pooled, pooled_r = counts.sum(axis=0), reward_sums.sum(axis=0)
     n_t, n_pooled = counts.sum(axis=-1), pooled.sum(axis=-1)
     seen, seen_pooled = n_t > 0, np.broadcast_to(n_pooled > 0, n_t.shape)
-    P = np.zeros_like(counts)
-    R = np.zeros_like(r_sum)
-    P[seen], R[seen] = counts[seen] / n_t[seen][:, None], r_sum[seen] / n_t[seen]
+    P, R = np.zeros_like(counts), np.zeros_like(reward_sums)
+    P[seen], R[seen] = counts[seen] / n_t[seen][:, None], reward_sums[seen] / n_t[seen]
     fall = ~seen & seen_pooled
-    t_idx, s_idx, a_idx = np.nonzero(fall)
-    P[fall] = pooled[s_idx, a_idx] / n_pooled[s_idx, a_idx][:, None]
-    R[fall] = pooled_r[s_idx, a_idx] / n_pooled[s_idx, a_idx]
-    t_idx, s_idx, a_idx = np.nonzero(~seen_pooled)
-    P[t_idx, s_idx, a_idx, s_idx] = 1.0
-    return P, R, d0 / d0.sum()
+    _, s, a = np.nonzero(fall)
+    P[fall], R[fall] = pooled[s, a] / n_pooled[s, a][:, None], pooled_r[s, a] / n_pooled[s, a]
+    t, s, a = np.nonzero(~seen_pooled)
+    P[t, s, a, s] = 1.0
+    return P, R
