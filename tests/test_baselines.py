@@ -5,13 +5,12 @@ from __future__ import annotations
 import dataclasses
 import itertools
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
 from scipy.optimize import minimize, minimize_scalar
 
-from agents import AugmentedMDP, EpisodeDataset, MadrasDefer, MozannarDefer, collect, exact_value
+from agents import AugmentedMDP, EpisodeDataset, MadrasDefer, MozannarDefer, exact_value
 from agents.baselines import plan_augmented
 from agents.baselines._common import feature_matrix, myopic_rewards
 from agents.baselines.augmented_mdp import behavior_policy
@@ -23,11 +22,8 @@ from sltd_envs.core.policies import TabularPolicy
 
 
 @pytest.fixture(scope="module")
-def synth():
-    env = gym.make("sltd/Synthetic-v0")
-    u = env.unwrapped
-    data = collect(env, u.expert_policy, n_episodes=300, seed=0)
-    return env, u.target_policy, u.expert_policy, data
+def synth(synthetic_batch):
+    return synthetic_batch
 
 
 def _random_model(rng, T=3, S=3, A=2):

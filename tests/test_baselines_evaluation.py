@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import sltd_envs  # noqa: F401
-from agents import AugmentedMDP, DeferralPolicy, collect, evaluate, exact_value
+from agents import AugmentedMDP, DeferralPolicy, evaluate, exact_value
 
 
 def make_synthetic_vec(num_envs: int, **kwargs):
@@ -31,16 +31,14 @@ else:
 
 
 @pytest.fixture(scope="module")
-def setup():
-    env = gym.make("sltd/Synthetic-v0")
-    u = env.unwrapped
-    P, R = u.transition_model()
-    data = collect(env, u.expert_policy, n_episodes=300, seed=0)
-    aug = AugmentedMDP(cost=0.1).fit(data, u.target_policy, u.expert_policy)
+def setup(synthetic_batch):
+    env, tar, exp, data = synthetic_batch
+    P, R = env.unwrapped.transition_model()
+    aug = AugmentedMDP(cost=0.1).fit(data, tar, exp)
     g = np.zeros((15, 8))
     g[3:6, [2, 3, 4]] = 1  # hand over on the way through the risky states
     risky = DeferralPolicy(g, permanent=True)
-    return env, u.target_policy, u.expert_policy, P, R, {"augmented": aug, "risky": risky}
+    return env, tar, exp, P, R, {"augmented": aug, "risky": risky}
 
 
 @pytest.mark.parametrize("which", ["augmented", "risky"])

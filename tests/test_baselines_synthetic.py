@@ -15,9 +15,9 @@ MYOPIC = ("Mozannar", "Madras")
 
 
 @pytest.fixture(scope="module")
-def rep():
-    # The paper's protocol (K=200, 5 bootstraps, full c / tau / alpha grids): a few seconds.
-    return reproduce_synthetic(n_episodes=1000, n_samples=200, n_bootstraps=5, n_eval=1000, seed=0)
+def rep(synthetic_repro):
+    # The paper's protocol (K=200, 5 bootstraps, full c / tau / alpha grids), shared with test_repro_synthetic.
+    return synthetic_repro
 
 
 def _check_sltd_beats_baselines(rep):

@@ -13,13 +13,10 @@ from sltd_envs.core.tabular import mixture_table
 
 
 @pytest.fixture(scope="module")
-def setup():
-    env = gym.make("sltd/Synthetic-v0")
-    u = env.unwrapped
-    data = collect(env, u.expert_policy, n_episodes=300, seed=0)
+def setup(synthetic_batch):
+    env, tar, exp, data = synthetic_batch
     agent = SLTD(cost=0.05, threshold=0.4, n_samples=50, n_bootstraps=2, seed=0)
-    policy = agent.fit(data, u.target_policy, u.expert_policy)
-    return env, u.target_policy, u.expert_policy, data, agent, policy
+    return env, tar, exp, data, agent, agent.fit(data, tar, exp)
 
 
 @pytest.mark.parametrize(

@@ -21,22 +21,25 @@ A, B = "adolescent#001", "adolescent#007"
 
 
 # --- installation ---------------------------------------------------------------
-def test_import_sltd_envs_needs_neither_simglucose_nor_the_glucose_package():
-    code = (
-        "import sys, sltd_envs, gymnasium as gym; gym.make('sltd/Synthetic-v0');"
-        "bad = [m for m in sys.modules if m.startswith(('simglucose', 'sltd_envs.glucose', 'matplotlib', 'gym.'))"
-        " or m in ('gym', 'pandas')]; assert not bad, bad"
+@pytest.mark.parametrize(
+    ("code", "banned"),
+    [
+        # Importing sltd_envs loads neither simglucose nor the glucose package itself.
+        ("gym.make('sltd/Synthetic-v0')", "('simglucose', 'sltd_envs.glucose', 'matplotlib', 'gym.', 'pandas')"),
+        # Stepping the diabetes env loads no simglucose, gym, matplotlib, pandas or pkg_resources.
+        (
+            "env = gym.make('sltd/DiabetesDrift-v0'); env.reset(seed=0); env.step(0)",
+            "('simglucose', 'gym.', 'matplotlib', 'pandas', 'pkg_resources')",
+        ),
+    ],
+    ids=["import", "glucose-env"],
+)
+def test_imports_stay_light(code, banned):
+    check = (
+        f"import sys, sltd_envs, gymnasium as gym; {code}; "
+        f"bad = [m for m in sys.modules if (m + '.').startswith({banned}) or m == 'gym']; assert not bad, bad"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
-
-
-def test_glucose_env_does_not_import_simglucose_or_matplotlib():
-    code = (
-        "import sys, gymnasium as gym, sltd_envs; env = gym.make('sltd/DiabetesDrift-v0'); env.reset(seed=0);"
-        "env.step(0); bad = [m for m in sys.modules if m.split('.')[0] in ('simglucose', 'gym', 'matplotlib',"
-        " 'pandas', 'pkg_resources')]; assert not bad, bad"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", check], check=True)
 
 
 def test_missing_simglucose_gives_the_install_command(monkeypatch):

@@ -16,11 +16,8 @@ from sltd_envs.core.tabular import mixture_table, policy_q_values
 
 
 @pytest.fixture(scope="module")
-def synthetic():
-    env = gym.make("sltd/Synthetic-v0")
-    u = env.unwrapped
-    data = collect(env, u.expert_policy, n_episodes=300, seed=0)
-    return env, u.target_policy, u.expert_policy, data
+def synthetic(synthetic_batch):
+    return synthetic_batch
 
 
 def random_problem(seed, T=4, S=4, A=3, n_episodes=30, terminate=False):

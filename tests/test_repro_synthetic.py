@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.experiments.synthetic import PAPER_SYNTHETIC, reproduce_synthetic
+from agents.experiments.synthetic import PAPER_SYNTHETIC
 from sltd_envs.synthetic import model
 
 RISKY = list(model.RISKY_STATES)
 
 
 @pytest.fixture(scope="module")
-def rep():
-    return reproduce_synthetic(n_episodes=1000, n_samples=200, n_bootstraps=5, n_eval=1000, seed=0)
+def rep(synthetic_repro):
+    return synthetic_repro
 
 
 def test_sltd_defers_pre_emptively(rep):
