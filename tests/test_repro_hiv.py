@@ -104,7 +104,7 @@ def test_sltd_beats_target_and_expert_under_the_mle_model_default_batch(small_de
 
 
 @pytest.mark.xfail(
-    strict=False,
+    strict=True,
     reason="measured: in Case I the K=1 ablation is not worse than SLTD under the MLE model at reduced "
     "budgets (4.03 vs 3.73 at K=10, one bootstrap, 50 patients); see the issue-6 report",
 )
@@ -140,7 +140,7 @@ def full(case: str, screen: str = "mle"):
         pytest.param(
             "II",
             marks=pytest.mark.xfail(
-                strict=False,
+                strict=True,
                 reason="measured (20 patients, seed 0): Case II SLTD 5.413 +- 0.229 beats the expert "
                 "5.120 +- 0.169 but not the target 5.735 +- 0.831 (SLTD defers 83% of visits; the MLE model, "
                 "Markov over cells with a hidden subtype, values the target at -2.82); seeds 1, 2: "
