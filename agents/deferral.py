@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from sltd_envs.core.checks import check_index
 from sltd_envs.core.io import load_npz, save_npz
 
 #: Version of the on-disk layout written by :meth:`DeferralPolicy.save`. Version 2 added
@@ -100,11 +101,7 @@ class DeferralPolicy:
         For a :attr:`permanent` policy this is whether to hand over *here*, if control
         has not been handed over yet; after a hand-over the expert keeps acting.
         """
-        s, t = int(obs), int(t)
-        if not 0 <= t < self.horizon:
-            raise ValueError(f"step t={t} is outside the policy horizon [0, {self.horizon})")
-        if not 0 <= s < self.n_states:
-            raise ValueError(f"state {s} is outside [0, {self.n_states})")
+        s, t = check_index(obs, t, self.horizon, self.n_states)
         return bool(self.decisions[t, s])
 
     def defer_batch(self, obs: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -60,6 +60,16 @@ def check_seed(seed: Any, *, optional: bool = False) -> int | None:
     return check_count(seed, "seed", minimum=0, expected="a non-negative integer" + (" or None" if optional else ""))
 
 
+def check_index(obs: Any, t: Any, horizon: int, n_states: int) -> tuple[int, int]:
+    """The ``(s, t)`` of a tabular lookup, ``0 <= t < horizon`` and ``0 <= s < n_states``, else ValueError."""
+    s, t = int(obs), int(t)
+    if not 0 <= t < horizon:
+        raise ValueError(f"step t={t} is outside the policy horizon [0, {horizon})")
+    if not 0 <= s < n_states:
+        raise ValueError(f"state {s} is outside [0, {n_states})")
+    return s, t
+
+
 def check_bool(value: Any, name: str) -> bool:
     """A genuine boolean flag: ``bool()`` would turn the strings ``"False"`` and ``"no"`` into True."""
     if not isinstance(value, (bool, np.bool_)):

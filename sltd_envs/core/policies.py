@@ -15,6 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from gymnasium import spaces
 
+from sltd_envs.core.checks import check_index
 from sltd_envs.core.sampling import categorical_one
 from sltd_envs.core.tabular import validate_policy_table
 
@@ -65,17 +66,9 @@ class TabularPolicy:
         """Number of actions A."""
         return self.table.shape[2]
 
-    def _index(self, obs: Any, t: int) -> tuple[int, int]:
-        s, t = int(obs), int(t)
-        if not 0 <= t < self.horizon:
-            raise ValueError(f"step t={t} is outside the policy horizon [0, {self.horizon})")
-        if not 0 <= s < self.n_states:
-            raise ValueError(f"state {s} is outside [0, {self.n_states})")
-        return s, t
-
     def action_probs(self, obs: Any, t: int) -> np.ndarray:
         """Return ``pi[t, obs, :]`` (a read-only view)."""
-        s, t = self._index(obs, t)
+        s, t = check_index(obs, t, self.horizon, self.n_states)
         return self.table[t, s]
 
     def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
