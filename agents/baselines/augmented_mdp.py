@@ -25,7 +25,6 @@ import numpy as np
 from agents.base import DeferralAgent
 from agents.baselines._common import logged_steps
 from agents.data import EpisodeDataset
-from agents.deferral import DeferralPolicy
 from agents.sltd.posterior import TabularPosterior
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
@@ -101,7 +100,10 @@ class AugmentedMDP(DeferralAgent):
     that terminate early move to an absorbing terminal state worth 0). This is SLTD's
     ``K = 1`` model, without bootstraps. See :mod:`agents.baselines.augmented_mdp` for
     the DP. The returned policy is ``permanent``: :func:`agents.evaluate` and
-    :func:`agents.exact_value` keep the expert acting after the first deferral.
+    :func:`agents.exact_value` keep the expert acting after the first deferral. Its
+    ``probabilities`` are the 0/1 decisions (the DP is deterministic) and its ``arrays``
+    hold ``defer_value`` (``V^0 - c``) and ``continue_value`` (``C``); :meth:`fit_grid`
+    computes the model and ``V^0`` once for a whole grid of costs.
 
     Args:
         cost: Deferral cost c >= 0, paid once on hand-over.
@@ -132,25 +134,10 @@ class AugmentedMDP(DeferralAgent):
             raise ValueError(f"expert_model must be one of {EXPERT_MODELS}, got {expert_model!r}")
         self.expert_model = expert_model
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset,
-        target_policy: Any,
-        expert_policy: Any,
-        costs: Iterable[float] | None = None,
-        /,
-        *,
-        cost: Iterable[float] | None = None,
-    ) -> dict[Any, DeferralPolicy]:
-        """Plan on the posterior-mean model for every cost of a grid (the model and ``V^0`` once).
-
-        Keys are ``(c,)`` (``cost=``, :class:`~agents.DeferralAgent`) or, in the older
-        positional form ``fit_grid(data, tar, exp, costs)``, the scalar ``c``. The policies
-        are permanent; ``probabilities`` are the 0/1 decisions (the DP is deterministic) and
-        ``arrays`` hold ``defer_value`` (``V^0 - c``) and ``continue_value`` (``C``).
-        """
+    def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Plan on the posterior-mean model for every cost of a grid (the model and ``V^0`` once)."""
         target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        points = self._cost_grid(costs, cost)
+        points = self._grid(grid)
         if self.expert_model == "behavior":
             expert = behavior_policy(dataset)
         post = TabularPosterior.from_dataset(dataset, prior=self.prior)
@@ -162,9 +149,7 @@ class AugmentedMDP(DeferralAgent):
         for i, (c,) in enumerate(points):
             d = res["decisions"][i]
             arrays = {"defer_value": res["defer_value"] - c, "continue_value": res["continue_value"][i]}
-            out[c if costs is not None else (c,)] = self._policy(
-                (c,), d.astype(np.float64), d, arrays=arrays, permanent=True
-            )
+            out[(c,)] = self._policy((c,), d.astype(np.float64), d, arrays=arrays, permanent=True)
         return out
 
     def _params(self) -> dict[str, Any]:

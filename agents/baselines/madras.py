@@ -22,7 +22,6 @@ loss plus ``c`` is below the target's there.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -31,7 +30,6 @@ from scipy.optimize import minimize
 from agents.base import DeferralAgent
 from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
 from agents.data import EpisodeDataset
-from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
 
@@ -93,7 +91,8 @@ class MadrasDefer(DeferralAgent):
             finite (the loss is linear in ``r``) and cells without data at ``r = 1/2``,
             which does not defer.
 
-    The fit has no random draws: it is a deterministic function of the data.
+    The fit has no random draws: it is a deterministic function of the data. The policies'
+    ``probabilities`` are ``r(s, t)``; :meth:`fit_grid` computes the immediate losses once.
 
     Example:
         >>> import gymnasium as gym, sltd_envs
@@ -113,24 +112,10 @@ class MadrasDefer(DeferralAgent):
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset,
-        target_policy: Any,
-        expert_policy: Any,
-        costs: Iterable[float] | None = None,
-        /,
-        *,
-        cost: Iterable[float] | None = None,
-    ) -> dict[Any, DeferralPolicy]:
-        """Train the rejector for every cost of a grid (the immediate losses once).
-
-        Keys are ``(c,)`` (``cost=``, :class:`~agents.DeferralAgent`) or, in the older
-        positional form ``fit_grid(data, tar, exp, costs)``, the scalar ``c``. The policies'
-        ``probabilities`` are ``r(s, t)``.
-        """
+    def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Train the rejector for every cost of a grid (the immediate losses once)."""
         target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        points = self._cost_grid(costs, cost)
+        points = self._grid(grid)
         T, S = dataset.horizon, dataset.n_states
         r_hat = myopic_rewards(dataset)
         d = logged_steps(dataset)
@@ -143,7 +128,7 @@ class MadrasDefer(DeferralAgent):
         out = {}
         for (c,) in points:
             z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
-            out[c if costs is not None else (c,)] = self._policy((c,), _sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
+            out[(c,)] = self._policy((c,), _sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
         return out
 
     def _params(self) -> dict[str, Any]:

@@ -35,7 +35,6 @@ with a good immediate reward leads somewhere bad later.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -44,7 +43,6 @@ from scipy.optimize import minimize
 from agents.base import DeferralAgent
 from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
 from agents.data import EpisodeDataset
-from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
 
@@ -218,7 +216,9 @@ class MozannarDefer(DeferralAgent):
             default) or ``"additive"`` (state and step indicators plus a bias).
         l2: L2 penalty, on the scale of the summed per-sample loss.
 
-    The fit has no random draws: it is a deterministic function of the data.
+    The fit has no random draws: it is a deterministic function of the data. The policies'
+    ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly where ⊥ is the
+    largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
 
     Example:
         >>> import gymnasium as gym, sltd_envs
@@ -241,23 +241,10 @@ class MozannarDefer(DeferralAgent):
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset,
-        target_policy: Any,
-        expert_policy: Any,
-        cost: Iterable[float] | None = None,
-        alpha: Iterable[float] | None = None,
-    ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Train for every (c, α) of a grid (the myopic costs once), keyed ``(c, α)``.
-
-        ``fit_grid(data, tar, exp, costs, alphas)`` (positional) is the same call. The target
-        policy only fixes the sizes: the loss uses the logged expert actions. The policies'
-        ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly where ⊥ is the
-        largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
-        """
+    def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Train for every (c, α) of a grid (the myopic costs once); the target only fixes the sizes."""
         check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        pairs = self._grid(cost=cost, alpha=alpha)
+        pairs = self._grid(grid)
         T, S, A = dataset.horizon, dataset.n_states, dataset.n_actions
         r_hat = myopic_rewards(dataset)
         d = logged_steps(dataset)

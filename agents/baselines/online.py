@@ -15,7 +15,6 @@ only when an :class:`OnlineDeferral` is fitted.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
 
 import gymnasium as gym
@@ -72,7 +71,11 @@ class OnlineDeferral(DeferralAgent):
 
     Unlike the other agents it learns from interaction with ``env`` (through
     :class:`TargetOrDeferWrapper`), not from the batch data; ``fit`` keeps the common
-    signature so it slots into the same sweeps, and uses the dataset only to check sizes.
+    signature so it slots into the same sweeps, and uses the dataset (``None`` is accepted)
+    only to check sizes. :meth:`fit_grid` takes its costs as ``cost=`` only and trains once
+    per cost. For DQN ``probabilities`` are ``sigmoid(Q_defer - Q_follow)``, for PPO the
+    policy's probability of deferring; ``decisions`` are the model's greedy actions.
+    Without stable-baselines3 fitting raises ImportError.
 
     Args:
         env: A registered env id or an env with Discrete observations (the agent trains
@@ -96,6 +99,8 @@ class OnlineDeferral(DeferralAgent):
         >>> agent.fit(None, u.target_policy, u.expert_policy).probabilities.shape
         (15, 8)
     """
+
+    _positional = False
 
     def __init__(
         self,
@@ -126,22 +131,8 @@ class OnlineDeferral(DeferralAgent):
         """Display name, e.g. ``"Online-DQN"``."""
         return f"Online-{self.algo}"
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset | None,
-        target_policy: Any,
-        expert_policy: Any,
-        *,
-        cost: Iterable[float] | None = None,
-    ) -> dict[tuple[float], DeferralPolicy]:
-        """Train online once per cost (each from :attr:`seed`), keyed ``(c,)``; :attr:`model` is the last.
-
-        ``dataset`` is ignored for learning; when given (``None`` is accepted), it is checked
-        against the policies' sizes like the offline agents do. For DQN ``probabilities``
-        are ``sigmoid(Q_defer - Q_follow)``, for PPO the policy's probability of deferring;
-        ``decisions`` are the model's greedy actions. Without stable-baselines3 it raises
-        ImportError.
-        """
+    def _fit_grid(self, dataset: EpisodeDataset | None, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Train online once per cost (each from :attr:`seed`); :attr:`model` is the last."""
         if dataset is not None:
             target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         else:
@@ -150,7 +141,7 @@ class OnlineDeferral(DeferralAgent):
                 raise ValueError("target and expert policy tables differ in shape")
         algo_cls, kwargs = _import_algo(self.algo), {**DEFAULT_KWARGS[self.algo], **self.algo_kwargs}
         out = {}
-        for point in self._grid(cost=cost):
+        for point in self._grid(grid):
             env = gym.make(self.env) if isinstance(self.env, str) else self.env
             wrapped = TargetOrDeferWrapper(env, target_policy, expert_policy, cost=point[0], horizon=target.shape[0])
             if (wrapped.horizon, wrapped.n_states) != target.shape[:2]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -10,7 +9,6 @@ from gymnasium import spaces
 
 from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
-from agents.deferral import DeferralPolicy
 from agents.sltd import _kernels
 from agents.sltd.planner import VARIANTS, plan
 from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
@@ -28,7 +26,9 @@ class SLTD(DeferralAgent):
     episodes, and runs a backward DP (see :mod:`agents.sltd.planner`) that compares
     "target now, mixture later" with "expert now, mixture later - c" in every sample.
     It defers where the fraction of samples in which the target is worse, ``g~(s, t)``,
-    exceeds the threshold ``tau``.
+    exceeds the threshold ``tau``. :meth:`fit_grid` fits a whole (c, tau) grid from one set
+    of posterior draws (common random numbers), so the sampling, which dominates the cost,
+    is paid once. The dataset needs Discrete observations (e.g. from :func:`agents.collect`).
 
     Choices the paper leaves open, and what we do:
 
@@ -133,24 +133,10 @@ class SLTD(DeferralAgent):
         base = {"full": "SLTD", "stationary": "SLTD-stationary", "one_step": "SLTD-one_step"}[self.variant]
         return base + (" (K=1)" if self.n_samples == 1 else "")
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset,
-        target_policy: Any,
-        expert_policy: Any,
-        cost: Iterable[float] | None = None,
-        threshold: Iterable[float] | None = None,
-    ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Fit every (c, tau) of a grid from one set of posterior draws, keyed ``(c, tau)``.
-
-        All grid points share the same draws (common random numbers), and the sampling,
-        which dominates the cost, is paid once. ``fit_grid(data, tar, exp, costs,
-        thresholds)`` (positional) is the same call; costs must be >= 0 and thresholds
-        lie in [0, 1]. The dataset needs Discrete observations (e.g. from
-        :func:`agents.collect`); a policy's rows must sum to one.
-        """
+    def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Fit every (c, tau) of a grid from one set of posterior draws."""
         target, expert, posteriors, seeds = self._prepare(dataset, target_policy, expert_policy)
-        pairs = self._grid(cost=cost, threshold=threshold)
+        pairs = self._grid(grid)
         if any(c < 0 for c, _ in pairs) or any(not 0 <= x <= 1 for _, x in pairs):
             raise ValueError("costs must be >= 0 and thresholds must lie in [0, 1]")
         samplers = [self._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
