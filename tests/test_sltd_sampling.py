@@ -40,7 +40,7 @@ def ks_dirichlet_marginals(rows, alpha_rows):
 
 @needs_numba
 def test_ziggurat_exponential():
-    x = K.exponentials(200_000, 12345, K.KE, K.WE, K.FE)
+    x = K.variates(0, 200_000, 12345, 1.0, K.KE, K.WE, K.FE)
     assert stats.kstest(x, "expon").pvalue > 1e-3
     # the tail beyond the ziggurat's base layer is drawn too
     assert x.max() > 9.0
@@ -48,7 +48,7 @@ def test_ziggurat_exponential():
 
 @needs_numba
 def test_ziggurat_normal():
-    x = K.normals(400_000, 4321, K.KE, K.WE, K.FE)
+    x = K.variates(1, 400_000, 4321, 1.0, K.KE, K.WE, K.FE)
     assert stats.kstest(x, "norm").pvalue > 1e-3
     # The tail beyond the base layer (|x| > 3.654) has the right mass.
     tail = np.mean(np.abs(x) > 3.7)
@@ -59,7 +59,7 @@ def test_ziggurat_normal():
 @needs_numba
 @pytest.mark.parametrize("shape", [0.07, 0.5, 1.0, 3.0, 7.5, 16.0, 17.0, 250.0])
 def test_gamma_shapes(shape):
-    x = K.gammas(60_000, shape, 777, K.KE, K.WE, K.FE)
+    x = K.variates(2, 60_000, 777, shape, K.KE, K.WE, K.FE)
     assert stats.kstest(x, stats.gamma(shape).cdf).pvalue > 1e-3
 
 

@@ -321,30 +321,17 @@ if HAVE_NUMBA:
                     out[k, s, a] = mu[s, a] + z / math.sqrt(kappa[s, a] * tau)
 
     @njit(cache=True)
-    def exponentials(n, seed, ke, we, fe):
-        """``n`` unit exponentials from one stream (for distribution tests)."""
+    def variates(kind, n, seed, a, ke, we, fe):
+        """``n`` draws from one stream, for tests: unit exponentials, standard normals or Gamma(a, 1) (kind 0, 1, 2)."""
         out = np.empty(n)
         st = np.uint64(seed)
         for i in range(n):
-            st, out[i] = _exponential(st, ke, we, fe)
-        return out
-
-    @njit(cache=True)
-    def normals(n, seed, ke, we, fe):
-        """``n`` standard normals from one stream (for distribution tests)."""
-        out = np.empty(n)
-        st = np.uint64(seed)
-        for i in range(n):
-            st, out[i] = _normal(st, ke, we, fe)
-        return out
-
-    @njit(cache=True)
-    def gammas(n, a, seed, ke, we, fe):
-        """``n`` draws of Gamma(a, 1) from one stream (for distribution tests)."""
-        out = np.empty(n)
-        st = np.uint64(seed)
-        for i in range(n):
-            st, out[i] = _gamma(st, a, ke, we, fe)
+            if kind == 0:
+                st, out[i] = _exponential(st, ke, we, fe)
+            elif kind == 1:
+                st, out[i] = _normal(st, ke, we, fe)
+            else:
+                st, out[i] = _gamma(st, a, ke, we, fe)
         return out
 
 
