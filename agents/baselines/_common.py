@@ -1,4 +1,4 @@
-"""What every tabular baseline shares: myopic costs and (state, step) features.
+"""What the tabular baselines share: myopic costs, (state, step) features and the solver.
 
 The input checks live in :mod:`sltd_envs.core.checks` and
 :func:`sltd_envs.core.policies.check_fit_inputs`, shared with :class:`agents.SLTD`, so a
@@ -7,7 +7,11 @@ user gets the same error from every agent for the same mistake.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
+from scipy.optimize import minimize
 
 from agents.data import EpisodeDataset
 
@@ -64,3 +68,14 @@ def feature_matrix(horizon: int, n_states: int, kind: str) -> np.ndarray:
         return np.eye(T * S)
     t, s = np.divmod(np.arange(T * S), S)
     return np.hstack([np.eye(S)[s], np.eye(T)[t], np.ones((T * S, 1))])
+
+
+def sigmoid(z: np.ndarray) -> np.ndarray:
+    """The logistic function, without overflow."""
+    return 0.5 * (1 + np.tanh(z / 2))
+
+
+def lbfgs(objective: Callable[..., tuple[float, np.ndarray]], n_params: int, *args: Any) -> np.ndarray:
+    """The minimizer of a smooth ``objective(x, *args) -> (value, gradient)``: L-BFGS from 0, tight tolerances."""
+    options = {"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15}
+    return minimize(objective, np.zeros(n_params), args=args, jac=True, method="L-BFGS-B", options=options).x

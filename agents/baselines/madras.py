@@ -25,20 +25,15 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
 from agents.base import DeferralAgent
-from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
+from agents.baselines._common import feature_matrix, lbfgs, logged_steps, myopic_rewards, sigmoid
 from agents.data import EpisodeDataset
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
 
 #: The rejector's logit must exceed this to defer (a tie, logit 0, does not).
 LOGIT_TOL = 1e-6
-
-
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 0.5 * (1 + np.tanh(z / 2))  # the logistic function, without overflow
 
 
 def rejector_objective(
@@ -55,7 +50,7 @@ def rejector_objective(
         n_samples: N, the number of logged steps.
     """
     z = features @ params
-    r = _sigmoid(z)
+    r = sigmoid(z)
     value = (cell_base + r @ cell_gain) / n_samples + l2 / n_samples * params @ params
     grad = features.T @ (r * (1 - r) * cell_gain) / n_samples + 2 * l2 / n_samples * params
     return float(value), grad
@@ -65,15 +60,8 @@ def fit_rejector(
     features: np.ndarray, cell_gain: np.ndarray, cell_base: float, l2: float, n_samples: int
 ) -> np.ndarray:
     """Minimize :func:`rejector_objective` with L-BFGS from theta = 0; returns the (C,) logits."""
-    res = minimize(
-        rejector_objective,
-        np.zeros(features.shape[1]),
-        args=(features, cell_gain, cell_base, l2, max(n_samples, 1)),
-        jac=True,
-        method="L-BFGS-B",
-        options={"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15},
-    )
-    return features @ res.x
+    theta = lbfgs(rejector_objective, features.shape[1], features, cell_gain, cell_base, l2, max(n_samples, 1))
+    return features @ theta
 
 
 class MadrasDefer(DeferralAgent):
@@ -128,7 +116,7 @@ class MadrasDefer(DeferralAgent):
         out = {}
         for (c,) in points:
             z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
-            out[(c,)] = self._policy((c,), _sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
+            out[(c,)] = self._policy((c,), sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
         return out
 
     def _params(self) -> dict[str, Any]:

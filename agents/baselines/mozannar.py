@@ -38,10 +38,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
 from agents.base import DeferralAgent
-from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
+from agents.baselines._common import feature_matrix, lbfgs, logged_steps, myopic_rewards, sigmoid
 from agents.data import EpisodeDataset
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
@@ -127,15 +126,8 @@ def fit_softmax(
     if method == "newton" or (method == "auto" and onehot and l2 > 0):
         return fit_softmax_per_cell(cell_weights, l2)
     F, K1 = features.shape[1], cell_weights.shape[1]
-    res = minimize(
-        ce_alpha_objective,
-        np.zeros(F * K1),
-        args=(features, cell_weights, l2, max(n_samples, 1)),
-        jac=True,
-        method="L-BFGS-B",
-        options={"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15},
-    )
-    return features @ res.x.reshape(F, K1)
+    W = lbfgs(ce_alpha_objective, F * K1, features, cell_weights, l2, max(n_samples, 1))
+    return features @ W.reshape(F, K1)
 
 
 def fit_softmax_per_cell(cell_weights: np.ndarray, l2: float, *, tol: float = 1e-10, max_iter: int = 500) -> np.ndarray:
@@ -262,7 +254,7 @@ class MozannarDefer(DeferralAgent):
             p /= p.sum(axis=-1, keepdims=True)
             out[pair] = self._policy(
                 pair,
-                0.5 * (1 + np.tanh(margin / 2)),  # the logistic sigmoid, without overflow
+                sigmoid(margin),
                 margin > MARGIN_TOL,
                 arrays={"p_defer": p[..., -1], "margin": margin},
             )

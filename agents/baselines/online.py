@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.base import DeferralAgent
+from agents.baselines._common import sigmoid
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_cost, check_int, check_seed
@@ -163,7 +164,7 @@ class OnlineDeferral(DeferralAgent):
             if self.algo == "DQN":
                 q = self.model.q_net(x).cpu().numpy().astype(np.float64)
                 margin = q[:, DEFER] - q[:, FOLLOW]
-                score = 0.5 * (1 + np.tanh(margin / 2))
+                score = sigmoid(margin)
                 arrays = {"q_follow": q[:, FOLLOW].reshape(T, S), "q_defer": q[:, DEFER].reshape(T, S)}
             else:
                 probs = self.model.policy.get_distribution(x).distribution.probs.cpu().numpy().astype(np.float64)

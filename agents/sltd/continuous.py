@@ -110,11 +110,6 @@ class ContinuousPosterior(StepPosterior):
         """Next-state columns: S (episodes never terminate here)."""
         return self.n_states
 
-    @property
-    def has_terminal(self) -> bool:
-        """Always False: no absorbing terminal state is modeled."""
-        return False
-
     def mean_transitions(self, t: int) -> np.ndarray:
         """Grid transitions of the posterior-mean model (``mu'``, mean precision), (S, A, S)."""
         m = self.model_step(t)

@@ -66,8 +66,8 @@ class NormalGammaRewards:
 class StepPosterior:
     """What every posterior shares: sizes, the model of each step and the mean rewards.
 
-    Subclasses are frozen dataclasses with ``rewards``, ``horizon`` and ``stationary``
-    and a parameter array, named by :attr:`_cells`, whose leading axes are (Tm, S, A).
+    Subclasses are frozen dataclasses with ``rewards``, ``horizon``, ``stationary`` and
+    ``n_next``, and a parameter array, named by :attr:`_cells`, whose leading axes are (Tm, S, A).
     """
 
     _cells: ClassVar[str]
@@ -81,6 +81,11 @@ class StepPosterior:
     def n_actions(self) -> int:
         """Number of actions A."""
         return getattr(self, self._cells).shape[2]
+
+    @property
+    def has_terminal(self) -> bool:
+        """Whether an absorbing terminal state is appended (never for the continuous posterior)."""
+        return self.n_next == self.n_states + 1
 
     def model_step(self, t: int) -> int:
         """Index of the model that governs step ``t``."""
@@ -113,11 +118,6 @@ class TabularPosterior(StepPosterior):
     def n_next(self) -> int:
         """S, or S + 1 with the absorbing terminal state."""
         return self.alpha.shape[3]
-
-    @property
-    def has_terminal(self) -> bool:
-        """Whether an absorbing terminal state is appended."""
-        return self.n_next == self.n_states + 1
 
     def mean_transitions(self, t: int) -> np.ndarray:
         """Posterior-mean ``P_t``, shape (S, A, S_next)."""
