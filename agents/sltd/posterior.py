@@ -174,9 +174,8 @@ def reward_posterior(
 
     ``cells`` are the ``(m, s, a)`` indices of the rewards ``r`` into ``shape = (Tm, S, A)``.
     ``model="categorical"`` is a Dirichlet over the observed values with ``prior``
-    pseudo-counts each (``None``: 1 / V); ``"normal_gamma"`` is :func:`normal_gamma_update`
-    under an empirical-Bayes prior (pooled mean, ``kappa0 = 1``, ``alpha0 = 1``, pooled
-    variance), so an unvisited cell's expected reward is as uncertain as one observation;
+    pseudo-counts each (``None``: 1 / V); ``"normal_gamma"`` is :func:`normal_gamma_update` under
+    :meth:`NormalGammaPrior.empirical`, so an unvisited cell's expected reward is as uncertain as one observation;
     ``"auto"`` is categorical for at most :data:`MAX_DISCRETE_REWARD_VALUES` values.
 
     Raises:
