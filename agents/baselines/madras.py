@@ -22,25 +22,18 @@ loss plus ``c`` is below the target's there.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
 from agents.base import DeferralAgent
-from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
+from agents.baselines._common import feature_matrix, lbfgs, logged_steps, myopic_rewards, sigmoid
 from agents.data import EpisodeDataset
-from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
 
 #: The rejector's logit must exceed this to defer (a tie, logit 0, does not).
 LOGIT_TOL = 1e-6
-
-
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 0.5 * (1 + np.tanh(z / 2))  # the logistic function, without overflow
 
 
 def rejector_objective(
@@ -57,7 +50,7 @@ def rejector_objective(
         n_samples: N, the number of logged steps.
     """
     z = features @ params
-    r = _sigmoid(z)
+    r = sigmoid(z)
     value = (cell_base + r @ cell_gain) / n_samples + l2 / n_samples * params @ params
     grad = features.T @ (r * (1 - r) * cell_gain) / n_samples + 2 * l2 / n_samples * params
     return float(value), grad
@@ -67,15 +60,8 @@ def fit_rejector(
     features: np.ndarray, cell_gain: np.ndarray, cell_base: float, l2: float, n_samples: int
 ) -> np.ndarray:
     """Minimize :func:`rejector_objective` with L-BFGS from theta = 0; returns the (C,) logits."""
-    res = minimize(
-        rejector_objective,
-        np.zeros(features.shape[1]),
-        args=(features, cell_gain, cell_base, l2, max(n_samples, 1)),
-        jac=True,
-        method="L-BFGS-B",
-        options={"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15},
-    )
-    return features @ res.x
+    theta = lbfgs(rejector_objective, features.shape[1], features, cell_gain, cell_base, l2, max(n_samples, 1))
+    return features @ theta
 
 
 class MadrasDefer(DeferralAgent):
@@ -93,7 +79,8 @@ class MadrasDefer(DeferralAgent):
             finite (the loss is linear in ``r``) and cells without data at ``r = 1/2``,
             which does not defer.
 
-    The fit has no random draws: it is a deterministic function of the data.
+    The fit has no random draws: it is a deterministic function of the data. The policies'
+    ``probabilities`` are ``r(s, t)``; :meth:`fit_grid` computes the immediate losses once.
 
     Example:
         >>> import gymnasium as gym, sltd_envs
@@ -113,24 +100,10 @@ class MadrasDefer(DeferralAgent):
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset,
-        target_policy: Any,
-        expert_policy: Any,
-        costs: Iterable[float] | None = None,
-        /,
-        *,
-        cost: Iterable[float] | None = None,
-    ) -> dict[Any, DeferralPolicy]:
-        """Train the rejector for every cost of a grid (the immediate losses once).
-
-        Keys are ``(c,)`` (``cost=``, :class:`~agents.DeferralAgent`) or, in the older
-        positional form ``fit_grid(data, tar, exp, costs)``, the scalar ``c``. The policies'
-        ``probabilities`` are ``r(s, t)``.
-        """
+    def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Train the rejector for every cost of a grid (the immediate losses once)."""
         target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        points = self._cost_grid(costs, cost)
+        points = self._grid(grid)
         T, S = dataset.horizon, dataset.n_states
         r_hat = myopic_rewards(dataset)
         d = logged_steps(dataset)
@@ -143,7 +116,7 @@ class MadrasDefer(DeferralAgent):
         out = {}
         for (c,) in points:
             z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
-            out[c if costs is not None else (c,)] = self._policy((c,), _sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
+            out[(c,)] = self._policy((c,), sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
         return out
 
     def _params(self) -> dict[str, Any]:

@@ -35,16 +35,13 @@ with a good immediate reward leads somewhere bad later.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
 from agents.base import DeferralAgent
-from agents.baselines._common import feature_matrix, logged_steps, myopic_rewards
+from agents.baselines._common import feature_matrix, lbfgs, logged_steps, myopic_rewards, sigmoid
 from agents.data import EpisodeDataset
-from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
 
@@ -129,15 +126,8 @@ def fit_softmax(
     if method == "newton" or (method == "auto" and onehot and l2 > 0):
         return fit_softmax_per_cell(cell_weights, l2)
     F, K1 = features.shape[1], cell_weights.shape[1]
-    res = minimize(
-        ce_alpha_objective,
-        np.zeros(F * K1),
-        args=(features, cell_weights, l2, max(n_samples, 1)),
-        jac=True,
-        method="L-BFGS-B",
-        options={"maxiter": 10_000, "gtol": 1e-12, "ftol": 1e-15},
-    )
-    return features @ res.x.reshape(F, K1)
+    W = lbfgs(ce_alpha_objective, F * K1, features, cell_weights, l2, max(n_samples, 1))
+    return features @ W.reshape(F, K1)
 
 
 def fit_softmax_per_cell(cell_weights: np.ndarray, l2: float, *, tol: float = 1e-10, max_iter: int = 500) -> np.ndarray:
@@ -218,7 +208,9 @@ class MozannarDefer(DeferralAgent):
             default) or ``"additive"`` (state and step indicators plus a bias).
         l2: L2 penalty, on the scale of the summed per-sample loss.
 
-    The fit has no random draws: it is a deterministic function of the data.
+    The fit has no random draws: it is a deterministic function of the data. The policies'
+    ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly where ⊥ is the
+    largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
 
     Example:
         >>> import gymnasium as gym, sltd_envs
@@ -241,23 +233,10 @@ class MozannarDefer(DeferralAgent):
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
-    def fit_grid(
-        self,
-        dataset: EpisodeDataset,
-        target_policy: Any,
-        expert_policy: Any,
-        cost: Iterable[float] | None = None,
-        alpha: Iterable[float] | None = None,
-    ) -> dict[tuple[float, float], DeferralPolicy]:
-        """Train for every (c, α) of a grid (the myopic costs once), keyed ``(c, α)``.
-
-        ``fit_grid(data, tar, exp, costs, alphas)`` (positional) is the same call. The target
-        policy only fixes the sizes: the loss uses the logged expert actions. The policies'
-        ``probabilities`` are ``sigmoid(z_⊥ - max_a z_a)`` (above 0.5 exactly where ⊥ is the
-        largest logit); ``arrays["p_defer"]`` is the softmax probability of ⊥.
-        """
+    def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
+        """Train for every (c, α) of a grid (the myopic costs once); the target only fixes the sizes."""
         check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        pairs = self._grid(cost=cost, alpha=alpha)
+        pairs = self._grid(grid)
         T, S, A = dataset.horizon, dataset.n_states, dataset.n_actions
         r_hat = myopic_rewards(dataset)
         d = logged_steps(dataset)
@@ -275,7 +254,7 @@ class MozannarDefer(DeferralAgent):
             p /= p.sum(axis=-1, keepdims=True)
             out[pair] = self._policy(
                 pair,
-                0.5 * (1 + np.tanh(margin / 2)),  # the logistic sigmoid, without overflow
+                sigmoid(margin),
                 margin > MARGIN_TOL,
                 arrays={"p_defer": p[..., -1], "margin": margin},
             )
