@@ -149,10 +149,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from agents.experiments.reproduce import reproduce
 
-    envs = ["all"] if args.env == "all" else [args.env]
     try:
         res = reproduce(
-            envs,
+            [args.env],
             out=args.out,
             profile="full" if args.full else "fast",
             seeds=args.seeds,
@@ -239,7 +238,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="sltd-results", help="folder for results.jsonl, table.md, figures/")
     p.add_argument("--full", action="store_true", help="the paper's protocol (5 seeds) instead of the fast default")
     p.add_argument("--no-figures", action="store_true")
-    p.set_defaults(profile="fast")
     _add_sweep_options(p)
     p.set_defaults(func=cmd_reproduce)
     return parser
@@ -248,8 +246,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sltd`` console script."""
     args = build_parser().parse_args(argv)
-    if getattr(args, "full", False):
-        args.profile = "full"
     if args.command == "reproduce" and args.env != "all":
         from agents.experiments.registry import ENVS, available_envs
 

@@ -51,15 +51,15 @@ def reproduce_diabetes(
     n_episodes: int = 10,
     n_samples: int = 200,
     n_bootstraps: int = 5,
-    n_screen: int = 200,
-    n_finalists: int = 3,
-    n_eval: int = 1000,
     costs: Iterable[float] = COSTS,
     thresholds: Iterable[float] = THRESHOLDS,
     alphas: Iterable[float] = ALPHAS,
     variants: Iterable[str] = VARIANTS,
     ablations: bool = True,
     baselines: bool = True,
+    n_screen: int = 200,
+    n_finalists: int = 3,
+    n_eval: int = 1000,
     seed: int = 0,
 ) -> Reproduction:
     """Collect expert batch data, sweep SLTD (and baselines), rank by evaluation, report.
@@ -68,14 +68,14 @@ def reproduce_diabetes(
         n_episodes: Drifting-patient days of batch data from the expert (paper: 10).
         n_samples: K for the full versions; the ablations use K = 1.
         n_bootstraps: Bootstraps per SLTD fit.
-        n_screen: Episodes per grid point in the screening evaluation.
-        n_finalists: Grid points per method re-evaluated with ``n_eval`` episodes.
-        n_eval: Episodes of the reported evaluation (paper: 1000).
         costs, thresholds: The (c, tau) grid (paper: :data:`COSTS` x :data:`THRESHOLDS`).
         alphas: Mozannar's alpha grid.
         variants: SLTD variants to run.
         ablations: Also run the K = 1 ablations.
         baselines: Also fit the baselines.
+        n_screen: Episodes per grid point in the screening evaluation.
+        n_finalists: Grid points per method re-evaluated with ``n_eval`` episodes.
+        n_eval: Episodes of the reported evaluation (paper: 1000).
         seed: Seeds the data, the fits and the evaluations (through distinct children).
     """
     data_seed, fit_seed, eval_seed = (int(s) for s in np.random.SeedSequence(seed).generate_state(3))
@@ -87,6 +87,6 @@ def reproduce_diabetes(
     sltd = [sltd_method(v, k1) for v in variants for k1 in ((False, True) if ablations else (False,))]
     methods = [*sltd, *(BASELINES if baselines else ()), "target", "expert"]
     budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": fit_seed % 2**31}
-    fitted = fit_methods(methods, data, tar, exp, **budget, costs=costs, thresholds=thresholds, alphas=alphas)
+    fitted = fit_methods(methods, data, tar, exp, budget=budget, costs=costs, thresholds=thresholds, alphas=alphas)
     ranking = Ranking("mc", None, n_screen, screen_seed, n_finalists, n_eval, final_seed)
     return run_study(env, data, tar, exp, fitted, ranking, paper_key="diabetes", title=f"== diabetes ({ENV_ID})")

@@ -36,9 +36,8 @@ HIV Data" and Appendix "Value and Deferral Frequency Evaluation"):
    by its exact value under a tabular MLE model ``(P̂, R̂)`` over (visit, cell, action),
    counted from ``n_model`` separate rollouts through the native vector env under a
    behaviour policy that follows the target or the expert with probability 1/2 at every
-   visit (:func:`agents.experiments.ranking.mle_model`: unseen (t, s, a) fall back to the
-   pooled-over-visits counts of (s, a), then to a self-loop with zero reward; start
-   distribution = the empirical visit-0 cells). Ties go to the lower deferral frequency.
+   visit (:func:`agents.experiments.ranking.mle_model`; start distribution = the
+   empirical visit-0 cells). Ties go to the lower deferral frequency.
 4. **Report**: the chosen point of each method is evaluated by Monte-Carlo in the env
    (``n_eval`` = 1000 episodes, through the vector env, grid observations: the same MDP
    as the Box env seen through the discretizer): value ± 2 s.e. and deferral frequency,
@@ -104,12 +103,10 @@ def reproduce_hiv(
         costs, thresholds: The (c, tau) grid (paper: COSTS x THRESHOLDS).
         variants: SLTD variants to run.
         ablations: Also run the K = 1 ablations.
-        screen: How grid points are ranked: ``"mle"`` (exact value under the
-            maximum-likelihood model, the paper's protocol for HIV) or ``"mc"`` (a
-            Monte-Carlo screen of the whole grid with ``n_screen`` episodes per point on
-            common random numbers, :func:`agents.evaluate_many`, on a seed apart from the
-            reported evaluation's). The MLE model is Markov over cells, so it cannot see
-            the hidden Case II subtype; ``"mc"`` ranks on the simulator itself.
+        screen: How grid points are ranked (step 3 of the module docstring): ``"mle"``
+            or ``"mc"``, on a seed apart from the reported evaluation's. The MLE model is
+            Markov over cells, so it cannot see the hidden Case II subtype; ``"mc"`` ranks
+            on the simulator itself.
         n_screen: Episodes per grid point of the ``"mc"`` screen.
         seed: Seeds data, model, fits and evaluation through distinct children.
     """
@@ -126,8 +123,8 @@ def reproduce_hiv(
     model = mle_model(ENV_IDS[case], n_model, model_seed, observation="grid") if screen == "mle" else None
     sltd = [sltd_method(v, k1) for v in variants for k1 in ((False, True) if ablations else (False,))]
     budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": fit_seed % 2**31}
-    grid = {"costs": costs, "thresholds": thresholds}
-    fitted = fit_methods([*sltd, "target", "expert"], data, tar, exp, **budget, discretizer=u.discretizer, **grid)
+    budget["discretizer"] = u.discretizer  # Box data: ContinuousSLTD on the env's grid
+    fitted = fit_methods([*sltd, "target", "expert"], data, tar, exp, budget=budget, costs=costs, thresholds=thresholds)
     # Scored and evaluated on the grid env: the same MDP seen through the discretizer.
     grid_env = gym.make(ENV_IDS[case], observation="grid")
     ranking = Ranking(screen, model, n_screen, screen_seed, 1, n_eval, eval_seed)

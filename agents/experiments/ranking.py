@@ -102,9 +102,8 @@ def pick_best(
         n_finalists: The best-scored points to evaluate with ``final``.
 
     Returns:
-        ``(index, final evaluation)`` of the best finalist. Ties: higher value, then
-        lower deferral frequency, then the earlier grid point (among finals: the
-        better-scored one).
+        ``(index, final evaluation)`` of the best finalist, ties broken as the module
+        docstring says.
     """
     order = sorted(range(len(scores)), key=lambda i: _key(scores[i]), reverse=True)  # stable: ties keep grid order
     finals = {i: final(i) for i in order[: max(1, n_finalists)]}
@@ -136,14 +135,13 @@ def select(
     final: Callable[[DeferralPolicy], EvalResult] | None = None,
 ) -> tuple[list[EvalResult], int, EvalResult]:
     """Score a grid, pick the best point and evaluate it: ``(scores, best index, evaluation)``."""
-    final = final or evaluator(env, target_policy, expert_policy, ranking.n_eval, ranking.eval_seed)
     r = ranking
+    final = final or evaluator(env, target_policy, expert_policy, r.n_eval, r.eval_seed)
     scores = score(
         env, target_policy, expert_policy, policies, r.how, model=r.model, n_screen=r.n_screen, seed=r.screen_seed
     )
     # Only a noisy (Monte-Carlo) score needs finalists.
-    n_finalists = ranking.n_finalists if ranking.how == "mc" else 1
-    best, mc = pick_best(scores, lambda i: final(policies[i]), n_finalists)
+    best, mc = pick_best(scores, lambda i: final(policies[i]), r.n_finalists if r.how == "mc" else 1)
     return scores, best, mc
 
 
@@ -165,8 +163,7 @@ def mle_model(
 
     The behaviour policy follows the target or the expert with probability 1/2 at every
     step (both are ε-soft, so every action occurs). Episodes must run to the horizon (as
-    the HIV envs' do). A (t, s, a) never seen falls back to the counts of (s, a) pooled
-    over t, and where (s, a) was never seen at all, to a self-loop with zero reward: the
+    the HIV envs' do). Unseen pairs fall back as :func:`model_from_counts` says: the
     model claims nothing about an action it never saw taken. Cached (the arrays are
     shared: do not modify them).
 

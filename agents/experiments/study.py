@@ -72,17 +72,14 @@ def fit_methods(
     target_policy: Any,
     expert_policy: Any,
     *,
-    n_samples: int = 200,
-    n_bootstraps: int = 5,
-    seed: int = 0,
-    discretizer: Any = None,
+    budget: dict[str, Any],
     **grid: Iterable[float],
 ) -> dict[str, Fitted]:
     """Every method fitted on its whole grid (``costs=``, ``thresholds=``, ``alphas=``).
 
-    With a ``discretizer`` the SLTD methods are :class:`~agents.sltd.ContinuousSLTD` (Box data).
+    ``budget`` holds the keywords of :func:`~agents.experiments.registry.make_agent`; with a
+    ``discretizer`` the SLTD methods are :class:`~agents.sltd.ContinuousSLTD` (Box data).
     """
-    budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": seed, "discretizer": discretizer}
     grid = {name: list(values) for name, values in grid.items()}
     return {m: fit_method_grid(make_agent(m, **budget), dataset, target_policy, expert_policy, **grid) for m in methods}
 

@@ -58,7 +58,7 @@ def reproduce_synthetic(
     data = collect(env, exp, n_episodes=n_episodes, seed=seed)
     methods = [m for m in METHODS if m not in BASELINES] + list(baselines)
     budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": seed}
-    fitted = fit_methods(methods, data, tar, exp, **budget, costs=costs, thresholds=thresholds, alphas=alphas)
+    fitted = fit_methods(methods, data, tar, exp, budget=budget, costs=costs, thresholds=thresholds, alphas=alphas)
     if online_timesteps:
         online = [OnlineDeferral(ENV_ID, c, total_timesteps=online_timesteps, seed=seed) for c in online_costs or costs]
         fitted[online[0].name] = [({"c": a.cost}, a.fit(data, tar, exp)) for a in online]
