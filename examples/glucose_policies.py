@@ -34,7 +34,6 @@ Run:
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -50,34 +49,21 @@ from sltd_envs.glucose.task import N_ACTIONS
 DATA_DIR = Path(policies.__file__).resolve().parent / "data"
 
 
-@dataclass
-class Args:
-    episodes: int = 4000  #: patient-days collected per learning round
-    n_step: int = 48  #: bootstrap horizon of n-step Q-learning, in 15-minute steps (12 h)
-    window: int = 1  #: neighbouring steps pooled per Q cell (must be < n_step)
-    rounds: int = 1  #: rounds of collection and greedy improvement
-    explore: float = 0.5  #: per-step probability of a one-level dose perturbation
-    epsilon: float = policies.EXPERT_EPSILON  #: the expert's epsilon
-    eval_episodes: int = 1000  #: episodes for the printed values (0: skip)
-    seed: int = 0
-    out: Path = DATA_DIR
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", type=int, default=Args.episodes)
-    p.add_argument("--n-step", type=int, default=Args.n_step, help="bootstrap horizon n (96: Monte-Carlo)")
-    p.add_argument("--window", type=int, default=Args.window, help="steps pooled each side (< n-step)")
-    p.add_argument("--rounds", type=int, default=Args.rounds)
-    p.add_argument("--explore", type=float, default=Args.explore)
-    p.add_argument("--epsilon", type=float, default=Args.epsilon)
-    p.add_argument("--eval-episodes", type=int, default=Args.eval_episodes)
-    p.add_argument("--seed", type=int, default=Args.seed)
-    p.add_argument("--out", type=Path, default=Args.out)
-    return Args(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
+    p.add_argument("--episodes", type=int, default=4000, help="patient-days collected per learning round")
+    p.add_argument("--n-step", type=int, default=48, help="bootstrap horizon n in 15-minute steps (48: 12 h, 96: MC)")
+    p.add_argument("--window", type=int, default=1, help="neighbouring steps pooled per Q cell (< n-step)")
+    p.add_argument("--rounds", type=int, default=1, help="rounds of collection and greedy improvement")
+    p.add_argument("--explore", type=float, default=0.5, help="per-step probability of a one-level dose perturbation")
+    p.add_argument("--epsilon", type=float, default=policies.EXPERT_EPSILON, help="the expert's epsilon")
+    p.add_argument("--eval-episodes", type=int, default=1000, help="episodes for the printed values (0: skip)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=DATA_DIR, help="folder of the two policy files")
+    return p.parse_args(argv)
 
 
-def learn(args: Args) -> dict[str, tuple[np.ndarray, dict]]:
+def learn(args: argparse.Namespace) -> dict[str, tuple[np.ndarray, dict]]:
     """The two policy tables and their metadata (deterministic for ``args.seed``)."""
     # Distinct children for the two learners: never one integer for two streams.
     target_seed, expert_seed = (int(s) for s in np.random.SeedSequence(args.seed).generate_state(2))

@@ -16,59 +16,38 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass, field
 
 import sltd_envs  # noqa: F401
 from agents.experiments.diabetes import reproduce_diabetes
 from agents.experiments.registry import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
 
-
-@dataclass
-class Args:
-    episodes: int = 10  #: batch days from the expert (the paper's 10)
-    samples: int = 200  #: K posterior samples per bootstrap
-    bootstraps: int = 5  #: bootstrap resamples
-    screen: int = 200  #: episodes per grid point when screening
-    finalists: int = 3  #: grid points per method evaluated with --eval-episodes
-    eval_episodes: int = 1000  #: episodes of the reported evaluation
-    grid: str = "paper"  #: "paper" (11 x 6) or "small" (4 x 3)
-    no_baselines: bool = False
-    no_ablations: bool = False
-    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
-    seed: int = 0
+SMALL_GRID = ((0.0, 0.01, 0.1, 1.0), (0.0, 0.4, 0.8))
 
 
-def parse_args(argv: list[str] | None = None) -> Args:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The flags, named as the keywords of ``reproduce_diabetes`` (but ``--grid``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for name in ("episodes", "samples", "bootstraps", "screen", "finalists", "eval-episodes", "seed"):
-        p.add_argument(f"--{name}", type=int, default=getattr(Args, name.replace("-", "_")))
-    p.add_argument("--grid", choices=("paper", "small"), default=Args.grid)
-    p.add_argument("--no-baselines", action="store_true")
-    p.add_argument("--no-ablations", action="store_true", help="skip the K=1 ablations")
+    p.add_argument("--episodes", dest="n_episodes", type=int, default=10, help="batch days from the expert (paper: 10)")
+    p.add_argument("--samples", dest="n_samples", type=int, default=200, help="K posterior samples per bootstrap")
+    p.add_argument("--bootstraps", dest="n_bootstraps", type=int, default=5, help="bootstrap resamples")
+    p.add_argument("--screen", dest="n_screen", type=int, default=200, help="episodes per grid point when screening")
+    p.add_argument("--finalists", dest="n_finalists", type=int, default=3, help="grid points per method re-evaluated")
+    p.add_argument("--eval-episodes", dest="n_eval", type=int, default=1000, help="episodes of the reported evaluation")
+    p.add_argument("--grid", choices=("paper", "small"), default="paper", help="(c, tau): paper 11 x 6, small 4 x 3")
+    p.add_argument("--no-baselines", dest="baselines", action="store_false")
+    p.add_argument("--no-ablations", dest="ablations", action="store_false", help="skip the K=1 ablations")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    return Args(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None):
-    args = parse_args(argv)
-    costs, thresholds = (COSTS, THRESHOLDS) if args.grid == "paper" else ((0.0, 0.01, 0.1, 1.0), (0.0, 0.4, 0.8))
+    kwargs = vars(parse_args(argv))
+    costs, thresholds = (COSTS, THRESHOLDS) if kwargs.pop("grid") == "paper" else SMALL_GRID
     start = time.perf_counter()
-    rep = reproduce_diabetes(
-        n_episodes=args.episodes,
-        n_samples=args.samples,
-        n_bootstraps=args.bootstraps,
-        n_screen=args.screen,
-        n_finalists=args.finalists,
-        n_eval=args.eval_episodes,
-        costs=costs,
-        thresholds=thresholds,
-        variants=args.variants,
-        ablations=not args.no_ablations,
-        baselines=not args.no_baselines,
-        seed=args.seed,
-    )
-    print(f"sltd/DiabetesDrift-v0, {rep.dataset.n_episodes} expert days, seed {args.seed}\n")
+    rep = reproduce_diabetes(**kwargs, costs=costs, thresholds=thresholds)
+    print(f"sltd/DiabetesDrift-v0, {rep.dataset.n_episodes} expert days, seed {kwargs['seed']}\n")
     print(rep.table())
     print(f"\nwall time {time.perf_counter() - start:.1f} s")
     return rep

@@ -24,73 +24,53 @@ Run:
         --model-episodes 100 --eval-episodes 20 --variants full --episodes 10
 
 Measured with ``python examples/hiv_sltd.py`` (K=50, 3 bootstraps, 20 patients, 1000
-Monte-Carlo episodes, seed 0; value ± 2 s.e.; "MLE value" is the value under the MLE model;
-our reward scale differs from the paper's, compare orderings), before the tables took
-the one layout of ``agents.experiments.report.format_table`` (whose score column is the
-ranking's: "screen" for ``--screen mc``, "MLE" for ``--screen mle``). Case I (160 s)::
+Monte-Carlo episodes, seed 0; value ± 2 s.e., deferral frequency and the chosen point,
+before the tables took the one layout of ``agents.experiments.report.format_table``, which
+also prints the ranking's score and the paper's numbers; our reward scale differs from the
+paper's, compare orderings). Case I took 160 s, Case II 110 s::
 
-    method                 value ± 2 s.e.   defer  MLE value   paper             defer   params
-    SLTD                   3.343 ± 0.191    0.597   3.655     14.792 ± 0.267    0.342   c=0.5, tau=0.2
-    SLTD (K=1)             2.712 ± 0.210    0.038   3.125      9.311 ± 0.162    0.517   c=0.1, tau=0.8
-    SLTD-stationary        4.491 ± 0.194    0.535   4.851     11.020 ± 0.230    0.629   c=0.05, tau=0.4
-    SLTD-stationary (K=1)  4.164 ± 0.202    0.419   4.324      8.659 ± 0.027    0.571   c=0.01, tau=0.4
-    SLTD-one_step          3.302 ± 0.189    0.649   3.384      9.671 ± 0.129    0.531   c=0.05, tau=0.4
-    SLTD-one_step (K=1)    2.744 ± 0.208    0.034   3.131      8.640 ± 0.104    0.318   c=0.1, tau=0.8
-    target                 2.561 ± 0.211    N/A     3.007      5.837 ± 0.171    N/A
-    expert                 0.181 ± 0.203    N/A    -0.286     14.124 ± 0.592    N/A
+    method                 Case I                                 Case II
+    SLTD                   3.343 ± 0.191  0.597  c=0.5, tau=0.2    6.003 ± 0.795  0.055  c=10, tau=0
+    SLTD (K=1)             2.712 ± 0.210  0.038  c=0.1, tau=0.8    5.735 ± 0.831  0.000  c=0, tau=1
+    SLTD-stationary        4.491 ± 0.194  0.535  c=0.05, tau=0.4   6.783 ± 0.712  0.142  c=5, tau=0
+    SLTD-stationary (K=1)  4.164 ± 0.202  0.419  c=0.01, tau=0.4   5.735 ± 0.831  0.000  c=0, tau=1
+    SLTD-one_step          3.302 ± 0.189  0.649  c=0.05, tau=0.4   5.938 ± 0.787  0.068  c=0.5, tau=0.2
+    SLTD-one_step (K=1)    2.744 ± 0.208  0.034  c=0.1, tau=0.8    5.735 ± 0.831  0.000  c=0, tau=1
+    target                 2.561 ± 0.211    N/A                    5.735 ± 0.831    N/A
+    expert                 0.181 ± 0.203    N/A                    5.120 ± 0.169    N/A
 
-SLTD beats the target (+0.782, paired 2 s.e. 0.169) and the expert (+3.162 ± 0.164), and
-K=1 is clearly worse (+0.631 ± 0.284). Case II (110 s)::
+Case I: SLTD beats the target (+0.782, paired 2 s.e. 0.169) and the expert (+3.162 ±
+0.164), and K=1 is clearly worse (+0.631 ± 0.284). Case II: SLTD beats the target (+0.268,
+paired 2 s.e. 0.077: the same patients, SLTD deferring 5.5% of visits) and the expert
+(+0.883 ± 0.818 paired, ± 0.812 unpaired), and every K=1 ablation's best point is "never
+defer" (the target), below its K=200 version. The margins over the target are small: with
+patients' returns spread from -8 (subtype C on the target) to +16 (subtype B), the unpaired
+intervals overlap. Under the MLE model the target's value is 3.007 in Case I and -2.818 in
+Case II.
 
-    method                 value ± 2 s.e.   defer  MLE value   paper             defer   params
-    SLTD                   6.003 ± 0.795    0.055   6.196      8.754 ± 0.125    0.461   c=10, tau=0
-    SLTD (K=1)             5.735 ± 0.831    0.000   5.954      6.492 ± 0.388    0.372   c=0, tau=1
-    SLTD-stationary        6.783 ± 0.712    0.142   7.090      4.291 ± 0.218    0.317   c=5, tau=0
-    SLTD-stationary (K=1)  5.735 ± 0.831    0.000   5.954      3.662 ± 0.059    0.263   c=0, tau=1
-    SLTD-one_step          5.938 ± 0.787    0.068   6.226      4.588 ± 0.178    0.337   c=0.5, tau=0.2
-    SLTD-one_step (K=1)    5.735 ± 0.831    0.000   5.954      3.959 ± 0.130    0.387   c=0, tau=1
-    target                 5.735 ± 0.831    N/A    -2.818      3.292 ± 0.274    N/A
-    expert                 5.120 ± 0.169    N/A     5.389      5.629 ± 0.159    N/A
-
-SLTD beats the target (+0.268, paired 2 s.e. 0.077: the same patients, SLTD deferring
-5.5% of visits) and the expert (+0.883 ± 0.818 paired, ± 0.812 unpaired), and every K=1
-ablation's best point is "never defer" (the target), below its K=200 version. The
-margins over the target are small: with patients' returns spread from -8 (subtype C on
-the target) to +16 (subtype B), the unpaired intervals overlap.
-
-With ``--screen mle`` (the same fits; measured before the one MLE model of
+With ``--screen mle`` (the same fits; value ± 2 s.e., deferral frequency and the value
+under the MLE model; measured before the one MLE model of
 ``agents.experiments.ranking.mle_model``, whose never-seen (cell, action) pairs are
-self-loops rather than the pooled counts of the cell), Case I (136 s)::
+self-loops rather than the pooled counts of the cell). Case I took 136 s, Case II 240 s::
 
-    method                 value ± 2 s.e.   defer  MLE value   paper             defer
-    SLTD                   3.343 ± 0.191    0.597   3.265      14.792 ± 0.267    0.342
-    SLTD (K=1)             2.878 ± 0.203    0.050   3.197       9.311 ± 0.162    0.517
-    SLTD-stationary        4.185 ± 0.203    0.227   4.652      11.020 ± 0.230    0.629
-    SLTD-stationary (K=1)  4.098 ± 0.200    0.153   4.700       8.659 ± 0.027    0.571
-    SLTD-one_step          2.898 ± 0.210    0.049   3.316       9.671 ± 0.129    0.531
-    SLTD-one_step (K=1)    2.744 ± 0.208    0.034   3.195       8.640 ± 0.104    0.318
-    target                 2.561 ± 0.211    N/A     3.007       5.837 ± 0.171    N/A
-    expert                 0.181 ± 0.203    N/A    -0.286      14.124 ± 0.592    N/A
+    method                 Case I                        Case II
+    SLTD                   3.343 ± 0.191  0.597   3.265    5.413 ± 0.229  0.831   6.367
+    SLTD (K=1)             2.878 ± 0.203  0.050   3.197    2.067 ± 0.512  0.560   1.623
+    SLTD-stationary        4.185 ± 0.203  0.227   4.652    6.580 ± 0.459  0.568   6.876
+    SLTD-stationary (K=1)  4.098 ± 0.200  0.153   4.700    5.141 ± 0.558  0.458   5.501
+    SLTD-one_step          2.898 ± 0.210  0.049   3.316    5.512 ± 0.248  0.802   6.534
+    SLTD-one_step (K=1)    2.744 ± 0.208  0.034   3.195    1.976 ± 0.512  0.559   1.479
+    target                 2.561 ± 0.211    N/A   3.007    5.735 ± 0.831    N/A  -2.818
+    expert                 0.181 ± 0.203    N/A  -0.286    5.120 ± 0.169    N/A   5.389
 
-SLTD beats the target (+0.78 ± 0.29) and the expert (+3.16 ± 0.28), and K=1 is
-clearly worse (+0.47 ± 0.28; seeds 1 and 2: +0.59 ± 0.28, +0.20 ± 0.29). Case II (240 s)::
-
-    method                 value ± 2 s.e.   defer  MLE value   paper             defer
-    SLTD                   5.413 ± 0.229    0.831   6.367       8.754 ± 0.125    0.461
-    SLTD (K=1)             2.067 ± 0.512    0.560   1.623       6.492 ± 0.388    0.372
-    SLTD-stationary        6.580 ± 0.459    0.568   6.876       4.291 ± 0.218    0.317
-    SLTD-stationary (K=1)  5.141 ± 0.558    0.458   5.501       3.662 ± 0.059    0.263
-    SLTD-one_step          5.512 ± 0.248    0.802   6.534       4.588 ± 0.178    0.337
-    SLTD-one_step (K=1)    1.976 ± 0.512    0.559   1.479       3.959 ± 0.130    0.387
-    target                 5.735 ± 0.831    N/A    -2.818       3.292 ± 0.274    N/A
-    expert                 5.120 ± 0.169    N/A     5.389       5.629 ± 0.159    N/A
-
-Under the MLE ranking K=1 is clearly worse (+3.35 ± 0.56), and SLTD beats the expert (+0.29 ± 0.29; paired
-± 0.20) but not the target (−0.32 ± 0.86): it defers at 83% of visits. The MLE model,
-Markov over cells while the subtype is hidden, values the target at −2.8 against 5.7 by
-Monte-Carlo (a subtype-C patient suppressed by the expert and a subtype-B patient on the
-target share cells), so screening favours heavy deferral; the simple rule "target,
-expert in failing cells" reaches 7.77 ± 0.62 (``examples/hiv_case2_diagnostics.py``).
+Case I: SLTD beats the target (+0.78 ± 0.29) and the expert (+3.16 ± 0.28), and K=1 is
+clearly worse (+0.47 ± 0.28; seeds 1 and 2: +0.59 ± 0.28, +0.20 ± 0.29). Case II: K=1 is
+clearly worse (+3.35 ± 0.56), and SLTD beats the expert (+0.29 ± 0.29; paired ± 0.20) but
+not the target (−0.32 ± 0.86): it defers at 83% of visits. The MLE model, Markov over
+cells while the subtype is hidden, values the target at −2.8 against 5.7 by Monte-Carlo (a
+subtype-C patient suppressed by the expert and a subtype-B patient on the target share
+cells), so screening favours heavy deferral; the simple rule "target, expert in failing
+cells" reaches 7.77 ± 0.62 (``examples/hiv_case2_diagnostics.py``).
 """
 
 from __future__ import annotations
@@ -115,40 +95,31 @@ from agents.sltd import VARIANTS
 SMALL_GRID = ((0.0, 0.1, 1.0), (0.0, 0.4))
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The flags, named as the keywords of ``reproduce_hiv`` (but ``--cases`` and ``--grid``)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cases", nargs="+", default=["I", "II"], choices=["I", "II"])
+    p.add_argument("--episodes", dest="n_episodes", type=int, default=DEFAULT_BATCH, help="batch-data patients")
+    p.add_argument("--samples", dest="n_samples", type=int, default=DEFAULT_SAMPLES, help="K posterior samples")
+    p.add_argument("--bootstraps", dest="n_bootstraps", type=int, default=DEFAULT_BOOTSTRAPS)
+    p.add_argument("--model-episodes", dest="n_model", type=int, default=3000, help="rollouts of the MLE model")
+    p.add_argument("--eval-episodes", dest="n_eval", type=int, default=1000)
+    p.add_argument("--grid", choices=["paper", "small"], default="paper")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--screen", choices=["mle", "mc"], default="mc", help="rank grid points by Monte-Carlo or MLE model")
+    p.add_argument("--screen-episodes", dest="n_screen", type=int, default=200, help="episodes per point, --screen mc")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Parse the arguments, run each case and print its table."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cases", nargs="+", default=["I", "II"], choices=["I", "II"])
-    parser.add_argument("--episodes", type=int, default=DEFAULT_BATCH, help="batch-data patients")
-    parser.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="K posterior samples")
-    parser.add_argument("--bootstraps", type=int, default=DEFAULT_BOOTSTRAPS)
-    parser.add_argument("--model-episodes", type=int, default=3000, help="rollouts of the MLE model")
-    parser.add_argument("--eval-episodes", type=int, default=1000)
-    parser.add_argument("--grid", choices=["paper", "small"], default="paper")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument(
-        "--screen", choices=["mle", "mc"], default="mc", help="rank grid points by Monte-Carlo or on the MLE model"
-    )
-    parser.add_argument("--screen-episodes", type=int, default=200, help="episodes per grid point with --screen mc")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    costs, thresholds = (COSTS, THRESHOLDS) if args.grid == "paper" else SMALL_GRID
-    for case in args.cases:
+    """Run each case and print its table and the claims' differences."""
+    kwargs = vars(parse_args(argv))
+    cases = kwargs.pop("cases")
+    costs, thresholds = (COSTS, THRESHOLDS) if kwargs.pop("grid") == "paper" else SMALL_GRID
+    for case in cases:
         start = time.perf_counter()
-        rep = reproduce_hiv(
-            case,
-            n_episodes=args.episodes,
-            n_samples=args.samples,
-            n_bootstraps=args.bootstraps,
-            n_model=args.model_episodes,
-            n_eval=args.eval_episodes,
-            costs=costs,
-            thresholds=thresholds,
-            variants=args.variants,
-            screen=args.screen,
-            n_screen=args.screen_episodes,
-            seed=args.seed,
-        )
+        rep = reproduce_hiv(case, **kwargs, costs=costs, thresholds=thresholds)
         print(rep.table())
         res = rep.results
         sltd, tar, exp = res["SLTD"].mc, res["target"].mc, res["expert"].mc

@@ -18,7 +18,6 @@ Run:
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -28,27 +27,16 @@ import sltd_envs  # noqa: F401
 from agents import SLTD, DeferralPolicy, OnlineDeferral, collect, evaluate, exact_value
 
 
-@dataclass
-class Args:
-    algo: str = "DQN"  #: stable-baselines3 algorithm: DQN or PPO
-    cost: float = 0.1  #: deferral cost c in the training reward
-    timesteps: int = 20_000  #: environment steps of online training
-    episodes: int = 1000  #: expert batch episodes for the SLTD comparison
-    eval_episodes: int = 1000  #: Monte-Carlo evaluation episodes
-    threads: int = 1  #: torch CPU threads (tiny networks are fastest on one)
-    seed: int = 0
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algo", choices=("DQN", "PPO"), default=Args.algo)
-    p.add_argument("--cost", type=float, default=Args.cost)
-    p.add_argument("--timesteps", type=int, default=Args.timesteps)
-    p.add_argument("--episodes", type=int, default=Args.episodes)
-    p.add_argument("--eval-episodes", type=int, default=Args.eval_episodes)
-    p.add_argument("--threads", type=int, default=Args.threads)
-    p.add_argument("--seed", type=int, default=Args.seed)
-    return Args(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
+    p.add_argument("--algo", choices=("DQN", "PPO"), default="DQN", help="stable-baselines3 algorithm")
+    p.add_argument("--cost", type=float, default=0.1, help="deferral cost c in the training reward")
+    p.add_argument("--timesteps", type=int, default=20_000, help="environment steps of online training")
+    p.add_argument("--episodes", type=int, default=1000, help="expert batch episodes for the SLTD comparison")
+    p.add_argument("--eval-episodes", type=int, default=1000, help="Monte-Carlo evaluation episodes")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny networks are fastest on one)")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

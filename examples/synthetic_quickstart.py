@@ -12,7 +12,6 @@ Run:
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -26,19 +25,12 @@ from sltd_envs.synthetic.model import RISKY_STATES
 PAPER = {"target": "-1.800 ± 0.071", "expert": "5.485 ± 0.035"}
 
 
-@dataclass
-class Args:
-    episodes: int = 100  #: episodes of batch data collected with the expert
-    seed: int = 0  #: seed for the env and the behaviour policy
-    save: str | None = None  #: optional path for the dataset (.npz + JSON metadata)
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=Args.episodes)
-    parser.add_argument("--seed", type=int, default=Args.seed)
-    parser.add_argument("--save", default=None, help="write the batch data to this path")
-    return Args(**vars(parser.parse_args(argv)))
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=100, help="episodes of batch data collected with the expert")
+    p.add_argument("--seed", type=int, default=0, help="seed for the env and the behaviour policy")
+    p.add_argument("--save", help="write the batch data to this path (.npz + JSON metadata)")
+    return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

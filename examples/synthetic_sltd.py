@@ -16,7 +16,6 @@ Run:
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -27,54 +26,32 @@ from agents.experiments.synthetic import reproduce_synthetic
 from agents.sltd import SLTD
 
 
-@dataclass
-class Args:
-    episodes: int = 1000  #: batch episodes from the expert
-    samples: int = 200  #: K posterior samples per bootstrap
-    bootstraps: int = 5  #: bootstrap resamples
-    eval_episodes: int = 1000  #: Monte-Carlo evaluation episodes
-    seed: int = 0
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The flags, named as the keywords of ``reproduce_synthetic``."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", type=int, default=Args.episodes)
-    p.add_argument("--samples", type=int, default=Args.samples)
-    p.add_argument("--bootstraps", type=int, default=Args.bootstraps)
-    p.add_argument("--eval-episodes", type=int, default=Args.eval_episodes)
-    p.add_argument("--seed", type=int, default=Args.seed)
-    return Args(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
+    p.add_argument("--episodes", dest="n_episodes", type=int, default=1000, help="batch episodes from the expert")
+    p.add_argument("--samples", dest="n_samples", type=int, default=200, help="K posterior samples per bootstrap")
+    p.add_argument("--bootstraps", dest="n_bootstraps", type=int, default=5)
+    p.add_argument("--eval-episodes", dest="n_eval", type=int, default=1000, help="Monte-Carlo evaluation episodes")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None):
     args = parse_args(argv)
-    rep = reproduce_synthetic(
-        n_episodes=args.episodes,
-        n_samples=args.samples,
-        n_bootstraps=args.bootstraps,
-        n_eval=args.eval_episodes,
-        seed=args.seed,
-    )
+    rep = reproduce_synthetic(**vars(args))
     print(f"sltd/Synthetic-v0, {rep.dataset.n_episodes} expert episodes, seed {args.seed}\n")
     print(rep.table())
     np.set_printoptions(precision=2, suppress=True, linewidth=120)
     for name, g in rep.maps.items():
         print(f"\n{name}: g~(s, t) at c = 0 (rows: states 0..7, columns: t = 0..14)")
         print(g.T)
-    best = rep.results["SLTD"]
     env = gym.make("sltd/Synthetic-v0")
-    u = env.unwrapped
-    agent = SLTD(n_samples=args.samples, n_bootstraps=args.bootstraps, seed=args.seed)
+    tar, exp = env.unwrapped.target_policy, env.unwrapped.expert_policy
+    agent = SLTD(n_samples=args.n_samples, n_bootstraps=args.n_bootstraps, seed=args.seed)
+    best = rep.results["SLTD"].policy
     dec = decompose_uncertainty(
-        env,
-        rep.dataset,
-        u.target_policy,
-        u.expert_policy,
-        best.policy,
-        agent=agent,
-        n_models=200,
-        n_trajectories=50,
-        seed=args.seed,
+        env, rep.dataset, tar, exp, best, agent=agent, n_models=200, n_trajectories=50, seed=args.seed
     )
     print(
         f"\nuncertainty at SLTD's first deferral (t={dec.t}, s={dec.state}): total {dec.total:.3f} = "
