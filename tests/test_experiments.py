@@ -18,31 +18,11 @@ from agents.experiments.report import format_table, summarize
 from agents.experiments.results import load_results
 from agents.experiments.tasks import TaskConfig, make_tasks
 
-TINY = TaskConfig(
-    n_episodes=60,
-    n_samples=6,
-    n_bootstraps=2,
-    n_eval=50,
-    n_screen=20,
-    costs=(0.0, 0.5),
-    thresholds=(0.2, 0.6),
-    alphas=(1.0,),
-)
+BUDGET = {"n_episodes": 60, "n_samples": 6, "n_bootstraps": 2, "n_eval": 50, "n_screen": 20}
+TINY = TaskConfig(**BUDGET, costs=(0.0, 0.5), thresholds=(0.2, 0.6), alphas=(1.0,))
 METHODS = ["SLTD", "SLTD (K=1)", "target", "expert"]
 #: The TINY budget as command-line flags.
-TINY_FLAGS = [
-    "--episodes",
-    "60",
-    "--samples",
-    "6",
-    "--bootstraps",
-    "2",
-    "--eval-episodes",
-    "50",
-    "--screen-episodes",
-    "20",
-    "--quiet",
-]
+TINY_FLAGS = "--episodes 60 --samples 6 --bootstraps 2 --eval-episodes 50 --screen-episodes 20 --quiet".split()
 
 
 def canonical(rows):
@@ -97,21 +77,8 @@ def test_ray_backend_matches_local(local_rows, tmp_path, monkeypatch):
 
 def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
     path = tmp_path / "results.jsonl"
-    cmd = [
-        sys.executable,
-        "-m",
-        "agents.cli",
-        "sweep",
-        "--env",
-        "synthetic",
-        "--seeds",
-        "4",
-        "--methods",
-        *METHODS,
-        "--results",
-        str(path),
-        *TINY_FLAGS,
-    ]
+    cmd = [sys.executable, "-m", "agents.cli", "sweep", *"--env synthetic --seeds 4 --methods".split(), *METHODS]
+    cmd += ["--results", str(path), *TINY_FLAGS]
     # The CLI sweeps the paper's full grid; resume with the same grid in-process below.
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
@@ -127,8 +94,7 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
     assert 2 <= len(done_before) < 16
     with open(path, "a") as fh:  # a torn write, as a kill in mid-append leaves it
         fh.write('{"task": "synthetic|1|SLTD", "stage": "scr')
-    cfg = TaskConfig(n_episodes=60, n_samples=6, n_bootstraps=2, n_eval=50, n_screen=20)
-    tasks = make_tasks(["synthetic"], [0, 1, 2, 3], METHODS, cfg)
+    tasks = make_tasks(["synthetic"], [0, 1, 2, 3], METHODS, TaskConfig(**BUDGET))
     rows = run_sweep(tasks, path, progress=False)
     reference = run_sweep(tasks, tmp_path / "reference.jsonl", progress=False)
     assert canonical(rows) == canonical(reference)
@@ -171,30 +137,8 @@ def test_cli_help_and_errors(capsys):
 def test_cli_pipeline(tmp_path, capsys):
     data, policy = tmp_path / "d.npz", tmp_path / "g.npz"
     assert main(["collect", "--env", "synthetic", "--episodes", "80", "--seed", "1", "--out", str(data)]) == 0
-    assert (
-        main(
-            [
-                "fit",
-                "--data",
-                str(data),
-                "--env",
-                "synthetic",
-                "--method",
-                "SLTD",
-                "--cost",
-                "0.2",
-                "--threshold",
-                "0.4",
-                "--samples",
-                "10",
-                "--bootstraps",
-                "2",
-                "--out",
-                str(policy),
-            ]
-        )
-        == 0
-    )
+    fit = "--env synthetic --method SLTD --cost 0.2 --threshold 0.4 --samples 10 --bootstraps 2".split()
+    assert main(["fit", "--data", str(data), *fit, "--out", str(policy)]) == 0
     assert main(["evaluate", "--env", "synthetic", "--policy", str(policy), "--episodes", "200"]) == 0
     out = capsys.readouterr().out
     assert "Monte-Carlo (200 episodes)" in out and "exact: value" in out
@@ -204,17 +148,7 @@ def test_cli_pipeline(tmp_path, capsys):
 
 def test_cli_reproduce_and_report(tmp_path, capsys):
     out = tmp_path / "repro"
-    args = [
-        "reproduce",
-        "--env",
-        "synthetic",
-        "--out",
-        str(out),
-        "--seeds",
-        "1",
-        *TINY_FLAGS,
-    ]
-    assert main(args) == 0
+    assert main(["reproduce", "--env", "synthetic", "--out", str(out), "--seeds", "1", *TINY_FLAGS]) == 0
     text = capsys.readouterr().out
     assert "== synthetic" in text and "paper" in text and "8.029" in text
     for name in ("tradeoff", "deferral_maps", "trajectories"):
