@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -67,12 +68,7 @@ def run_sweep(
 def _submit(tasks: list[Task], backend: str, workers: int | None, address: str | None) -> Iterator[Future]:
     if backend == "local":
         for t in tasks:
-            fut: Future = Future()
-            try:
-                fut.set_result((t, run_task(t)))
-            except BaseException as err:  # surfaced by the caller's .result()
-                fut.set_exception(err)
-            yield fut
+            yield _pair(t, functools.partial(run_task, t))
         return
     if backend == "process":
         import multiprocessing as mp
@@ -82,7 +78,7 @@ def _submit(tasks: list[Task], backend: str, workers: int | None, address: str |
         with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
             futs = {pool.submit(run_task, t, threads): t for t in tasks}
             for f in as_completed(futs):
-                yield _pair(futs[f], f)
+                yield _pair(futs[f], f.result)
         return
     if backend == "ray":
         try:
@@ -98,7 +94,7 @@ def _submit(tasks: list[Task], backend: str, workers: int | None, address: str |
             remote = ray.remote(num_cpus=1)(run_task)
             futs = {remote.remote(t, 1).future(): t for t in tasks}
             for f in as_completed(futs):
-                yield _pair(futs[f], f)
+                yield _pair(futs[f], f.result)
         finally:
             if started:
                 ray.shutdown()
@@ -106,11 +102,11 @@ def _submit(tasks: list[Task], backend: str, workers: int | None, address: str |
     raise ValueError(f"backend must be 'local', 'process' or 'ray', got {backend!r}")
 
 
-def _pair(task: Task, fut: Future) -> Future:
+def _pair(task: Task, result: Callable[[], list[dict[str, Any]]]) -> Future:
     out: Future = Future()
     try:
-        out.set_result((task, fut.result()))
-    except BaseException as err:
+        out.set_result((task, result()))
+    except BaseException as err:  # surfaced by the caller's .result()
         out.set_exception(err)
     return out
 

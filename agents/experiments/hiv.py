@@ -132,6 +132,10 @@ def reproduce_hiv(
     return run_study(grid_env, data, tar, exp, fitted, ranking, paper_key=PAPER_KEYS[case], title=title, model=model)
 
 
+def _mean_se2(x: np.ndarray) -> tuple[float, float]:
+    return float(x.mean()), float(2.0 * x.std(ddof=1) / np.sqrt(len(x)))
+
+
 @dataclass
 class SubtypeDiagnostic:
     """Monte-Carlo returns of one deferral rule in Case II, split by the hidden subtype."""
@@ -143,8 +147,7 @@ class SubtypeDiagnostic:
 
     def value(self, subtype: int | None = None) -> tuple[float, float]:
         """(mean return, two standard errors) over one subtype's patients, or all of them."""
-        r = self.returns if subtype is None else self.returns[self.subtype == subtype]
-        return float(r.mean()), float(2.0 * r.std(ddof=1) / np.sqrt(len(r)))
+        return _mean_se2(self.returns if subtype is None else self.returns[self.subtype == subtype])
 
 
 def case2_rules(horizon: int, discretizer: GridDiscretizer) -> dict[str, np.ndarray]:
@@ -192,8 +195,7 @@ def paired_difference(a: EvalResult, b: EvalResult) -> tuple[float, float]:
     per-episode differences are paired; their standard error is the sharper one. The
     reproduction's claims use the unpaired :func:`numpy.hypot` of the two s.e. (conservative).
     """
-    d = np.asarray(a.returns, dtype=np.float64) - np.asarray(b.returns, dtype=np.float64)
-    return float(d.mean()), float(2.0 * d.std(ddof=1) / np.sqrt(len(d)))
+    return _mean_se2(np.asarray(a.returns, dtype=np.float64) - np.asarray(b.returns, dtype=np.float64))
 
 
 def ablation_gap(rep: Reproduction, variant: str = "full") -> tuple[float, float]:

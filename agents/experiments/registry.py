@@ -142,6 +142,5 @@ def fit_method_grid(
         return [({}, agent.policy(target_policy))]
     values = {"cost": list(costs), "threshold": list(thresholds), "alpha": list(alphas)}
     grid = agent.fit_grid(dataset, target_policy, expert_policy, **{p: values[p] for p in agent.grid_params})
-    # Rows and tables spell the parameters as the paper does: c, tau, alpha.
     names = [PARAM_NAMES[p] for p in agent.grid_params]
     return [(dict(zip(names, point, strict=True)), g) for point, g in grid.items()]

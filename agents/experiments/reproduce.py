@@ -78,11 +78,8 @@ def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, 
     agent = SLTD(cost=p["c"], threshold=p["tau"], n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
     g = agent.fit(data, tar, exp)
     T, S = g.probabilities.shape
-    runs = {
-        "target": rollouts(e, tar, exp, DeferralPolicy.never(T, S), n_episodes=300, seed=1),
-        "expert": rollouts(e, tar, exp, DeferralPolicy.always(T, S), n_episodes=300, seed=1),
-        "SLTD": rollouts(e, tar, exp, g, n_episodes=300, seed=1),
-    }
+    rules = {"target": DeferralPolicy.never(T, S), "expert": DeferralPolicy.always(T, S), "SLTD": g}
+    runs = {name: rollouts(e, tar, exp, rule, n_episodes=300, seed=1) for name, rule in rules.items()}
     paths.append(plots.plot_trajectories(runs, folder / f"{env}_trajectories.png", title=env))
     # As the paper's Table "interpret_decomp": the batch data of the sweep, and a low-data
     # regime in which modeling (epistemic) uncertainty is visible.

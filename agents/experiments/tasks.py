@@ -33,8 +33,7 @@ from agents.experiments.registry import (
 from agents.experiments.results import RESULTS_FORMAT_VERSION
 from agents.sltd import set_threads
 
-#: Envs ranked on a maximum-likelihood model of the dynamics (as the paper ranks HIV);
-#: envs with a true model are ranked exactly, the others by a Monte-Carlo screen.
+#: Envs ranked on a maximum-likelihood model of the dynamics (as the paper ranks HIV).
 ENV_RANKING = {"hiv1": "mle", "hiv2": "mle"}
 MODEL_SEED = 987_654  #: seed of the MLE model, apart from every sweep seed
 
