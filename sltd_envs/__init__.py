@@ -26,49 +26,28 @@ except PackageNotFoundError:  # run from a source tree that was never installed
 ENV_IDS: list[str] = []
 
 
-def _register(env_id: str, **kwargs) -> None:
+def _register(env_id: str, family: str, name: str, max_episode_steps: int, **kwargs: str) -> None:
+    """Register ``sltd_envs.<family>.env:<name>Env`` and its ``vector_env:<name>VectorEnv``."""
     # Re-importing (importlib.reload, "pkg:ns/Name" lookups) must not warn or replace.
     if env_id not in registry:
-        register(id=env_id, **kwargs)
+        register(
+            id=env_id,
+            entry_point=f"sltd_envs.{family}.env:{name}Env",
+            vector_entry_point=f"sltd_envs.{family}.vector_env:{name}VectorEnv",
+            max_episode_steps=max_episode_steps,
+            kwargs=kwargs,
+        )
     if env_id not in ENV_IDS:
         ENV_IDS.append(env_id)
 
 
-# --- tabular ---------------------------------------------------------------
-_register(
-    "sltd/Synthetic-v0",
-    entry_point="sltd_envs.synthetic.env:SyntheticEnv",
-    vector_entry_point="sltd_envs.synthetic.vector_env:SyntheticVectorEnv",
-    max_episode_steps=15,
-)
-
-# --- glucose ---------------------------------------------------------------
-# The entry points load lazily: importing sltd_envs never needs simglucose.
+_register("sltd/Synthetic-v0", "synthetic", "Synthetic", 15)
+# The glucose entry points load lazily: importing sltd_envs never needs simglucose.
 # The paper's study fixes the original patient (the one the target policy is learned on)
 # and drifts it into another adolescent drawn per episode.
-_register(
-    "sltd/DiabetesDrift-v0",
-    entry_point="sltd_envs.glucose.env:DiabetesDriftEnv",
-    vector_entry_point="sltd_envs.glucose.vector_env:DiabetesDriftVectorEnv",
-    max_episode_steps=96,
-    kwargs={"original_patient": "adolescent#001"},
-)
-
-# --- hiv -------------------------------------------------------------------
-# Variants differ only by kwargs; observation="grid" gives the 100-state tabular variant.
-_register(
-    "sltd/HIV-CaseI-v0",
-    entry_point="sltd_envs.hiv.env:HIVEnv",
-    vector_entry_point="sltd_envs.hiv.vector_env:HIVVectorEnv",
-    max_episode_steps=28,
-    kwargs={"case": "I"},
-)
-_register(
-    "sltd/HIV-CaseII-v0",
-    entry_point="sltd_envs.hiv.env:HIVEnv",
-    vector_entry_point="sltd_envs.hiv.vector_env:HIVVectorEnv",
-    max_episode_steps=28,
-    kwargs={"case": "II"},
-)
+_register("sltd/DiabetesDrift-v0", "glucose", "DiabetesDrift", 96, original_patient="adolescent#001")
+# HIV variants differ only by kwargs; observation="grid" gives the 100-state tabular variant.
+_register("sltd/HIV-CaseI-v0", "hiv", "HIV", 28, case="I")
+_register("sltd/HIV-CaseII-v0", "hiv", "HIV", 28, case="II")
 
 __all__ = ["ENV_IDS", "Policy", "TabularPolicy", "__version__"]
