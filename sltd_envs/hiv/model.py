@@ -28,7 +28,9 @@ above 1e-6 by less than one part in a million.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -62,8 +64,89 @@ HEALTHY_STATE = np.array([967839.0, 621.0, 76.0, 6.0, 415.0, 353108.0])
 EARLY_INFECTION_STATE = np.array([1e6, 3198.0, 1e-4, 1e-4, 1.0, 10.0])
 
 
+class LogSpaceModel:
+    """The ``rhs`` and log-space ``simulate`` shared by :class:`Adams2004` and its resistance extension.
+
+    A subclass gives ``n_state`` and :meth:`derivative`.
+    """
+
+    n_state: int
+
+    def derivative(self, eps1: Any, eps2: Any) -> Callable[[np.ndarray], np.ndarray]:
+        """Check the efficacies and return ``x -> dx/dt`` [per day] at those efficacies."""
+        raise NotImplementedError
+
+    def rhs(self, state: np.ndarray, eps1: Any, eps2: Any) -> np.ndarray:
+        """Time derivative of the state, in state order [per day].
+
+        Args:
+            state: The state, shape (n_state,) or (..., n_state).
+            eps1: RTI efficacy in [0, 1] (the model's full efficacy is 0.7); for the
+                resistance model one scalar for all strains or one per strain, shape (S,).
+            eps2: PI efficacy in [0, 1] (the model's full efficacy is 0.3); likewise.
+
+        Returns:
+            The derivatives, same shape as ``state``.
+        """
+        x = validate_state(state, self.n_state, allow_batch=True)
+        return self.derivative(eps1, eps2)(x)
+
+    def simulate(
+        self,
+        state: np.ndarray,
+        eps1: Any,
+        eps2: Any,
+        days: float,
+        *,
+        t_eval: np.ndarray | None = None,
+        rtol: float = SIMULATE_RTOL,
+        atol: float = SIMULATE_ATOL,
+        method: str = SIMULATE_METHOD,
+    ) -> np.ndarray:
+        """Integrate ``days`` days at constant efficacies.
+
+        The log-populations are integrated (so the result is positive and finite);
+        compartments at zero start at :data:`MIN_POPULATION`.
+
+        Args:
+            state: Initial state, shape (n_state,), all >= 0.
+            eps1: RTI efficacy, as in :meth:`rhs`.
+            eps2: PI efficacy, as in :meth:`rhs`.
+            days: Duration [day], > 0.
+            t_eval: Optional times in ``[0, days]`` at which to report the state.
+            rtol: Relative tolerance of the log-space solve.
+            atol: Absolute tolerance of the log-space solve.
+            method: Any ``scipy.integrate.solve_ivp`` method.
+
+        Returns:
+            The state after ``days`` days, shape (n_state,), or shape (len(t_eval), n_state).
+
+        Raises:
+            ValueError: for a malformed or negative state, bad efficacies, a non-positive
+                duration, or a failed solve.
+        """
+        x0 = validate_state(state, self.n_state)
+        rhs = self.derivative(eps1, eps2)
+        days = float(days)
+        if not np.isfinite(days) or days <= 0:
+            raise ValueError(f"days must be a positive number, got {days!r}")
+        y0 = np.log(np.maximum(x0, MIN_POPULATION))
+
+        def f(_t: float, y: np.ndarray) -> np.ndarray:
+            x = np.exp(y)
+            return (rhs(x) + FLOOR_INFLUX) / x
+
+        sol = solve_ivp(f, (0.0, days), y0, method=method, rtol=rtol, atol=atol, t_eval=t_eval)
+        if not sol.success:
+            raise ValueError(f"the ODE solve failed: {sol.message}")
+        out = np.exp(sol.y[:, -1] if t_eval is None else sol.y.T)
+        if not np.all(np.isfinite(out)):
+            raise ValueError("the ODE solve produced a non-finite population")
+        return out
+
+
 @dataclass(frozen=True)
-class Adams2004:
+class Adams2004(LogSpaceModel):
     """Parameters of the Adams et al. 2004 model, and its right-hand side.
 
     Attributes:
@@ -97,6 +180,8 @@ class Adams2004:
         (6,)
     """
 
+    n_state: ClassVar[int] = N_COMPARTMENTS
+
     lambda1: float = 1e4
     d1: float = 0.01
     k1: float = 8e-7
@@ -123,58 +208,10 @@ class Adams2004:
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"Adams2004 parameter {name} must be finite and >= 0, got {value!r}")
 
-    def rhs(self, state: np.ndarray, eps1: float, eps2: float) -> np.ndarray:
-        """Time derivative of the state, in state order [per day].
-
-        Args:
-            state: (T1, T2, T1*, T2*, V, E), shape (6,) or (..., 6).
-            eps1: RTI efficacy in [0, 1] (the model's full efficacy is 0.7).
-            eps2: PI efficacy in [0, 1] (the model's full efficacy is 0.3).
-
-        Returns:
-            The derivatives, same shape as ``state``.
-        """
-        x = validate_state(state, N_COMPARTMENTS, allow_batch=True)
+    def derivative(self, eps1: float, eps2: float) -> Callable[[np.ndarray], np.ndarray]:
+        """Check the scalar efficacies and return ``x -> dx/dt`` [per day]; see :meth:`rhs`."""
         eps1, eps2 = _check_efficacy(eps1, "eps1"), _check_efficacy(eps2, "eps2")
-        return _adams_rhs(self, x, eps1, eps2)
-
-    def simulate(
-        self,
-        state: np.ndarray,
-        eps1: float,
-        eps2: float,
-        days: float,
-        *,
-        t_eval: np.ndarray | None = None,
-        rtol: float = SIMULATE_RTOL,
-        atol: float = SIMULATE_ATOL,
-        method: str = SIMULATE_METHOD,
-    ) -> np.ndarray:
-        """Integrate ``days`` days at constant efficacies.
-
-        The log-populations are integrated (so the result is positive and finite);
-        compartments at zero start at :data:`MIN_POPULATION`.
-
-        Args:
-            state: Initial (T1, T2, T1*, T2*, V, E), shape (6,), all >= 0.
-            eps1: RTI efficacy in [0, 1].
-            eps2: PI efficacy in [0, 1].
-            days: Duration [day], > 0.
-            t_eval: Optional times in ``[0, days]`` at which to report the state.
-            rtol: Relative tolerance of the log-space solve.
-            atol: Absolute tolerance of the log-space solve.
-            method: Any ``scipy.integrate.solve_ivp`` method.
-
-        Returns:
-            The state after ``days`` days, shape (6,), or shape (len(t_eval), 6).
-
-        Raises:
-            ValueError: for a malformed or negative state, efficacies outside [0, 1],
-                a non-positive duration, or a failed solve.
-        """
-        x0 = validate_state(state, N_COMPARTMENTS)
-        eps1, eps2 = _check_efficacy(eps1, "eps1"), _check_efficacy(eps2, "eps2")
-        return simulate_log(lambda x: _adams_rhs(self, x, eps1, eps2), x0, days, t_eval, rtol, atol, method)
+        return lambda x: _adams_rhs(self, x, eps1, eps2)
 
 
 def _adams_rhs(p: Adams2004, x: np.ndarray, eps1: float, eps2: float) -> np.ndarray:
@@ -226,27 +263,3 @@ def _check_efficacy(eps: float, name: str) -> float:
     if not 0.0 <= value <= 1.0:
         raise ValueError(f"{name} must lie in [0, 1], got {eps!r}")
     return value
-
-
-def simulate_log(rhs, x0: np.ndarray, days: float, t_eval, rtol: float, atol: float, method: str) -> np.ndarray:
-    """Integrate ``dx/dt = rhs(x)`` over ``[0, days]`` in log space with ``solve_ivp``.
-
-    Shared by the base model and the resistance extension.
-    """
-    days = float(days)
-    if not np.isfinite(days) or days <= 0:
-        raise ValueError(f"days must be a positive number, got {days!r}")
-    y0 = np.log(np.maximum(x0, MIN_POPULATION))
-
-    def f(_t: float, y: np.ndarray) -> np.ndarray:
-        x = np.exp(y)
-        return (rhs(x) + FLOOR_INFLUX) / x
-
-    sol = solve_ivp(f, (0.0, days), y0, method=method, rtol=rtol, atol=atol, t_eval=t_eval)
-    if not sol.success:
-        raise ValueError(f"the ODE solve failed: {sol.message}")
-    y = sol.y[:, -1] if t_eval is None else sol.y.T
-    out = np.exp(y)
-    if not np.all(np.isfinite(out)):
-        raise ValueError("the ODE solve produced a non-finite population")
-    return out

@@ -35,19 +35,13 @@ balance); Luo, Piovoso & Zurakowski 2009 (mutation graphs over many strains).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from sltd_envs.hiv.model import (
-    SIMULATE_ATOL,
-    SIMULATE_METHOD,
-    SIMULATE_RTOL,
-    Adams2004,
-    simulate_log,
-    validate_state,
-)
+from sltd_envs.hiv.model import Adams2004, LogSpaceModel, validate_state
 
 DEFAULT_MUTATION_RATE = 3e-5  #: per locus and infection [-] (HIV-1 RT error rate)
 DEFAULT_FITNESS_COST = 0.17  #: burst-size reduction per resistant locus [-]
@@ -139,7 +133,7 @@ def multistrain_rhs(
 
 
 @dataclass(frozen=True)
-class ResistanceModel:
+class ResistanceModel(LogSpaceModel):
     """Adams 2004 with ``L`` resistance loci, mutation and fitness costs.
 
     Attributes:
@@ -221,41 +215,12 @@ class ResistanceModel:
             out.append(e)
         return out[0], out[1]
 
-    def rhs(self, state: np.ndarray, eps1: Any, eps2: Any) -> np.ndarray:
-        """Time derivative [per day] of ``state`` (shape (3 + 3S,) or (..., 3 + 3S)).
-
-        Args:
-            state: The state in the order of :attr:`state_names`.
-            eps1: RTI efficacy per strain, shape (S,), or one scalar for all strains.
-            eps2: PI efficacy per strain, shape (S,), or one scalar for all strains.
-        """
-        x = validate_state(state, self.n_state, allow_batch=True)
-        e1, e2 = self._efficacies(eps1, eps2)
-        Q = self.mutation_matrix() if self.n_strains > 1 else None
-        return multistrain_rhs(x, self.base, e1, e2, Q, self.fitness())
-
-    def simulate(
-        self,
-        state: np.ndarray,
-        eps1: Any,
-        eps2: Any,
-        days: float,
-        *,
-        t_eval: np.ndarray | None = None,
-        rtol: float = SIMULATE_RTOL,
-        atol: float = SIMULATE_ATOL,
-        method: str = SIMULATE_METHOD,
-    ) -> np.ndarray:
-        """Integrate ``days`` days at constant per-strain efficacies (log space, as Adams2004.simulate).
-
-        Raises:
-            ValueError: for a malformed or negative state, bad efficacies or a failed solve.
-        """
-        x0 = validate_state(state, self.n_state)
+    def derivative(self, eps1: Any, eps2: Any) -> Callable[[np.ndarray], np.ndarray]:
+        """Check the per-strain (or scalar) efficacies and return ``x -> dx/dt`` [per day]."""
         e1, e2 = self._efficacies(eps1, eps2)
         Q = self.mutation_matrix() if self.n_strains > 1 else None
         w = self.fitness()
-        return simulate_log(lambda x: multistrain_rhs(x, self.base, e1, e2, Q, w), x0, days, t_eval, rtol, atol, method)
+        return lambda x: multistrain_rhs(x, self.base, e1, e2, Q, w)
 
     def initial_state(self, adams_state: np.ndarray) -> np.ndarray:
         """Spread an Adams 2004 state over the strains at mutation–selection balance.
