@@ -49,34 +49,19 @@ DRUGS: dict[str, tuple[str, float, float]] = {
     "IDV/r": ("pi", 0.60, 0.12),
 }
 
-#: The paper's Table "hiv-drugs": discrete action -> drug combination.
-REGIMENS: tuple[tuple[str, ...], ...] = (
-    ("TDF", "FTC", "EFV"),  # 0
-    ("TDF", "FTC", "ATV/r"),  # 1
-    ("3TC", "AZT", "LPV/r"),  # 2
-    ("TDF", "FTC", "DRV/r"),  # 3
-    ("TDF", "FTC", "LPV/r"),  # 4
-    ("3TC", "ABC", "LPV/r"),  # 5
-    ("3TC", "TDF", "d4T"),  # 6
-    ("3TC", "AZT", "EFV"),  # 7
-    ("3TC", "ABC", "EFV"),  # 8
-    ("3TC", "TDF", "LPV/r"),  # 9
-    ("3TC", "AZT", "NVP"),  # 10
-    ("3TC", "ddI", "EFV"),  # 11
-    ("TDF", "FTC"),  # 12
-    ("3TC", "d4T", "LPV/r"),  # 13
-    ("3TC", "DRV/r", "ABC"),  # 14
-    ("EFV", "3TC"),  # 15
-    ("EFV", "3TC", "FTC"),  # 16
-    ("DTG", "3TC", "TDF"),  # 17
-    ("DTG", "3TC"),  # 18
-    ("AZT", "TDF", "LPV/r"),  # 19
-    ("d4T", "NFV"),  # 20
-    ("ddI", "d4T", "SQV/r"),  # 21
-    ("ddI", "TDF", "EFV"),  # 22
-    ("AZT", "ddI", "NVP"),  # 23
-    ("ddI", "d4T", "IDV/r"),  # 24
+# fmt: off
+#: The paper's Table "hiv-drugs": discrete action -> drug combination (five a row).
+REGIMENS: tuple[tuple[str, ...], ...] = tuple(
+    tuple(combo.split("+"))
+    for combo in (
+        "TDF+FTC+EFV", "TDF+FTC+ATV/r", "3TC+AZT+LPV/r", "TDF+FTC+DRV/r", "TDF+FTC+LPV/r",  # 0-4
+        "3TC+ABC+LPV/r", "3TC+TDF+d4T", "3TC+AZT+EFV", "3TC+ABC+EFV", "3TC+TDF+LPV/r",  # 5-9
+        "3TC+AZT+NVP", "3TC+ddI+EFV", "TDF+FTC", "3TC+d4T+LPV/r", "3TC+DRV/r+ABC",  # 10-14
+        "EFV+3TC", "EFV+3TC+FTC", "DTG+3TC+TDF", "DTG+3TC", "AZT+TDF+LPV/r",  # 15-19
+        "d4T+NFV", "ddI+d4T+SQV/r", "ddI+TDF+EFV", "AZT+ddI+NVP", "ddI+d4T+IDV/r",  # 20-24
+    )
 )
+# fmt: on
 N_REGIMENS = len(REGIMENS)
 
 #: Resistance loci of the envs' virus, in bit order of the strain index.
