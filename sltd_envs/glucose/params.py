@@ -17,8 +17,9 @@ from __future__ import annotations
 import csv
 import functools
 import importlib.util
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -33,6 +34,8 @@ X0_COLUMNS: tuple[str, ...] = tuple(f"x0_{i:2d}" for i in range(1, 14))
 
 #: Columns that are labels, not model parameters: never interpolated.
 _LABEL_COLUMNS = ("Name", "i", "patient_history")
+
+_Device = TypeVar("_Device")
 
 
 def simglucose_dir() -> Path:
@@ -135,23 +138,21 @@ class SensorParams:
     max_cgm: float
 
 
+def _device_row(cls: type[_Device], csv_name: str, kind: str, name: str, **renamed: str) -> _Device:
+    # Every field but ``name`` is a float column of the same name, unless ``renamed`` gives its column.
+    for r in _read_csv(csv_name):
+        if r["Name"] == name:
+            values = {f.name: float(r[renamed.get(f.name, f.name)]) for f in fields(cls) if f.name != "name"}
+            return cls(name=name, **values)
+    raise ValueError(f"unknown {kind} {name!r}")
+
+
 @functools.cache
 def sensor_params(name: str = "Navigator") -> SensorParams:
     """Read one sensor's row of ``params/sensor_params.csv`` (cached)."""
-    for r in _read_csv("sensor_params.csv"):
-        if r["Name"] == name:
-            return SensorParams(
-                name=name,
-                pacf=float(r["PACF"]),
-                gamma=float(r["gamma"]),
-                lam=float(r["lambda"]),
-                delta=float(r["delta"]),
-                xi=float(r["xi"]),
-                sample_time=float(r["sample_time"]),
-                min_cgm=float(r["min"]),
-                max_cgm=float(r["max"]),
-            )
-    raise ValueError(f"unknown sensor {name!r}")
+    return _device_row(
+        SensorParams, "sensor_params.csv", "sensor", name, pacf="PACF", lam="lambda", min_cgm="min", max_cgm="max"
+    )
 
 
 @dataclass(frozen=True)
@@ -175,16 +176,7 @@ class PumpParams:
     inc_basal: float
 
 
-_PUMP_FIELDS = ("min_bolus", "max_bolus", "inc_bolus", "min_basal", "max_basal", "inc_basal")
-
-
 @functools.cache
 def pump_params(name: str = "Insulet") -> PumpParams:
     """Read one pump's row of ``params/pump_params.csv`` (cached)."""
-    for r in _read_csv("pump_params.csv"):
-        if r["Name"] == name:
-            return PumpParams(
-                name=name,
-                **{k: float(r[k]) for k in _PUMP_FIELDS},
-            )
-    raise ValueError(f"unknown pump {name!r}")
+    return _device_row(PumpParams, "pump_params.csv", "pump", name)
