@@ -194,30 +194,38 @@ def monte_carlo_q(
     """
     T, S, A = HORIZON, N_BINS, N_ACTIONS
     to_go = _returns_to_go(data, absorb)
-    n, s1, s2 = np.zeros((3, T, S * A))
+    sums = np.zeros((3, T, S * A))
     for t in range(T):
         m = t < data.lengths
-        cell = data.states[t, m] * A + data.actions[t, m]
-        y = to_go[t, m]
-        c0, c1, c2 = (np.bincount(cell, w, minlength=S * A) for w in (None, y, y * y))
-        lo, hi = max(t - window, 0), min(t + window + 1, T)
-        n[lo:hi] += c0
-        s1[lo:hi] += c1
-        s2[lo:hi] += c2
+        _add_samples(sums, t, window, data.states[t, m] * A + data.actions[t, m], to_go[t, m])
+    q = _lower_confidence(sums, min_count, penalty)
+    return q.reshape(T, S, A), sums[0].reshape(T, S, A)
+
+
+def _add_samples(sums: np.ndarray, t: int, window: int, cell: np.ndarray, y: np.ndarray) -> None:
+    """Add the count, sum and sum of squares of ``y`` per cell to ``sums`` (3, T, S * A) within ``window`` of ``t``."""
+    lo, hi = max(t - window, 0), min(t + window + 1, sums.shape[1])
+    for row, w in zip(sums, (None, y, y * y), strict=True):
+        row[lo:hi] += np.bincount(cell, w, minlength=sums.shape[2])
+
+
+def _lower_confidence(sums: np.ndarray, min_count: int, penalty: float) -> np.ndarray:
+    """Mean minus ``penalty`` standard errors from (count, sum, sum of squares); ``-inf`` below ``min_count``."""
+    n, s1, s2 = sums
     mean = s1 / np.maximum(n, 1)
     se = np.sqrt(np.maximum(s2 / np.maximum(n, 1) - mean**2, 0.0) / np.maximum(n, 1))
-    q = np.where(n >= min_count, mean - penalty * se, -np.inf)
-    return q.reshape(T, S, A), n.reshape(T, S, A)
+    return np.where(n >= min_count, mean - penalty * se, -np.inf)
+
+
+def _check_n_step(n_step: int, window: int) -> None:
+    if n_step < 1:
+        raise ValueError(f"n_step must be at least 1, got {n_step}")
+    if not 0 <= window < n_step:
+        raise ValueError(f"window must lie in [0, n_step), got window={window}, n_step={n_step}")
 
 
 def n_step_q(
-    data: Rollouts,
-    *,
-    n_step: int,
-    window: int = 1,
-    min_count: int = 30,
-    penalty: float = 1.0,
-    absorb: bool = True,
+    data: Rollouts, *, n_step: int, window: int = 1, min_count: int = 30, penalty: float = 1.0, absorb: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """Batch n-step Q-learning: lower-confidence ``Q[t, s, a]`` and sample counts.
 
@@ -256,21 +264,16 @@ def n_step_q(
     Raises:
         ValueError: If ``n_step < 1``, ``window < 0`` or ``window >= n_step``.
     """
-    if n_step < 1:
-        raise ValueError(f"n_step must be at least 1, got {n_step}")
-    if not 0 <= window < n_step:
-        raise ValueError(f"window must lie in [0, n_step), got window={window}, n_step={n_step}")
+    _check_n_step(n_step, window)
     T, S, A = HORIZON, N_BINS, N_ACTIONS
     to_go = _returns_to_go(data, absorb)
     lengths = data.lengths
-    n, s1, s2 = np.zeros((3, T, S * A))
+    sums = np.zeros((3, T, S * A))
     q = np.full((T, S * A), -np.inf)
     v = np.full((T + 1, S), -np.inf)  # max_a Q(t, s, a) over supported cells
 
     def finalize(t: int) -> None:
-        mean = s1[t] / np.maximum(n[t], 1)
-        se = np.sqrt(np.maximum(s2[t] / np.maximum(n[t], 1) - mean**2, 0.0) / np.maximum(n[t], 1))
-        q[t] = np.where(n[t] >= min_count, mean - penalty * se, -np.inf)
+        q[t] = _lower_confidence(sums[:, t], min_count, penalty)
         v[t] = q[t].reshape(S, A).max(axis=1)
 
     for u in range(T - 1, -1, -1):
@@ -283,17 +286,12 @@ def n_step_q(
             tail = v[k, data.states[k, j]]  # final: Q(k) got its last samples at step k - window > u
             y = y.copy()
             y[boot] = np.where(np.isfinite(tail), to_go[u, j] - to_go[k, j] + tail, to_go[u, j])
-        cell = data.states[u, idx] * A + data.actions[u, idx]
-        c0, c1, c2 = (np.bincount(cell, w, minlength=S * A) for w in (None, y, y * y))
-        lo, hi = max(u - window, 0), min(u + window + 1, T)
-        n[lo:hi] += c0
-        s1[lo:hi] += c1
-        s2[lo:hi] += c2
+        _add_samples(sums, u, window, data.states[u, idx] * A + data.actions[u, idx], y)
         if u + window < T:  # step u was the last contributor to Q(u + window)
             finalize(u + window)
     for t in range(min(window, T)):  # their windows are clipped at step 0
         finalize(t)
-    return q.reshape(T, S, A), n.reshape(T, S, A)
+    return q.reshape(T, S, A), sums[0].reshape(T, S, A)
 
 
 def learn_q(
@@ -332,10 +330,7 @@ def learn_q(
     Raises:
         ValueError: If ``n_step < 1`` or ``window`` is not in ``[0, n_step)``.
     """
-    if n_step < 1:
-        raise ValueError(f"n_step must be at least 1, got {n_step}")
-    if not 0 <= window < n_step:
-        raise ValueError(f"window must lie in [0, n_step), got window={window}, n_step={n_step}")
+    _check_n_step(n_step, window)
     greedy = baseline_greedy() if start is None else np.asarray(start, dtype=np.int64).copy()
     original = None
     round_seeds = np.random.SeedSequence(seed).generate_state(max(rounds, 1))
