@@ -9,7 +9,7 @@ single-env loops of :func:`agents.evaluate` and :func:`agents.collect` are its o
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,14 +19,20 @@ import numpy as np
 from sltd_envs.core.sampling import categorical, categorical_one
 
 
-def vector_spec(env: gym.Env | str) -> Any:
-    """The env's spec when it registers a native ``vector_entry_point``, else ``None``."""
+def vector_spec(env: gym.Env | str, vectorized: bool | None = None) -> Any:
+    """The env's spec when it registers a native ``vector_entry_point``, else ``None``.
+
+    ``vectorized=False`` always gives ``None`` (the plain loop); ``True`` insists on the
+    vector path and raises ValueError for an env without one.
+    """
     spec = gym.spec(env) if isinstance(env, str) else env.spec
-    if spec is None or spec.vector_entry_point is None:
-        return None
     # Gymnasium refuses the vector entry point of a spec with wrappers (a DeferralWrapper,
     # say): such an env takes the single-env path, which steps the env as it was built.
-    return None if spec.additional_wrappers else spec
+    if spec is None or spec.vector_entry_point is None or spec.additional_wrappers:
+        spec = None
+    if vectorized and spec is None:
+        raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
+    return None if vectorized is False else spec
 
 
 def is_permanent(deferral_policy: Any) -> bool:
@@ -217,3 +223,36 @@ def rollout_blocks(
         out["rewards"] = out["rewards"].astype(np.float64)
         out["observations"] = np.stack(seen, axis=1)
     return BlockRollout(ret, first, deferred, steps, reset_info, out)
+
+
+def rollout_batches(
+    spec: Any,
+    target: Any,
+    expert: Any,
+    policies: Sequence[Any],
+    n_episodes: int,
+    seed: int | None,
+    batch_size: int,
+    options: dict[str, Any] | None = None,
+    **kwargs: Any,
+) -> Iterator[tuple[int, BlockRollout]]:
+    """:func:`rollout_blocks` batch by batch until every block has counted ``n_episodes`` episodes.
+
+    One vector env of ``P * min(batch_size, n_episodes)`` sub-envs serves every batch. As in
+    the plain loops, only the first reset is seeded, and the actions are drawn from a second
+    child of ``seed``'s sequence. Yields the counted sub-envs per block (the last batch may
+    need fewer) and the batch's :class:`BlockRollout`; ``kwargs`` go to :func:`rollout_blocks`.
+    """
+    P, n = max(len(policies), 1), min(batch_size, n_episodes)
+    envs = gym.make_vec(spec, num_envs=P * n, vectorization_mode="vector_entry_point")
+    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
+    rng = np.random.default_rng(act_seq)
+    done = 0
+    try:
+        while done < n_episodes:
+            k = min(n, n_episodes - done)
+            seed_k = int(env_seq.generate_state(1)[0]) if done == 0 else None
+            yield k, rollout_blocks(envs, target, expert, policies, n, k, seed_k, options, rng, **kwargs)
+            done += k
+    finally:
+        envs.close()

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from agents._rollout import rollout_blocks, sample_action, vector_spec
+from agents._rollout import env_horizon, rollout_batches, sample_action, vector_spec
 from sltd_envs.core.checks import check_count
 from sltd_envs.core.io import load_npz, save_npz
 
@@ -395,13 +395,6 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.arange(total) + offsets
 
 
-def _env_horizon(env: gym.Env) -> int | None:
-    horizon = getattr(env.unwrapped, "horizon", None)
-    if horizon is None and env.spec is not None:
-        horizon = env.spec.max_episode_steps
-    return None if horizon is None else int(horizon)
-
-
 def collect(
     env: gym.Env | str,
     policy: Any,
@@ -455,17 +448,14 @@ def collect(
     if max_steps is not None:
         check_count(max_steps, "max_steps")
     check_count(batch_size, "batch_size")
-    horizon = _env_horizon(env)
+    horizon = env_horizon(env)
     cap = max_steps if max_steps is not None else horizon
     if cap is None:
         raise ValueError("the env has no horizon or max_episode_steps; pass max_steps=")
-    spec = vector_spec(env)
-    if vectorized and spec is None:
-        raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
-    vectorized = spec is not None and vectorized is not False
+    spec = vector_spec(env, vectorized)
     n = int(n_episodes)
-    if vectorized:
-        arrays = _collect_vector(env, policy, n, seed, cap, batch_size)
+    if spec is not None:
+        arrays = _collect_vector(spec, policy, n, seed, cap, batch_size)
     else:
         arrays = _collect_loop(env, policy, n, seed, cap)
     metadata = {
@@ -479,7 +469,7 @@ def collect(
         observation_space=env.observation_space,
         action_space=env.action_space,
         horizon=horizon if horizon is not None else cap,
-        metadata={**metadata, "vectorized": True} if vectorized else metadata,
+        metadata={**metadata, "vectorized": True} if spec is not None else metadata,
     )
 
 
@@ -514,26 +504,14 @@ def _collect_loop(env: gym.Env, policy: Any, n_episodes: int, seed: int | None, 
 
 
 def _collect_vector(
-    env: gym.Env, policy: Any, n_episodes: int, seed: int | None, cap: int, batch_size: int
+    spec: Any, policy: Any, n_episodes: int, seed: int | None, cap: int, batch_size: int
 ) -> dict[str, Any]:
     """The arrays of :func:`collect` through the env's native ``VectorEnv``, batch by batch."""
-    n_envs = min(batch_size, n_episodes)
-    envs = gym.make_vec(env.spec, num_envs=n_envs, vectorization_mode="vector_entry_point")
-    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
-    rng = np.random.default_rng(act_seq)
     parts = []
-    done = 0
-    try:
-        while done < n_episodes:
-            k = min(n_envs, n_episodes - done)
-            seed_k = int(env_seq.generate_state(1)[0]) if done == 0 else None
-            roll = rollout_blocks(envs, policy, None, (), n_envs, k, seed_k, None, rng, record=True, max_steps=cap)
-            rec = roll.record
-            alive = rec["alive"][:k]  # each episode's steps: a prefix of its row
-            kept = np.concatenate([np.ones((k, 1), dtype=bool), alive], axis=1)  # and its final observation
-            steps = [rec[name][:k][alive] for name in ("actions", "rewards", "t", "terminated", "truncated")]
-            parts.append([rec["observations"][:k][kept], *steps, alive.sum(axis=1)])
-            done += k
-    finally:
-        envs.close()
+    for k, roll in rollout_batches(spec, policy, None, (), n_episodes, seed, batch_size, record=True, max_steps=cap):
+        rec = roll.record
+        alive = rec["alive"][:k]  # each episode's steps: a prefix of its row
+        kept = np.concatenate([np.ones((k, 1), dtype=bool), alive], axis=1)  # and its final observation
+        steps = [rec[name][:k][alive] for name in ("actions", "rewards", "t", "terminated", "truncated")]
+        parts.append([rec["observations"][:k][kept], *steps, alive.sum(axis=1)])
     return {name: np.concatenate(col) for name, col in zip(_ARRAYS, zip(*parts, strict=True), strict=True)}

@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents._rollout import action_probs, check_shapes, env_horizon, is_permanent, rollout_blocks, vector_spec
+from agents._rollout import action_probs, check_shapes, env_horizon, is_permanent, rollout_batches, vector_spec
 from agents.deferral import DeferralPolicy
 from sltd_envs.core.checks import check_count
 from sltd_envs.core.policies import policy_table
@@ -80,25 +80,14 @@ def _evaluate_vector(
     NEXT_STEP autoreset, but their later episodes are masked out, so exactly
     ``n_episodes`` first episodes are counted.
     """
-    P, n = len(policies), min(batch_size, n_episodes)
-    envs = gym.make_vec(spec, num_envs=P * n, vectorization_mode="vector_entry_point")
-    # The same streams as the plain loop of evaluate(); block j sees what a lone evaluation sees.
-    env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
-    rng = np.random.default_rng(act_seq)
+    P = len(policies)
     returns, firsts = [], []
     deferred = steps = np.zeros(P, dtype=np.int64)
-    done = 0
-    try:
-        while done < n_episodes:
-            k = min(n, n_episodes - done)  # the last batch may need fewer
-            seed_k = int(env_seq.generate_state(1)[0]) if done == 0 else None
-            roll = rollout_blocks(envs, target_policy, expert_policy, policies, n, k, seed_k, options, rng)
-            returns.append(roll.returns.reshape(P, n)[:, :k])
-            firsts.append(roll.first.reshape(P, n)[:, :k])
-            deferred, steps = deferred + roll.deferred, steps + roll.steps
-            done += k
-    finally:
-        envs.close()
+    # The same streams as the plain loop of evaluate(); block j sees what a lone evaluation sees.
+    for k, roll in rollout_batches(spec, target_policy, expert_policy, policies, n_episodes, seed, batch_size, options):
+        returns.append(roll.returns.reshape(P, -1)[:, :k])
+        firsts.append(roll.first.reshape(P, -1)[:, :k])
+        deferred, steps = deferred + roll.deferred, steps + roll.steps
     ret, first = np.concatenate(returns, axis=1), np.concatenate(firsts, axis=1)
     return [_result(ret[j].copy(), int(deferred[j]), int(steps[j]), first[j][first[j] >= 0]) for j in range(P)]
 
@@ -140,10 +129,8 @@ def evaluate(
     batch_size = check_count(batch_size, "batch_size")
     if not callable(getattr(deferral_policy, "defer", None)):
         raise TypeError("deferral_policy must have a defer(obs, t) method")
-    spec = vector_spec(env)
-    if vectorized and spec is None:
-        raise ValueError("this env has no vector_entry_point; use vectorized=None or False")
-    if spec is not None and vectorized is not False:
+    spec = vector_spec(env, vectorized)
+    if spec is not None:
         return _evaluate_vector(spec, target_policy, expert_policy, [deferral_policy], n_episodes, seed, batch_size)[0]
     if isinstance(env, str):
         env = gym.make(env)
