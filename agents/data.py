@@ -242,11 +242,7 @@ class EpisodeDataset:
         obs_idx = _ranges(obs_start[indices], L + 1)
         return EpisodeDataset(
             observations=self.observations[obs_idx],
-            actions=self.actions[step_idx],
-            rewards=self.rewards[step_idx],
-            timesteps=self.timesteps[step_idx],
-            terminations=self.terminations[step_idx],
-            truncations=self.truncations[step_idx],
+            **{k: getattr(self, k)[step_idx] for k in _STEP_ARRAYS[1:]},
             episode_lengths=L,
             observation_space=self.observation_space,
             action_space=self.action_space,

@@ -72,13 +72,10 @@ def _evaluate_vector(
     batch_size: int,
     options: dict[str, Any] | None = None,
 ) -> list[EvalResult]:
-    """Batched rollouts through the env's native ``VectorEnv`` (``vector_entry_point``).
+    """Batched rollouts through the env's native ``VectorEnv`` (:func:`rollout_batches`).
 
     Policy ``j`` owns block ``j`` of the vector env (``options={"replicas": P}`` gives every
-    block the same patients). Each batch resets every sub-env and steps until all of them
-    have finished one episode; sub-envs that finish early keep stepping under Gymnasium's
-    NEXT_STEP autoreset, but their later episodes are masked out, so exactly
-    ``n_episodes`` first episodes are counted.
+    block the same patients); exactly ``n_episodes`` first episodes per block are counted.
     """
     P = len(policies)
     returns, firsts = [], []

@@ -26,7 +26,6 @@ class BoxGrid:
     Cell index is row-major over the gridded features (the first feature varies
     slowest), with the bins of feature ``f`` defined by its inner ``edges[f]`` (a value
     equal to an edge goes to the upper bin, as ``np.searchsorted(..., side="right")``).
-    :class:`sltd_envs.hiv.GridDiscretizer` is the HIV envs' BoxGrid.
 
     Args:
         edges: Strictly increasing inner edges per gridded feature.
@@ -117,7 +116,6 @@ class BoxGrid:
         for f in range(1, self.n_features):
             m = self.feature_masses(mean[..., f], sd[..., f], f)
             joint = (joint[..., :, None] * m[..., None, :]).reshape(*joint.shape[:-1], -1)
-        # Rounding of the CDF differences only; the bins partition the real line.
         return joint / joint.sum(axis=-1, keepdims=True) if normalize else joint
 
     def to_json(self) -> dict[str, Any]:
