@@ -45,24 +45,26 @@ paired 2 s.e. 0.077: the same patients, SLTD deferring 5.5% of visits) and the e
 (+0.883 ± 0.818 paired, ± 0.812 unpaired), and every K=1 ablation's best point is "never
 defer" (the target), below its K=200 version. The margins over the target are small: with
 patients' returns spread from -8 (subtype C on the target) to +16 (subtype B), the unpaired
-intervals overlap. Under the MLE model the target's value is 3.007 in Case I and -2.818 in
+intervals overlap. Under the MLE model the target's value is 2.999 in Case I and -2.839 in
 Case II.
 
 With ``--screen mle`` (the same fits; value ± 2 s.e., deferral frequency and the value
-under the MLE model; measured before the one MLE model of
-``agents.experiments.ranking.mle_model``, whose never-seen (cell, action) pairs are
-self-loops rather than the pooled counts of the cell). Case I took 136 s, Case II 240 s::
+under the one MLE model, ``agents.experiments.ranking.mle_model``). Case I took 147 s,
+Case II 96 s::
 
     method                 Case I                        Case II
-    SLTD                   3.343 ± 0.191  0.597   3.265    5.413 ± 0.229  0.831   6.367
-    SLTD (K=1)             2.878 ± 0.203  0.050   3.197    2.067 ± 0.512  0.560   1.623
-    SLTD-stationary        4.185 ± 0.203  0.227   4.652    6.580 ± 0.459  0.568   6.876
-    SLTD-stationary (K=1)  4.098 ± 0.200  0.153   4.700    5.141 ± 0.558  0.458   5.501
-    SLTD-one_step          2.898 ± 0.210  0.049   3.316    5.512 ± 0.248  0.802   6.534
-    SLTD-one_step (K=1)    2.744 ± 0.208  0.034   3.195    1.976 ± 0.512  0.559   1.479
-    target                 2.561 ± 0.211    N/A   3.007    5.735 ± 0.831    N/A  -2.818
-    expert                 0.181 ± 0.203    N/A  -0.286    5.120 ± 0.169    N/A   5.389
+    SLTD                   3.343 ± 0.191  0.597   3.263    5.413 ± 0.229  0.831   6.359
+    SLTD (K=1)             2.878 ± 0.203  0.050   3.189    2.067 ± 0.512  0.560   1.598
+    SLTD-stationary        4.185 ± 0.203  0.227   4.641    6.580 ± 0.459  0.568   6.857
+    SLTD-stationary (K=1)  4.098 ± 0.200  0.153   4.690    5.141 ± 0.558  0.458   5.472
+    SLTD-one_step          2.898 ± 0.210  0.049   3.307    5.512 ± 0.248  0.802   6.526
+    SLTD-one_step (K=1)    2.744 ± 0.208  0.034   3.187    1.976 ± 0.512  0.559   1.453
+    target                 2.561 ± 0.211    N/A   2.999    5.735 ± 0.831    N/A  -2.839
+    expert                 0.181 ± 0.203    N/A  -0.286    5.120 ± 0.169    N/A   5.378
 
+The one MLE model (never-seen (t, cell, action) fall back to the cell-action counts pooled
+over visits, then to a self-loop) moves the MLE values by at most 0.03 against the former
+fallback (pooled counts of the cell); every method picks the same grid point.
 Case I: SLTD beats the target (+0.78 ± 0.29) and the expert (+3.16 ± 0.28), and K=1 is
 clearly worse (+0.47 ± 0.28; seeds 1 and 2: +0.59 ± 0.28, +0.20 ± 0.29). Case II: K=1 is
 clearly worse (+3.35 ± 0.56), and SLTD beats the expert (+0.29 ± 0.29; paired ± 0.20) but
