@@ -3,8 +3,9 @@
 Collects 10 drifting-patient days with the shipped expert of sltd/DiabetesDrift-v0 (the
 paper's batch size; ``--episodes`` for more), sweeps c and tau over the paper's grids
 for every SLTD variant (K = 200 and K = 1, 5 bootstraps) and the baselines, ranks the
-grid points by Monte-Carlo value (screening through the native vector env, then the
-finalists with 1000 episodes), and prints value ± 2 s.e. and the deferral frequency
+grid points by a 100-episode Monte-Carlo screen through the native vector env (the protocol
+and budgets of ``sltd reproduce --env diabetes``), evaluates the best with 1000 fresh
+episodes, and prints value ± 2 s.e. and the deferral frequency
 beside the paper's Table "value_results" (see agents.experiments.diabetes).
 
 Run:
@@ -31,8 +32,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--episodes", dest="n_episodes", type=int, default=10, help="batch days from the expert (paper: 10)")
     p.add_argument("--samples", dest="n_samples", type=int, default=200, help="K posterior samples per bootstrap")
     p.add_argument("--bootstraps", dest="n_bootstraps", type=int, default=5, help="bootstrap resamples")
-    p.add_argument("--screen", dest="n_screen", type=int, default=200, help="episodes per grid point when screening")
-    p.add_argument("--finalists", dest="n_finalists", type=int, default=3, help="grid points per method re-evaluated")
+    p.add_argument("--screen", dest="n_screen", type=int, default=100, help="episodes per grid point when screening")
+    p.add_argument("--finalists", dest="n_finalists", type=int, default=1, help="grid points per method re-evaluated")
     p.add_argument("--eval-episodes", dest="n_eval", type=int, default=1000, help="episodes of the reported evaluation")
     p.add_argument("--grid", choices=("paper", "small"), default="paper", help="(c, tau): paper 11 x 6, small 4 x 3")
     p.add_argument("--no-baselines", dest="baselines", action="store_false")

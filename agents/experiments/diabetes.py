@@ -11,10 +11,11 @@ Protocol (paper, Section "Real-world simulator: Diabetes Data" and the Appendix)
    ranked by Monte-Carlo value instead of exact value. Every grid point is screened with
    ``n_screen`` episodes through the native vector env, on common random numbers (one
    evaluation seed for all, so meals, sensor noise and patient pairs are shared and the
-   comparison has little noise); the ``n_finalists`` best per method are re-evaluated
-   with ``n_eval`` episodes on a fresh seed, and the best of those is reported
-   (:mod:`agents.experiments.ranking`). Grid points with identical decisions are
-   evaluated once.
+   comparison has little noise); the best per method is evaluated with ``n_eval``
+   episodes on a fresh seed (:mod:`agents.experiments.ranking`). Grid points with identical
+   decisions are evaluated once. The default is one finalist: with ``n_finalists > 1`` the
+   best of several finalists is chosen on the very episodes that report it, which flatters
+   every method (the reported figure would not be measured apart from the selection).
 4. Report value ± 2 s.e. over ``n_eval`` episodes (1000 in the paper) and the deferral
    frequency, beside the paper's numbers. Target and expert are the never- and
    always-deferring rules. Our reward scale differs from the paper's, so compare
@@ -25,8 +26,7 @@ The env is the registered one: every day starts as the original patient
 another adolescent; the expert is the epsilon-greedy (0.05) policy learned on drifting
 days (:mod:`sltd_envs.glucose.policies`).
 
-``sltd reproduce --env diabetes`` runs the same steps per seed (with one finalist and a
-100-episode screen unless configured otherwise).
+``sltd reproduce --env diabetes`` runs the same protocol, with the same budgets, per seed.
 """
 
 from __future__ import annotations
@@ -57,8 +57,8 @@ def reproduce_diabetes(
     variants: Iterable[str] = VARIANTS,
     ablations: bool = True,
     baselines: bool = True,
-    n_screen: int = 200,
-    n_finalists: int = 3,
+    n_screen: int = 100,
+    n_finalists: int = 1,
     n_eval: int = 1000,
     seed: int = 0,
 ) -> Reproduction:
