@@ -46,17 +46,35 @@ def space_to_json(space: spaces.Space) -> dict[str, Any]:
     raise TypeError(f"only Discrete and Box spaces are supported, got {type(space).__name__}")
 
 
-def space_from_json(desc: dict[str, Any]) -> spaces.Space:
-    """Inverse of :func:`space_to_json`."""
+def space_from_json(desc: Any) -> spaces.Space:
+    """Inverse of :func:`space_to_json`.
+
+    Raises:
+        ValueError: for anything :func:`space_to_json` does not write: not a JSON object,
+            an unknown type, a missing field, a non-integer ``n``/``start``/``shape`` entry,
+            or bounds and dtypes Gymnasium refuses.
+    """
+    if not isinstance(desc, dict):
+        raise ValueError(f"a space description must be a JSON object, got {desc!r}")
     try:
         if desc["type"] == "Discrete":
-            return spaces.Discrete(int(desc["n"]), start=int(desc.get("start", 0)))
+            # int() would accept 3.7, "3" and True: a description holds genuine integers.
+            n = check_count(desc["n"], "Discrete n")
+            start = desc.get("start", 0)
+            if isinstance(start, bool) or not isinstance(start, (int, np.integer)):
+                raise ValueError(f"Discrete start must be an integer, got {start!r}")
+            return spaces.Discrete(n, start=int(start))
         if desc["type"] == "Box":
-            shape = tuple(desc["shape"])
+            shape = desc["shape"]
+            if not isinstance(shape, list):
+                raise ValueError(f"Box shape must be a list of sizes, got {shape!r}")
+            shape = tuple(
+                check_count(d, "Box shape entry", minimum=0, expected="a non-negative integer") for d in shape
+            )
             low = np.array(desc["low"], dtype=np.float64).reshape(shape)
             high = np.array(desc["high"], dtype=np.float64).reshape(shape)
             return spaces.Box(low, high, shape=shape, dtype=np.dtype(desc["dtype"]))
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError, OverflowError) as err:
         raise ValueError(f"malformed space description {desc!r}: {err}") from err
     raise ValueError(f"unknown space type {desc.get('type')!r}")
 
@@ -92,9 +110,11 @@ class EpisodeDataset:
         metadata: free-form JSON-ready information (env id, policy, seed, ...).
 
     Raises:
-        ValueError: on construction, if arrays are ragged (their lengths disagree with
-            ``episode_lengths``), contain NaN or inf, or hold states, actions or step
-            indices out of range.
+        ValueError: on construction, if the dataset is empty, the horizon is not a
+            positive integer, arrays are ragged (their lengths disagree with
+            ``episode_lengths``), contain NaN or inf, hold states, actions or step indices
+            out of range, or break the episode layout: a termination or truncation before an
+            episode's last step, or step indices that do not count 0, 1, ... in each episode.
     """
 
     observations: np.ndarray
@@ -113,12 +133,13 @@ class EpisodeDataset:
         if not isinstance(self.action_space, spaces.Discrete):
             raise TypeError(f"actions must come from a Discrete space, got {type(self.action_space).__name__}")
         space_to_json(self.observation_space)  # raises TypeError for unsupported spaces
-        self.horizon = int(self.horizon)
-        if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        # int() would turn 15.7 into 15 and fail on "abc" with numpy's words, not ours.
+        self.horizon = check_count(self.horizon, "horizon")
         self.episode_lengths = _as_int("episode_lengths", self.episode_lengths)
         if self.episode_lengths.ndim != 1 or np.any(self.episode_lengths < 1):
             raise ValueError("episode_lengths must be a 1-d array of positive lengths")
+        if self.episode_lengths.size == 0:
+            raise ValueError("an EpisodeDataset needs at least one episode; this one is empty (no episode_lengths)")
         n_steps = int(self.episode_lengths.sum())
         n_obs = n_steps + len(self.episode_lengths)
         self.actions = _as_int("actions", self.actions)
@@ -144,6 +165,7 @@ class EpisodeDataset:
                 f"{(n_obs, *obs_shape)} (L_i + 1 rows per episode)"
             )
         self._check_ranges()
+        self._check_layout()
 
     def _check_ranges(self) -> None:
         a_lo = self.action_space.start
@@ -162,6 +184,29 @@ class EpisodeDataset:
             high = np.broadcast_to(space.high, space.shape)
             if np.any(self.observations < low) or np.any(self.observations > high):
                 raise ValueError("states out of range: observations lie outside the Box bounds")
+
+    def _check_layout(self) -> None:
+        """Each episode counts its steps 0, 1, ... and only its last step may end it."""
+        step_start, _ = self._offsets()
+        episode_of_step = np.repeat(np.arange(self.n_episodes), self.episode_lengths)
+        step_in_episode = np.arange(self.n_transitions) - step_start[episode_of_step]
+        last = step_in_episode == self.episode_lengths[episode_of_step] - 1
+        for name in ("terminations", "truncations"):
+            early = np.flatnonzero(getattr(self, name) & ~last)
+            if early.size:
+                j = early[0]
+                i, k, L = episode_of_step[j], step_in_episode[j], self.episode_lengths[episode_of_step[j]]
+                raise ValueError(
+                    f"{name} end episode {i} at step {k}, before its last step {L - 1}: "
+                    "only an episode's last step may be terminated or truncated"
+                )
+        wrong = np.flatnonzero(self.timesteps != step_in_episode)
+        if wrong.size:
+            j = wrong[0]
+            raise ValueError(
+                f"timesteps must count 0, 1, ... within each episode: episode {episode_of_step[j]} "
+                f"has t={self.timesteps[j]} at step {step_in_episode[j]}"
+            )
 
     # --- sizes and views -----------------------------------------------------
     @property
@@ -324,26 +369,20 @@ class EpisodeDataset:
         """Read a dataset written by :meth:`save`, validating everything.
 
         Raises:
-            ValueError: for a corrupt file, a wrong format version, missing arrays,
-                NaN values, out-of-range states or actions, or ragged episodes.
+            ValueError: naming the file, for a corrupt file, a wrong format version, missing
+                arrays, bad metadata (naming the key), NaN values, out-of-range states or
+                actions, ragged episodes, or any other break of the dataset's layout.
         """
         arrays, meta = load_npz(path, kind=_KIND, version=DATASET_FORMAT_VERSION)
         missing = [n for n in _ARRAYS if n not in arrays]
         if missing:
             raise ValueError(f"{path} is corrupt: missing arrays {missing}")
+        fields = {key: _meta_field(path, meta, key, parse) for key, parse in _META_FIELDS.items()}
         try:
-            obs_space = space_from_json(meta["observation_space"])
-            act_space = space_from_json(meta["action_space"])
-            horizon = int(meta["horizon"])
-        except (KeyError, TypeError) as err:
-            raise ValueError(f"{path} is corrupt: bad metadata ({err})") from err
-        return cls(
-            **{n: arrays[n] for n in _ARRAYS},
-            observation_space=obs_space,
-            action_space=act_space,
-            horizon=horizon,
-            metadata=meta.get("metadata", {}),
-        )
+            return cls(**{n: arrays[n] for n in _ARRAYS}, **fields)
+        except (TypeError, ValueError) as err:
+            # The constructor's message says what is wrong; the file is what to look at.
+            raise ValueError(f"{path} is corrupt: {err}") from err
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, EpisodeDataset):
@@ -360,6 +399,40 @@ class EpisodeDataset:
             f"horizon={self.horizon}, observation_space={self.observation_space}, "
             f"action_space={self.action_space})"
         )
+
+
+def _discrete_actions(desc: Any) -> spaces.Discrete:
+    space = space_from_json(desc)
+    if not isinstance(space, spaces.Discrete):
+        raise ValueError(f"actions must come from a Discrete space, got {type(space).__name__}")
+    return space
+
+
+def _json_object(value: Any) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ValueError(f"must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+#: How :meth:`EpisodeDataset.load` reads each metadata key into a constructor argument.
+_META_FIELDS: dict[str, Any] = {
+    "observation_space": space_from_json,
+    "action_space": _discrete_actions,
+    "horizon": lambda v: check_count(v, "horizon"),
+    "metadata": _json_object,
+}
+
+
+def _meta_field(path: str | os.PathLike, meta: dict[str, Any], key: str, parse: Any) -> Any:
+    """``parse(meta[key])``, or a ValueError naming the file and the key."""
+    if key not in meta:
+        if key == "metadata":  # free-form and optional
+            return {}
+        raise ValueError(f"{path} is corrupt: its metadata has no {key!r}")
+    try:
+        return parse(meta[key])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path} is corrupt: bad metadata {key!r}: {err}") from err
 
 
 def _as_int(name: str, arr: Any) -> np.ndarray:

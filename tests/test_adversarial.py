@@ -178,3 +178,246 @@ def test_evaluate_refuses_a_zero_batch_size():
     u = gym.make("sltd/Synthetic-v0").unwrapped
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         evaluate("sltd/Synthetic-v0", u.target_policy, u.expert_policy, DeferralPolicy.never(15, 8), 4, batch_size=0)
+
+
+# --- items 6 (dataset files), 8 (dataset layout) and 11 (Minari) ------------------------------
+
+
+def _dataset_fields(**changes):
+    """The arguments of a valid 3-episode synthetic EpisodeDataset (lengths 2, 3, 1), with changes."""
+    from gymnasium import spaces
+
+    fields = {
+        "observations": np.array([0, 1, 2, 0, 1, 2, 3, 4, 5]),
+        "actions": np.array([0, 1, 0, 1, 0, 1]),
+        "rewards": np.zeros(6),
+        "timesteps": np.array([0, 1, 0, 1, 2, 0]),
+        "terminations": np.array([False, True, False, False, False, False]),
+        "truncations": np.array([False, False, False, False, True, True]),
+        "episode_lengths": np.array([2, 3, 1]),
+        "observation_space": spaces.Discrete(8),
+        "action_space": spaces.Discrete(2),
+        "horizon": 15,
+    }
+    return {**fields, **changes}
+
+
+def test_the_dataset_fixture_is_valid():
+    from agents import EpisodeDataset
+
+    assert EpisodeDataset(**_dataset_fields()).n_episodes == 3
+
+
+EMPTY = {
+    "observations": np.zeros(0, int),
+    **{k: np.zeros(0) for k in ("actions", "rewards", "timesteps", "terminations", "truncations", "episode_lengths")},
+}
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        (EMPTY, "an EpisodeDataset needs at least one episode; this one is empty"),
+        ({"horizon": 15.5}, "horizon must be a positive integer, got 15.5"),
+        ({"horizon": 15.0}, "horizon must be a positive integer, got 15.0"),
+        ({"horizon": "15"}, "horizon must be a positive integer, got '15'"),
+        ({"horizon": True}, "horizon must be a positive integer, got True"),
+        ({"horizon": 0}, "horizon must be a positive integer, got 0"),
+        (
+            {"terminations": np.array([True, False, False, False, False, False])},
+            "terminations end episode 0 at step 0, before its last step 1",
+        ),
+        (
+            {"terminations": np.array([False, False, False, True, False, False])},
+            "terminations end episode 1 at step 1, before its last step 2",
+        ),
+        (
+            {"truncations": np.array([False, False, True, False, True, True])},
+            "truncations end episode 1 at step 0, before its last step 2",
+        ),
+        (
+            {"timesteps": np.array([1, 2, 0, 1, 2, 0])},
+            r"timesteps must count 0, 1, ... within each episode: episode 0 has t=1 at step 0",
+        ),
+        (
+            {"timesteps": np.array([0, 1, 0, 0, 1, 0])},
+            r"timesteps must count 0, 1, ... within each episode: episode 1 has t=0 at step 1",
+        ),
+        (
+            {"timesteps": np.array([0, 1, 2, 3, 4, 5])},  # one count running across episodes
+            r"timesteps must count 0, 1, ... within each episode: episode 1 has t=2 at step 0",
+        ),
+        (
+            {"timesteps": np.array([0, 1, 0, 1, 2, 4])},
+            r"timesteps must count 0, 1, ... within each episode: episode 2 has t=4 at step 0",
+        ),
+    ],
+    ids=[
+        "empty",
+        "horizon-15.5",
+        "horizon-float",
+        "horizon-str",
+        "horizon-bool",
+        "horizon-0",
+        "terminated-first-step",
+        "terminated-mid-episode",
+        "truncated-mid-episode",
+        "t-starts-at-1",
+        "t-repeats",
+        "t-runs-across-episodes",
+        "t-skips",
+    ],
+)
+def test_episode_dataset_refuses_data_that_breaks_its_layout(changes, message):
+    from agents import EpisodeDataset
+
+    with pytest.raises(ValueError, match=message):
+        EpisodeDataset(**_dataset_fields(**changes))
+
+
+def _rewrite_dataset(path, meta=None, **arrays):
+    """Rewrite a saved dataset with some metadata keys or arrays replaced (``...`` deletes a key)."""
+    import json
+
+    from sltd_envs.core.io import METADATA_KEY
+
+    with np.load(path, allow_pickle=False) as npz:
+        members = {k: npz[k] for k in npz.files}
+    header = json.loads(str(members[METADATA_KEY]))
+    for key, value in (meta or {}).items():
+        if value is ...:
+            header.pop(key)
+        else:
+            header[key] = value
+    members.update(arrays)
+    members[METADATA_KEY] = np.array(json.dumps(header))
+    np.savez(path, **members)
+
+
+def _corrupt_file(path):
+    """The start of every message about a corrupt dataset file: the file's name."""
+    import re
+
+    return rf"^{re.escape(str(path))} is corrupt: "
+
+
+BOX = {"type": "Box", "shape": [2], "low": [0.0, 0.0], "high": [1.0, 1.0], "dtype": "float64"}
+
+
+@pytest.mark.parametrize(
+    ("meta", "message"),
+    [
+        ({"horizon": "abc"}, "bad metadata 'horizon': horizon must be a positive integer, got 'abc'"),
+        ({"horizon": 15.5}, "bad metadata 'horizon': horizon must be a positive integer, got 15.5"),
+        ({"horizon": None}, "bad metadata 'horizon': horizon must be a positive integer, got None"),
+        ({"horizon": -1}, "bad metadata 'horizon': horizon must be a positive integer, got -1"),
+        ({"horizon": ...}, "its metadata has no 'horizon'"),
+        ({"metadata": [1, 2]}, "bad metadata 'metadata': must be a JSON object, got list"),
+        ({"metadata": "env"}, "bad metadata 'metadata': must be a JSON object, got str"),
+        ({"observation_space": ...}, "its metadata has no 'observation_space'"),
+        ({"observation_space": [8]}, "bad metadata 'observation_space': a space description must be a JSON object"),
+        ({"observation_space": "Discrete(8)"}, "bad metadata 'observation_space': a space description must be a JSON"),
+        ({"observation_space": {"type": "Discrete"}}, "bad metadata 'observation_space': malformed space description"),
+        ({"observation_space": {"type": "Discrete", "n": "8"}}, "Discrete n must be a positive integer, got '8'"),
+        ({"observation_space": {"type": "Discrete", "n": 8.5}}, "Discrete n must be a positive integer, got 8.5"),
+        ({"observation_space": {"type": "Discrete", "n": 0}}, "Discrete n must be a positive integer, got 0"),
+        ({"observation_space": {"type": "Discrete", "n": 8, "start": 0.5}}, "Discrete start must be an integer"),
+        ({"observation_space": {"type": "Graph"}}, "bad metadata 'observation_space': unknown space type 'Graph'"),
+        ({"observation_space": {**BOX, "shape": "2"}}, "Box shape must be a list of sizes, got '2'"),
+        ({"observation_space": {**BOX, "shape": [-2]}}, "Box shape entry must be a non-negative integer, got -2"),
+        ({"observation_space": {**BOX, "low": [0.0]}}, "bad metadata 'observation_space': malformed space"),
+        ({"observation_space": {**BOX, "low": [2.0, 2.0]}}, "low values must be less than or equal to high"),
+        ({"observation_space": {**BOX, "dtype": "U3"}}, "Invalid Box dtype"),
+        ({"observation_space": {**BOX, "dtype": "nope"}}, "bad metadata 'observation_space': malformed space"),
+        ({"action_space": BOX}, "bad metadata 'action_space': actions must come from a Discrete space, got Box"),
+        ({"action_space": {"type": "Discrete", "n": True}}, "Discrete n must be a positive integer, got True"),
+    ],
+)
+def test_dataset_load_refuses_bad_metadata_naming_file_and_key(tmp_path, meta, message):
+    from agents import EpisodeDataset
+
+    path = EpisodeDataset(**_dataset_fields()).save(tmp_path / "d.npz")
+    _rewrite_dataset(path, meta)
+    with pytest.raises(ValueError, match=_corrupt_file(tmp_path / "d.npz")) as info:
+        EpisodeDataset.load(path)
+    assert info.match(message)
+
+
+@pytest.mark.parametrize(
+    ("arrays", "message"),
+    [
+        ({"terminations": np.array([True, False, False, False, False, False])}, "terminations end episode 0"),
+        ({"timesteps": np.array([0, 1, 2, 3, 4, 5])}, r"timesteps must count 0, 1, \.\.\. within each episode"),
+        ({"episode_lengths": np.array([2, 3, 2])}, "ragged episodes: actions has shape"),
+        ({"episode_lengths": np.array([2.5, 2.5, 1])}, "episode_lengths must hold integers"),
+        ({"observations": np.array(["a"] * 9)}, "observations must be numeric"),
+    ],
+    ids=["early-termination", "t-across-episodes", "ragged", "float-lengths", "text-observations"],
+)
+def test_dataset_load_names_the_file_for_bad_arrays(tmp_path, arrays, message):
+    from agents import EpisodeDataset
+
+    path = EpisodeDataset(**_dataset_fields()).save(tmp_path / "d.npz")
+    _rewrite_dataset(path, **arrays)
+    with pytest.raises(ValueError, match=_corrupt_file(tmp_path / "d.npz")) as info:
+        EpisodeDataset.load(path)
+    assert info.match(message)
+
+
+def test_an_empty_dataset_file_says_it_is_empty(tmp_path):
+    from agents import EpisodeDataset
+
+    path = EpisodeDataset(**_dataset_fields()).save(tmp_path / "d.npz")
+    _rewrite_dataset(path, **{**EMPTY, "observations": np.zeros(0, int)})
+    with pytest.raises(ValueError, match="is corrupt: an EpisodeDataset needs at least one episode; this one is empty"):
+        EpisodeDataset.load(path)
+
+
+def _write_pickle(path):
+    import pickle
+
+    path.write_bytes(pickle.dumps({"a": 1}))
+
+
+@pytest.mark.parametrize(
+    ("write", "message"),
+    [
+        (_write_pickle, "is corrupt or not an npz archive: it is not a zip archive"),
+        (lambda p: p.write_bytes(b"\x00" * 64), "is corrupt or not an npz archive: it is not a zip archive"),
+        (
+            lambda p: np.savez(p, a=np.array([{}, 1], dtype=object)),
+            "is corrupt or not an npz archive: member 'a' holds object data, which this format never writes",
+        ),
+    ],
+    ids=["pickle", "zeros", "object-member"],
+)
+def test_corrupt_files_give_no_allow_pickle_advice(tmp_path, write, message):
+    from agents import EpisodeDataset
+
+    path = tmp_path / "d.npz"
+    write(path)
+    with pytest.raises(ValueError, match=message) as info:
+        EpisodeDataset.load(path)
+    assert "allow_pickle" not in str(info.value) and "pickle.load" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({}, ValueError, r"a Minari dataset 'sltd/twice-v0' already exists at .*; pass overwrite=True to replace it"),
+        ({"overwrite": False}, ValueError, "pass overwrite=True to replace it"),
+        ({"overwrite": "yes"}, TypeError, r"overwrite must be a bool \(True or False\), got 'yes'"),
+        ({"overwrite": 1}, TypeError, r"overwrite must be a bool \(True or False\), got 1"),
+    ],
+    ids=["default", "false", "string", "int"],
+)
+def test_to_minari_refuses_to_replace_unless_asked(tmp_path, monkeypatch, kwargs, error, message):
+    pytest.importorskip("minari")
+    from agents import EpisodeDataset
+    from agents.interop.minari import to_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    data = EpisodeDataset(**_dataset_fields())
+    to_minari(data, "sltd/twice-v0")
+    with pytest.raises(error, match=message):
+        to_minari(data, "sltd/twice-v0", **kwargs)

@@ -12,11 +12,18 @@ Datasets live under ``$MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``).
 
 from __future__ import annotations
 
+import shutil
+import warnings
 from typing import Any
 
 import numpy as np
 
 from agents.data import Episode, EpisodeDataset
+from sltd_envs import __version__
+from sltd_envs.core.checks import check_bool
+
+#: Minari's notices when a dataset has no env: with our spaces passed explicitly, nothing is missing.
+_NO_ENV_NOTICES = (r"`eval_env` is set to None", r"env_spec is None")
 
 
 def _minari():
@@ -33,20 +40,40 @@ def to_minari(
     dataset_id: str,
     *,
     env: Any = None,
+    eval_env: Any = None,
     algorithm_name: str | None = None,
-    author: str | None = None,
+    author: str = "unknown",
+    author_email: str = "unknown",
+    code_permalink: str | None = None,
     description: str | None = None,
+    overwrite: bool = False,
 ):
     """Write ``dataset`` as a local Minari dataset and return the ``MinariDataset``.
+
+    Every field Minari asks for is passed, so a plain call raises no warnings.
 
     Args:
         dataset: Our episodes.
         dataset_id: Minari id, e.g. ``"sltd/synthetic-expert-v0"`` (namespace/name-version).
         env: Env id or spec to record (defaults to the dataset's ``metadata["env_id"]``).
+        eval_env: Env id or spec to evaluate on (defaults to ``env``).
         algorithm_name: Name of the behaviour policy (defaults to ``metadata["policy"]``).
-        author, description: Free text stored by Minari.
+        author, author_email: Who made the dataset.
+        code_permalink: Link to the code that made it (defaults to naming this sltd release
+            and function).
+        description: Free text (defaults to a one-line summary of the episodes).
+        overwrite: Replace a local dataset of the same id instead of refusing.
+
+    Raises:
+        ValueError: if a dataset with this id exists and ``overwrite`` is False.
     """
     minari, EpisodeBuffer = _minari()
+    check_bool(overwrite, "overwrite")
+    target = minari.storage.get_dataset_path(dataset_id)
+    if target.exists() and not overwrite:
+        raise ValueError(
+            f"a Minari dataset {dataset_id!r} already exists at {target}; pass overwrite=True to replace it"
+        )
     buffers = []
     for i, ep in enumerate(dataset):
         t_obs = np.concatenate([ep.timesteps, [ep.timesteps[-1] + 1]])
@@ -62,16 +89,51 @@ def to_minari(
             )
         )
     env = env if env is not None else dataset.metadata.get("env_id")
-    return minari.create_dataset_from_buffers(
-        dataset_id=dataset_id,
-        buffer=buffers,
-        env=env,
-        algorithm_name=algorithm_name or str(dataset.metadata.get("policy", "unknown")),
-        author=author,
-        description=description,
-        observation_space=dataset.observation_space,
-        action_space=dataset.action_space,
-    )
+    policy = str(dataset.metadata.get("policy", "unknown"))
+    if description is None:
+        description = (
+            f"{dataset.n_episodes} episodes ({dataset.n_transitions} steps, horizon {dataset.horizon}) "
+            f"of {_env_name(env)} under the behaviour policy {policy}, exported by sltd {__version__}"
+        )
+    # overwrite=True: Minari refuses to write over a dataset, so the old one steps aside and
+    # comes back if the write fails; a failed write never leaves a half-written dataset.
+    backup = target.with_name(target.name + ".replaced")
+    if target.exists():
+        shutil.rmtree(backup, ignore_errors=True)
+        target.rename(backup)
+    try:
+        with warnings.catch_warnings():
+            if env is None:
+                for notice in _NO_ENV_NOTICES:
+                    warnings.filterwarnings("ignore", message=notice, category=UserWarning)
+            ds = minari.create_dataset_from_buffers(
+                dataset_id=dataset_id,
+                buffer=buffers,
+                env=env,
+                eval_env=eval_env if eval_env is not None else env,
+                algorithm_name=algorithm_name or policy,
+                author=author,
+                author_email=author_email,
+                code_permalink=code_permalink or f"sltd {__version__}: agents.interop.minari.to_minari",
+                description=description,
+                observation_space=dataset.observation_space,
+                action_space=dataset.action_space,
+            )
+    except BaseException:
+        shutil.rmtree(target, ignore_errors=True)
+        if backup.exists():
+            backup.rename(target)
+        raise
+    shutil.rmtree(backup, ignore_errors=True)
+    return ds
+
+
+def _env_name(env: Any) -> str:
+    """An env id for a description: from an id, an ``EnvSpec`` or an env."""
+    if env is None or isinstance(env, str):
+        return env or "an unregistered env"
+    spec = getattr(env, "spec", None) or env  # an env has a spec; a spec is its own
+    return str(getattr(spec, "id", None) or type(env).__name__)
 
 
 def from_minari(source: Any, *, horizon: int | None = None) -> EpisodeDataset:

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 METADATA_KEY = "__metadata__"
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a zip with members, an empty zip
 
 
 def npz_path(path: str | os.PathLike) -> Path:
@@ -50,6 +52,16 @@ def save_npz(
     return path
 
 
+def _read_member(npz: Any, name: str) -> np.ndarray:
+    """One member of an open archive; an object array is corruption, never a pickle to allow."""
+    try:
+        return npz[name]
+    except ValueError as err:
+        if "allow_pickle" not in str(err):
+            raise
+        raise ValueError(f"member {name!r} holds object data, which this format never writes") from None
+
+
 def load_npz(
     path: str | os.PathLike, *, kind: str, version: int | None = None, versions: tuple[int, ...] = ()
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -72,12 +84,17 @@ def load_npz(
     if not path.exists():
         raise FileNotFoundError(f"no such file: {path}")
     try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a bare .npy array
+        with open(path, "rb") as fh:
+            magic = fh.read(len(_NPY_MAGIC))
+        # np.load reads anything that is neither a zip nor an .npy as a pickle, and its refusal
+        # advises allow_pickle=True; this format never pickles, so such a file is just corrupt.
+        if magic.startswith(_NPY_MAGIC):
             raise ValueError("it holds a single array, not an archive")
-        with loaded as npz:
+        if not magic.startswith(_ZIP_MAGIC):
+            raise ValueError("it is not a zip archive")
+        with np.load(path, allow_pickle=False) as npz:
             # zlib.error: flipped bytes in a compressed member surface only on reading it.
-            arrays = {k: npz[k] for k in npz.files}
+            arrays = {k: _read_member(npz, k) for k in npz.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as err:
         raise ValueError(f"{path} is corrupt or not an npz archive: {err}") from err
     if METADATA_KEY not in arrays:
