@@ -146,7 +146,8 @@ def from_minari(source: Any, *, horizon: int | None = None) -> EpisodeDataset:
 
     Raises:
         ValueError: if the dataset's spaces are not Discrete/Box with Discrete actions, or
-            its episodes are malformed (the :class:`EpisodeDataset` checks apply).
+            its episodes are malformed (the :class:`EpisodeDataset` checks apply: a recorded
+            ``infos["t"]`` must count 0, 1, ... in each episode).
     """
     minari, _ = _minari()
     ds = minari.load_dataset(source) if isinstance(source, str) else source
