@@ -33,3 +33,19 @@ def test_python_blocks_run(tmp_path, monkeypatch, capsys):
         code = block.replace("/tmp/", f"{tmp_path}/")
         exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
     assert capsys.readouterr().out
+
+
+def test_the_minari_snippet_runs_twice_without_warnings(tmp_path, monkeypatch):
+    """A user re-running the README's Minari block must not hit "already exists" or any warning."""
+    import warnings
+
+    import pytest
+
+    pytest.importorskip("minari")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    (block,) = [b for b in code_blocks("python") if "to_minari" in b]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for _ in range(2):
+            exec(compile(block.replace("/tmp/", f"{tmp_path}/"), "README.md", "exec"), {"__name__": "__readme__"})
