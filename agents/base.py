@@ -44,6 +44,11 @@ class DeferralAgent(ABC):
         """Display name, also the ``method`` of the returned policies."""
         return type(self).__name__
 
+    @property
+    def params(self) -> dict[str, Any]:
+        """The JSON-ready hyper-parameters, as the constructor names them (what ``repr`` shows)."""
+        return self._params()
+
     def fit(self, dataset: Any, target_policy: Any, expert_policy: Any) -> DeferralPolicy:
         """Learn the deferral policy at the instance's own grid point: its :meth:`fit_grid` entry.
 

@@ -116,11 +116,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     seeds = range(args.seeds or PROFILES[args.profile])
     try:
         tasks = make_tasks(envs, seeds, args.methods or list(METHODS), _sweep_config(args))
+        rows = run_sweep(
+            tasks,
+            args.results,
+            backend=args.backend,
+            workers=args.workers,
+            address=args.address,
+            progress=not args.quiet,
+            rerun=args.rerun,
+        )
     except ValueError as err:
         raise SystemExit(f"sltd sweep: {err}") from err
-    rows = run_sweep(
-        tasks, args.results, backend=args.backend, workers=args.workers, address=args.address, progress=not args.quiet
-    )
     summary = summarize(rows)
     for env in envs:
         print(format_table(summary.get(env, {}), env))
@@ -161,6 +167,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             figures=not args.no_figures,
             progress=not args.quiet,
             config=_sweep_config(args),
+            rerun=args.rerun,
         )
     except ValueError as err:
         raise SystemExit(f"sltd reproduce: {err}") from err
@@ -183,6 +190,7 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-episodes", type=_positive(int), help="Monte-Carlo episodes for the best point (1000)")
     p.add_argument("--screen-episodes", type=_positive(int), help="MC episodes per grid point without exact values")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--rerun", action="store_true", help="recompute tasks the results hold under another configuration")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -40,8 +40,12 @@ def reproduce(
     figures: bool = True,
     progress: bool = True,
     config: TaskConfig | None = None,
+    rerun: bool = False,
 ) -> dict[str, Any]:
     """Run the study for ``envs`` and write ``results.jsonl``, ``table.md`` and figures to ``out``.
+
+    ``rerun`` recomputes the tasks that ``results.jsonl`` holds under another configuration
+    (:func:`~agents.experiments.backends.run_sweep`); without it they are refused.
 
     Returns:
         ``{"summary": ..., "tables": {env: str}, "figures": [paths]}``.
@@ -52,7 +56,8 @@ def reproduce(
     cfg = config or STUDY
     out = Path(out)
     tasks = make_tasks(envs, range(seeds or PROFILES[profile]), methods or list(METHODS), cfg)
-    rows = run_sweep(tasks, out / "results.jsonl", backend=backend, workers=workers, address=address, progress=progress)
+    sweep = {"backend": backend, "workers": workers, "address": address, "progress": progress, "rerun": rerun}
+    rows = run_sweep(tasks, out / "results.jsonl", **sweep)
     summary = summarize(rows)
     tables = {env: format_table(summary.get(env, {}), env) for env in envs}
     (out / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")

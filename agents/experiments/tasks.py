@@ -7,14 +7,19 @@ tabular model, on the MLE model for HIV (:data:`ENV_RANKING`; the *grid* HIV pro
 see :mod:`agents.experiments.hiv`), and otherwise by a Monte-Carlo screen of the whole
 grid on common random numbers. The best point is evaluated with ``n_eval`` episodes.
 Tasks are seeded by their own (env, seed) only, so every backend gives identical results.
+A task's identity (:attr:`Task.identity`) is its full configuration, hashed into every
+result row, so that results made under another configuration are never taken for its own.
 """
 
 from __future__ import annotations
 
+import functools
+import json
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import sltd_envs
 from agents.baselines import ALPHAS
 from agents.data import collect
 from agents.evaluation import EvalResult
@@ -25,17 +30,19 @@ from agents.experiments.registry import (
     ENVS,
     METHODS,
     THRESHOLDS,
+    FixedRule,
     fit_method_grid,
     make_agent,
     make_env,
     resolve_env,
 )
-from agents.experiments.results import RESULTS_FORMAT_VERSION
+from agents.experiments.results import RESULTS_FORMAT_VERSION, config_hash
 from agents.sltd import set_threads
 
 #: Envs ranked on a maximum-likelihood model of the dynamics (as the paper ranks HIV).
 ENV_RANKING = {"hiv1": "mle", "hiv2": "mle"}
 MODEL_SEED = 987_654  #: seed of the MLE model, apart from every sweep seed
+LOGGING_POLICY = "expert"  #: the env policy that collects the batch data
 
 
 @dataclass(frozen=True)
@@ -65,8 +72,40 @@ class Task:
 
     @property
     def key(self) -> str:
-        """Identity of the task in the results file."""
+        """The task's name in the results file; one configuration per name (:attr:`identity`)."""
         return f"{self.env}|{self.seed}|{self.method}"
+
+    @functools.cached_property
+    def identity(self) -> dict[str, Any]:
+        """Everything the task's results depend on, JSON-ready: written into its final row.
+
+        The env and its arguments, the method and all its arguments, the batch size and
+        logging policy, K, B, the grids, the evaluation and screening budgets and the
+        screening method, the seed, and the library and results format versions.
+        """
+        cfg = self.config
+        agent = make_agent(self.method, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=self.seed)
+        identity = {
+            "env": self.env,
+            "env_id": resolve_env(self.env),
+            "env_kwargs": ENV_KWARGS.get(self.env, {}),
+            "method": self.method,
+            "method_args": asdict(agent) if isinstance(agent, FixedRule) else agent.params,
+            "seed": self.seed,
+            "n_episodes": _batch_episodes(self),
+            "logging_policy": LOGGING_POLICY,
+            **{k: v for k, v in asdict(cfg).items() if k != "n_episodes"},
+            "screen": screening(self.env),
+            "version": sltd_envs.__version__,
+            "format_version": RESULTS_FORMAT_VERSION,
+        }
+        # Tuples become lists, as in the file, so a stored identity compares equal to its task's.
+        return json.loads(json.dumps(identity, default=_json_scalar))
+
+    @property
+    def config_hash(self) -> str:
+        """The hash of :attr:`identity`, written into every row of the task."""
+        return config_hash(self.identity)
 
 
 def make_tasks(envs: Iterable[str], seeds: Iterable[int], methods: Iterable[str], config: TaskConfig) -> list[Task]:
@@ -80,6 +119,26 @@ def make_tasks(envs: Iterable[str], seeds: Iterable[int], methods: Iterable[str]
     return [Task(e, int(s), m, config) for e in envs for s in seeds for m in methods]
 
 
+@functools.cache
+def screening(env: str) -> str:
+    """How a task ranks the grid on ``env``: ``"exact"`` (true model), ``"mle"`` or ``"mc"``."""
+    e = make_env(env)
+    try:
+        return "exact" if hasattr(e.unwrapped, "transition_model") else ENV_RANKING.get(env, "mc")
+    finally:
+        e.close()
+
+
+def _batch_episodes(task: Task) -> int:
+    return task.config.n_episodes or ENVS.get(task.env, ("", 100))[1]
+
+
+def _json_scalar(value: Any) -> Any:
+    if hasattr(value, "item"):  # a numpy scalar
+        return value.item()
+    raise TypeError(f"a task's configuration must be JSON-ready; got {value!r}")
+
+
 def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     """Run one task and return its result rows (JSON-ready dicts)."""
     if threads is not None:
@@ -89,10 +148,10 @@ def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     u = env.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     # The data depend on (env, seed) only, so every method of a seed sees the same D*.
-    data = collect(env, exp, n_episodes=cfg.n_episodes or ENVS.get(task.env, ("", 100))[1], seed=task.seed)
+    data = collect(env, getattr(u, f"{LOGGING_POLICY}_policy"), n_episodes=_batch_episodes(task), seed=task.seed)
     agent = make_agent(task.method, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=task.seed)
     fitted = fit_method_grid(agent, data, tar, exp, costs=cfg.costs, thresholds=cfg.thresholds, alphas=cfg.alphas)
-    how = "exact" if hasattr(u, "transition_model") else ENV_RANKING.get(task.env, "mc")
+    how = task.identity["screen"]
     model = None
     if how == "mle":
         model = mle_model(resolve_env(task.env), cfg.n_model, MODEL_SEED, **ENV_KWARGS.get(task.env, {}))
@@ -107,14 +166,15 @@ def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
         rows.append({**row, "screen": how})  # "exact" (true model), "mle" (fitted model) or "mc" (Monte-Carlo)
     params, policy = fitted[best]
     final = _row(task, "final", params, mc, exact=scores[best] if how == "exact" else None, n_episodes=cfg.n_eval)
-    rows.append({**final, "probabilities": policy.probabilities.round(4).tolist()})
-    return [{**r, "n_rows": len(rows)} for r in rows]
+    rows.append({**final, "probabilities": policy.probabilities.round(4).tolist(), "config": task.identity})
+    return [{**r, "index": i, "n_rows": len(rows)} for i, r in enumerate(rows)]
 
 
 def _row(task: Task, stage: str, params: dict, res: EvalResult, *, exact: EvalResult | None, n_episodes: int) -> dict:
     return {
         "format_version": RESULTS_FORMAT_VERSION,
         "task": task.key,
+        "config_hash": task.config_hash,
         "env": task.env,
         "seed": task.seed,
         "method": task.method,
