@@ -178,3 +178,95 @@ def test_evaluate_refuses_a_zero_batch_size():
     u = gym.make("sltd/Synthetic-v0").unwrapped
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         evaluate("sltd/Synthetic-v0", u.target_policy, u.expert_policy, DeferralPolicy.never(15, 8), 4, batch_size=0)
+
+
+# -- Issue 14, item 1: results files (JSON lines that are no rows, copies of a task that disagree) -----------------
+
+TINY_TASK = {"n_episodes": 20, "n_eval": 10, "n_screen": 5, "costs": (0.0,), "thresholds": (0.5,), "alphas": (1.0,)}
+
+
+@pytest.fixture(scope="module")
+def target_rows():
+    """The two rows (screen, final) of one quick task."""
+    from agents.experiments.tasks import Task, TaskConfig, run_task
+
+    return run_task(Task("synthetic", 0, "target", TaskConfig(**TINY_TASK)))
+
+
+def _write(path, rows):
+    import json
+
+    path.write_text("".join(r if isinstance(r, str) else json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+DROP = object()  #: a field removed from the row
+#: A line (a JSON text, or edits to a real final row) and the message after "r.jsonl:2 ".
+NOT_ROWS = {
+    "list": ("[]", "is not a result row: a JSON list, not an object"),
+    "number": ("1", "is not a result row: a JSON int, not an object"),
+    "null": ("null", "is not a result row: a JSON NoneType, not an object"),
+    "string": ('"row"', "is not a result row: a JSON str, not an object"),
+    "task only": ('{"task": 1}', "is not a result row: it has no 'format_version'"),
+    "empty object": ("{}", "is not a result row: it has no 'format_version'"),
+    "version only": ('{"format_version": 2}', "is not a result row: it has no 'task'"),
+    "format_version true": ({"format_version": True}, "has format version True; this sltd reads version 2 only"),
+    "no value_mean": ({"value_mean": DROP}, "is not a result row: it has no 'value_mean'"),
+    "task a number": ({"task": 1}, "is not a result row: 'task' is 1"),
+    "bool seed": ({"seed": True}, "is not a result row: 'seed' is True"),
+    "string value": ({"value_mean": "1.0"}, "is not a result row: 'value_mean' is '1.0'"),
+    "unknown stage": ({"stage": "done"}, "is not a result row: 'stage' is 'done', not 'screen' or 'final'"),
+    "negative index": ({"index": -1}, "is not a result row: 'index' -1 is outside 0..n_rows-1"),
+    "final row first": ({"index": 0}, "is not a result row: stage 'final' at index 0"),
+    "edited config": ({"config_hash": "0"}, "is not a result row: its 'config' does not match its 'config_hash'"),
+}
+
+
+@pytest.mark.parametrize(("line", "message"), NOT_ROWS.values(), ids=NOT_ROWS.keys())
+def test_load_results_refuses_a_json_line_that_is_no_row(target_rows, tmp_path, line, message):
+    import json
+    import re
+
+    from agents.cli import main
+    from agents.experiments.results import load_results
+
+    screen, final = target_rows
+    if isinstance(line, dict):
+        line = json.dumps({k: v for k, v in {**final, **line}.items() if v is not DROP})
+    path = _write(tmp_path / "r.jsonl", [screen, line + "\n", final])
+    with pytest.raises(ValueError, match=rf"r.jsonl:2 {re.escape(message)}"):
+        load_results(path)
+    with pytest.raises(SystemExit, match=rf"sltd report: .*r.jsonl:2 {re.escape(message)}"):
+        main(["report", "--results", str(path)])
+
+
+DISAGREEING = {
+    "same row, other values": (
+        lambda one: [*one, {**one[0], "value_mean": 123.0}],
+        r"r.jsonl:3 repeats row 0 of task synthetic\|0\|target \(first at line 1\) with other values",
+    ),
+    "other row count": (
+        lambda one: [{**one[0], "n_rows": 99}, one[1]],
+        r"r.jsonl:2: the rows of task synthetic\|0\|target disagree on its row count \[2, 99\]",
+    ),
+}
+
+
+@pytest.mark.parametrize(("rows", "message"), DISAGREEING.values(), ids=DISAGREEING.keys())
+def test_load_results_refuses_copies_of_a_task_that_disagree(target_rows, tmp_path, rows, message):
+    from agents.experiments.results import load_results
+
+    with pytest.raises(ValueError, match=message):
+        load_results(_write(tmp_path / "r.jsonl", rows(list(target_rows))))
+
+
+def test_load_results_refuses_a_task_under_two_configurations(target_rows, tmp_path):
+    from agents.experiments.results import load_results
+    from agents.experiments.tasks import Task, TaskConfig, run_task
+
+    other = run_task(Task("synthetic", 0, "target", TaskConfig(**{**TINY_TASK, "n_eval": 11})))
+    path = _write(tmp_path / "r.jsonl", [*target_rows, *other])
+    with pytest.raises(
+        ValueError, match=r"holds task synthetic\|0\|target twice .* 2 and 4: n_eval is 10 there, 11 now"
+    ):
+        load_results(path)

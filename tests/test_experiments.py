@@ -102,13 +102,16 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(local_rows, tmp_path):
     assert len(lines) == len(reference)  # nothing duplicated, the torn line is gone
 
 
-def test_load_results_errors(tmp_path):
+def test_load_results_errors(local_rows, tmp_path):
     path = tmp_path / "bad.jsonl"
-    path.write_text('{"format_version": 1, "task": "a", "n_rows": 1}\nnot json\n{"format_version": 1}\n')
-    with pytest.raises(ValueError, match="not valid JSON"):
+    path.write_text(json.dumps(local_rows[0]) + "\nnot json\n" + json.dumps(local_rows[1]) + "\n")
+    with pytest.raises(ValueError, match=r"bad.jsonl:2 is not valid JSON"):
         load_results(path)
     path.write_text('{"format_version": 99, "task": "a", "n_rows": 1}\n')
-    with pytest.raises(ValueError, match="format version"):
+    with pytest.raises(ValueError, match=r"bad.jsonl:1 has format version 99; this sltd reads version 2 only"):
+        load_results(path)
+    path.write_text('{"format_version": 1, "task": "a", "n_rows": 1}\n')  # written by sltd 0.1
+    with pytest.raises(ValueError, match=r"format version 1 \(rows without a configuration hash"):
         load_results(path)
     assert load_results(tmp_path / "missing.jsonl") == []
     with pytest.raises(ValueError, match="unknown method"):
@@ -236,3 +239,175 @@ def test_registry_fits_every_method_on_its_grid():
         score(env, u.target_policy, u.expert_policy, [], "best")
     with pytest.raises(ValueError, match="needs model"):
         score(env, u.target_policy, u.expert_policy, [], "mle")
+
+
+# -- Issue 14, item 1: results never go stale -------------------------------------------------------------------
+
+#: A quick sweep (no fitting) at the TINY budget, as command-line arguments.
+QUICK = [*"sweep --env synthetic --seeds 1 --methods target expert".split(), *TINY_FLAGS]
+
+
+@pytest.fixture(scope="module")
+def quick_file(tmp_path_factory):
+    """The results of QUICK: two complete tasks."""
+    path = tmp_path_factory.mktemp("quick") / "results.jsonl"
+    assert main([*QUICK, "--results", str(path)]) == 0
+    return path
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.write_text(src.read_text())
+    return dst
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "field", "old"),
+    [
+        ("--samples", "7", "n_samples", 6),
+        ("--bootstraps", "3", "n_bootstraps", 2),
+        ("--episodes", "61", "n_episodes", 60),
+        ("--eval-episodes", "51", "n_eval", 50),
+        ("--screen-episodes", "21", "n_screen", 20),
+    ],
+)
+def test_sweep_refuses_results_of_another_configuration(quick_file, tmp_path, capsys, flag, value, field, old):
+    path = _copy(quick_file, tmp_path / "r.jsonl")
+    before = path.read_text()
+    argv = [*QUICK, flag, value, "--results", str(path)]  # the later flag wins
+    with pytest.raises(SystemExit, match=rf"holds task synthetic\|0\|\w+ and 1 more tasks .*: {field} is {old} there"):
+        main(argv)
+    assert path.read_text() == before  # refused before anything ran or was rewritten
+    # --rerun recomputes both tasks under the new configuration, replacing their rows.
+    assert main([*argv, "--rerun"]) == 0
+    rows = load_results(path)
+    assert len(rows) == len(before.splitlines())
+    finals = [r for r in rows if r["stage"] == "final"]
+    assert sorted(r["method"] for r in finals) == ["expert", "target"]
+    assert {r["config"][field] for r in finals} == {int(value)}
+    assert "resuming" not in capsys.readouterr().err  # nothing was reused
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"costs": (0.0, 0.4)}, "costs"),
+        ({"n_finalists": 2}, "n_finalists"),
+        ({"n_model": 10}, "n_model"),
+        ("version", "version"),
+    ],
+    ids=["grid", "finalists", "model rollouts", "library version"],
+)
+def test_run_sweep_refuses_another_grid_budget_or_version(local_rows, tmp_path, monkeypatch, change, field):
+    import dataclasses
+
+    import sltd_envs
+
+    path = tmp_path / "r.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in local_rows))
+    cfg = TINY
+    if change == "version":
+        monkeypatch.setattr(sltd_envs, "__version__", "99.0")
+    else:
+        cfg = dataclasses.replace(TINY, **change)
+    tasks = make_tasks(["synthetic"], [0], ["target"], cfg)
+    with pytest.raises(ValueError, match=rf"holds task synthetic\|0\|target from a run .*: {field} is"):
+        run_sweep(tasks, path, progress=False)
+    rows = run_sweep(tasks, path, progress=False, rerun=True)
+    assert {r["config_hash"] for r in rows} == {tasks[0].config_hash}
+    assert len({r["task"] for r in load_results(path)}) == 8  # the other tasks are kept
+
+
+def test_resuming_message(quick_file, tmp_path, capsys):
+    path = _copy(quick_file, tmp_path / "r.jsonl")
+    capsys.readouterr()
+    assert main([*QUICK, "--results", str(path)]) == 0
+    assert "resuming: 2 of 2 tasks already done" in capsys.readouterr().err
+    assert main([*QUICK, "--seeds", "2", "--results", str(path)]) == 0
+    assert "resuming: 2 of 4 tasks already done" in capsys.readouterr().err
+    assert main([*QUICK, "--results", str(tmp_path / "new.jsonl")]) == 0
+    assert "resuming" not in capsys.readouterr().err
+
+
+def _lines(rows):
+    return [json.dumps(r) + "\n" for r in rows]
+
+
+@pytest.mark.parametrize("how", ["file twice", "task twice", "torn copy then whole", "whole then torn copy"])
+def test_a_complete_task_twice_counts_once(local_rows, tmp_path, how):
+    path = tmp_path / "r.jsonl"
+    one = [r for r in local_rows if r["task"] == "synthetic|1|SLTD"]
+    lines = {
+        "file twice": _lines(local_rows) * 2,  # two results files concatenated
+        "task twice": _lines(local_rows) + _lines(one),  # two sweeps appended one task to one file
+        "torn copy then whole": _lines(one[:3]) + _lines(local_rows),
+        "whole then torn copy": _lines(local_rows) + _lines(one[:3]),
+    }[how]
+    path.write_text("".join(lines))
+    assert canonical(load_results(path)) == canonical(local_rows)
+    summary = summarize(load_results(path))
+    assert {m.n_seeds for m in summary["synthetic"].values()} == {2}  # no seed lost, none counted twice
+    tasks = make_tasks(["synthetic"], [0, 1], METHODS, TINY)
+    assert canonical(run_sweep(tasks, path, progress=False)) == canonical(local_rows)
+    assert len(path.read_text().splitlines()) == len(local_rows)  # the repair keeps one copy
+
+
+# -- Issue 14, item 2: a killed process-pool sweep leaves no orphans ------------------------------------------------
+
+
+def _proc_stat(pid: int) -> tuple[str, int, str] | None:
+    """(state, parent pid, start time) of a live process, from /proc; None once it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()  # after "pid (comm) "
+    return fields[0], int(fields[1]), fields[19]
+
+
+def _descendants(root: int) -> dict[int, str]:
+    """Live descendants of ``root``: pid -> start time (so a reused pid is not taken for the same process)."""
+    stats = {int(d.name): _proc_stat(int(d.name)) for d in Path("/proc").iterdir() if d.name.isdigit()}
+    found, frontier = {}, {root}
+    while frontier:
+        frontier = {p for p, st in stats.items() if st and st[1] in frontier and st[0] != "Z" and p not in found}
+        found.update({p: stats[p][2] for p in frontier})
+    return found
+
+
+def _alive(pid: int, start: str) -> bool:
+    st = _proc_stat(pid)
+    return st is not None and st[2] == start and st[0] != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_killed_process_sweep_leaves_no_workers_or_resource_tracker(tmp_path):
+    path = tmp_path / "results.jsonl"
+    cmd = [sys.executable, "-m", "agents.cli", "sweep", *"--env synthetic --seeds 40 --methods SLTD".split()]
+    cmd += [*"--backend process --workers 2 --results".split(), str(path), *TINY_FLAGS]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    children: dict[int, str] = {}
+    try:
+        deadline = time.time() + 240
+        # Kill mid-sweep: once a task is done, so the workers are up and in the middle of others.
+        while time.time() < deadline and proc.poll() is None:
+            if path.exists() and load_results(path):
+                children = _descendants(proc.pid)
+                if len(children) >= 2:
+                    break
+            time.sleep(0.05)
+        assert proc.poll() is None, f"the sweep ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
+        assert len(children) >= 2, f"expected the two pool workers (and the resource tracker), found {children}"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 5
+        while time.time() < deadline and any(_alive(p, s) for p, s in children.items()):
+            time.sleep(0.05)
+        survivors = [p for p, s in children.items() if _alive(p, s)]
+        assert not survivors, f"the pool's processes {survivors} outlived the killed sweep"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p, s in children.items():  # the test's own processes only, each by pid
+            if _alive(p, s):
+                os.kill(p, signal.SIGKILL)
