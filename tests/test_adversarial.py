@@ -215,6 +215,8 @@ NOT_ROWS = {
     "task a number": ({"task": 1}, "is not a result row: 'task' is 1"),
     "bool seed": ({"seed": True}, "is not a result row: 'seed' is True"),
     "string value": ({"value_mean": "1.0"}, "is not a result row: 'value_mean' is '1.0'"),
+    "exact a list": ({"exact": [1.0]}, "is not a result row: 'exact' is [1.0], not null or a value and a frequency"),
+    "exact without value": ({"exact": {"defer_frequency": 0.0}}, "is not a result row: 'exact' is {'defer_frequency'"),
     "unknown stage": ({"stage": "done"}, "is not a result row: 'stage' is 'done', not 'screen' or 'final'"),
     "negative index": ({"index": -1}, "is not a result row: 'index' -1 is outside 0..n_rows-1"),
     "final row first": ({"index": 0}, "is not a result row: stage 'final' at index 0"),

@@ -152,7 +152,8 @@ def _watch_parent(parent: int) -> None:
     resource tracker with them (it waits for its last client to go).
     """
     if sys.platform.startswith("linux"):
-        # The kernel's signal is immediate, even while a task holds the GIL in compiled code.
+        # The kernel's signal is immediate, even while a task holds the GIL in compiled code. It
+        # follows the thread that started the worker: the sweep's own, which outlives the pool.
         pr_set_pdeathsig = 1
         ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGKILL)
     if os.getppid() != parent:  # it died before the watch began

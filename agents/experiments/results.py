@@ -129,6 +129,11 @@ def _check_row(row: Any, where: str) -> None:
         value = row[name]
         if isinstance(value, bool) or not isinstance(value, kind):  # JSON true is no number
             raise ValueError(f"{where} is not a result row: {name!r} is {value!r}")
+    exact = row.get("exact")
+    if exact is not None and not (
+        isinstance(exact, dict) and all(_number(exact.get(k)) for k in ("value", "defer_frequency"))
+    ):
+        raise ValueError(f"{where} is not a result row: 'exact' is {exact!r}, not null or a value and a frequency")
     if row["stage"] not in ("screen", "final"):
         raise ValueError(f"{where} is not a result row: 'stage' is {row['stage']!r}, not 'screen' or 'final'")
     if not 0 <= row["index"] < row["n_rows"]:
@@ -139,6 +144,10 @@ def _check_row(row: Any, where: str) -> None:
         cfg = row.get("config")
         if not isinstance(cfg, dict) or config_hash(cfg) != row["config_hash"]:
             raise ValueError(f"{where} is not a result row: its 'config' does not match its 'config_hash'")
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _n_rows(path: Path, group: dict[int, tuple[int, dict[str, Any]]]) -> int:
