@@ -179,3 +179,149 @@ def test_policy_expected_next_matches_the_per_action_contraction(sampler_kind):
     np.testing.assert_allclose(
         np.einsum("gksa,psa->pgks", sp.expected_next(1, values), pols), want, rtol=1e-12, atol=1e-12
     )
+
+
+# --- tiny pseudo-counts (issue 14, item 2): log-space rows, no retry loop -------------------
+TINY_ROWS = np.array(
+    [
+        [1e-4, 2e-4, 3e-4, 4e-4],  # SLTD(prior=1e-4) on unvisited cells
+        [1e-300, 2e-300, 3e-300, 4e-300],  # every ordinary gamma underflows
+        [1e-300, 2e-300, 1e-4, 0.3],  # mixed, still below LOG_SPACE_BELOW
+        [0.1, 0.1, 0.1, 0.2],  # at LOG_SPACE_BELOW: the ordinary draws
+    ]
+)
+#: Thresholds x of the checks P(p_j <= x) = Beta cdf: they see the fine structure a
+#: rounded (one-hot) sampler would miss, e.g. P(p_j <= 1e-250) = 0.850 vs 0.9 for one-hot.
+CDF_POINTS = (1e-250, 1e-100, 1e-20, 0.5, 1 - 1e-10)
+
+
+def beta_cdf(x, a, b):
+    """The Beta(a, b) cdf at ``x`` in (0, 1), with the a -> 0 limit where scipy's loses it."""
+    if a < 1e-200:  # X is 1 with probability a / (a + b) and 0 otherwise, up to O(a)
+        return 1.0 - a / (a + b)
+    return stats.beta(a, b).cdf(x)
+
+
+def tiny_rows(path, n):
+    post = make_posterior(TINY_ROWS)
+    if path == "numba":
+        if not K.HAVE_NUMBA:
+            pytest.skip("numba not installed")
+        from agents.sltd import NumbaSampler
+
+        return NumbaSampler(post, n, base_seed=7, bootstrap=0).transitions(0)
+    return NumpySampler(post, n, np.random.SeedSequence(7)).transitions(0)
+
+
+@pytest.mark.parametrize("path", ["numpy", "numba"])
+def test_tiny_pseudo_counts_have_exact_marginals(path):
+    n = 20_000
+    rows = tiny_rows(path, n)
+    assert np.all(np.isfinite(rows)) and np.all(rows >= 0)
+    np.testing.assert_allclose(rows.sum(axis=-1), 1.0)
+    checks = [(s, j, x) for s in range(len(TINY_ROWS)) for j in range(4) for x in CDF_POINTS]
+    for s, j, x in checks:
+        a = TINY_ROWS[s]
+        want = beta_cdf(x, a[j], a.sum() - a[j])
+        got = np.mean(rows[:, s, 0, j] <= x)
+        # 4.5 s.e. of a binomial frequency: Bonferroni over the checks at level ~1e-3
+        assert abs(got - want) <= 4.5 * np.sqrt(want * (1 - want) / n) + 1.0 / n, (s, j, x, got, want)
+
+
+@pytest.mark.parametrize("path", ["numpy", "numba"])
+@pytest.mark.parametrize("row", [0, 1], ids=["1e-4", "1e-300"])
+def test_tiny_pseudo_counts_put_the_mass_on_one_coordinate(path, row):
+    # Dir(c * a) for c -> 0 is one-hot on coordinate i with probability a_i / sum(a).
+    n = 20_000
+    p = tiny_rows(path, n)[:, row, 0]
+    a = TINY_ROWS[row]
+    near_one = p.max(axis=-1) > 1 - 1e-6
+    assert near_one.mean() > (0.98 if row == 0 else 1 - 1e-12)
+    counts = np.bincount(p.argmax(axis=-1), minlength=4)
+    assert stats.chisquare(counts, a / a.sum() * n).pvalue > 1e-3
+
+
+@needs_numba
+def test_fused_kernels_draw_the_same_tiny_rows():
+    from agents.sltd import NumbaSampler
+
+    post = make_posterior(TINY_ROWS, n_actions=2)
+    sp = NumbaSampler(post, 40, base_seed=5, bootstrap=1)
+    rows = sp.transitions(0)
+    for g in (1, 3):  # the on-the-fly contraction and the buffered one
+        values = np.random.default_rng(g).normal(size=(g, 40, 4))
+        want = np.einsum("ksaj,gkj->gksa", rows, values)
+        np.testing.assert_allclose(sp.expected_next(0, values), want, rtol=1e-12, atol=1e-12)
+    pols = np.random.default_rng(0).dirichlet(np.ones(2), size=(2, len(TINY_ROWS)))
+    values = np.random.default_rng(3).normal(size=(3, 40, 4))
+    from agents.sltd.posterior import policy_expected_next
+
+    want = np.einsum("psa,ksaj,gkj->pgks", pols, rows, values)
+    np.testing.assert_allclose(policy_expected_next(sp, 0, values, pols), want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", ["numpy", "numba"])
+@pytest.mark.parametrize("scale", [1e-4, 1e-300])
+def test_tiny_reward_prior_draws_reward_values(path, scale):
+    # w ~ Dir(scale * (1, 3)) over values (-5, 1): E[w . v] is -5 or 1 (nearly), 1 with probability 3/4.
+    if path == "numba" and not K.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    cat = CategoricalRewards(values=np.array([-5.0, 1.0]), alpha=np.array([[[[scale, 3 * scale]]]]))
+    post = TabularPosterior(alpha=np.ones((1, 1, 1, 2)), rewards=cat, horizon=1, stationary=False)
+    n = 20_000
+    if path == "numba":
+        from agents.sltd import NumbaSampler
+
+        r = NumbaSampler(post, n, base_seed=3, bootstrap=0).rewards(0)[:, 0, 0]
+    else:
+        r = NumpySampler(post, n, np.random.SeedSequence(3)).rewards(0)[:, 0, 0]
+    near = np.isclose(r, 1.0, atol=1e-3) | np.isclose(r, -5.0, atol=1e-3)
+    assert near.mean() > 0.99
+    hi = np.mean(r > -2.0)
+    assert abs(hi - 0.75) < 4.5 * np.sqrt(0.75 * 0.25 / n)
+
+
+@pytest.mark.parametrize(
+    ("alpha", "message"),
+    [
+        (0.0, "transition pseudo-counts must be finite and > 0, got 0.0"),
+        (-1.0, "transition pseudo-counts must be finite and > 0, got -1.0"),
+        (np.nan, "transition pseudo-counts must be finite and > 0, got nan"),
+        (np.inf, "transition pseudo-counts must be finite and > 0, got inf"),
+    ],
+)
+def test_posterior_refuses_pseudo_counts_no_draw_can_serve(alpha, message):
+    rows = ALPHA_ROWS.copy()
+    rows[2, 1] = alpha
+    with pytest.raises(ValueError, match=message):
+        make_posterior(rows)
+
+
+def test_log_space_dirichlet_refuses_bad_pseudo_counts():
+    from agents.sltd.posterior import log_space_dirichlet
+
+    with pytest.raises(ValueError, match="Dirichlet pseudo-counts must be finite and > 0, got -0.5"):
+        log_space_dirichlet(np.random.default_rng(0), np.array([[1.0, -0.5]]))
+
+
+def test_fits_with_tiny_priors_finish_for_both_samplers():
+    # Before 0.1.1 the numpy sampler looped forever at prior=1e-4, the numba one at 1e-300.
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, numpy as np, sltd_envs\n"
+        "from agents import SLTD, collect\n"
+        "from agents.sltd import _kernels\n"
+        "env = gym.make('sltd/Synthetic-v0'); u = env.unwrapped\n"
+        "data = collect(env, u.expert_policy, 100, seed=0)\n"
+        "samplers = ['numpy'] + (['numba'] if _kernels.HAVE_NUMBA else [])\n"
+        "for prior in (1e-4, 1e-300):\n"
+        "    for sampler in samplers:\n"
+        "        g = SLTD(n_samples=10, n_bootstraps=2, prior=prior, sampler=sampler, seed=0)"
+        ".fit(data, u.target_policy, u.expert_policy)\n"
+        "        assert np.all(np.isfinite(g.probabilities))\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -19,6 +19,9 @@ ways, none of which changes the distribution sampled:
   not depend on the number of threads or on scheduling, and re-running a step (as the
   stationary variant does at every step) re-draws the same model exactly.
 
+Rows whose pseudo-counts sum below :data:`LOG_SPACE_BELOW` (tiny priors, where every gamma of a
+row can underflow to 0) are drawn in log space instead, exactly and without a retry loop.
+
 ``tests/test_sltd_sampling.py`` checks these kernels against the exact marginals and
 against the numpy path.
 """
@@ -90,6 +93,9 @@ KE, WE, FE = _exp_ziggurat_tables()
 KN, WN, FN = _normal_ziggurat_tables()
 _ZIG_R = 7.697117470131487  #: start of the exponential ziggurat's tail
 _ZIG_NR = 3.6541528853610088  #: start of the normal ziggurat's tail
+#: Dirichlet rows whose pseudo-counts sum below this are drawn in log space, as in
+#: :func:`agents.sltd.posterior.log_space_dirichlet` (see ``LOG_SPACE_BELOW`` there).
+LOG_SPACE_BELOW = 0.5
 
 if HAVE_NUMBA:
     _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -187,6 +193,47 @@ if HAVE_NUMBA:
         state, u = _uniform(state)
         return state, g * (1.0 - u) ** (1.0 / a)
 
+    @njit(inline="always", cache=True)
+    def _row_sum(alpha, s, a):
+        tot = 0.0
+        for j in range(alpha.shape[2]):
+            tot += alpha[s, a, j]
+        return tot
+
+    @njit(cache=True)
+    def _log_dirichlet_row(state, alpha, s, a, buf, ke, we, fe):
+        # buf <- an exact Dir(alpha[s, a]) row for any alpha > 0, drawn in log space:
+        # log G(x) = log G(1 + x) + log(U) / x, normalised with logsumexp (no retry loop).
+        # Where every log-gamma is -inf (pseudo-counts below ~1e-307) the row is one-hot on
+        # its largest gamma, the smallest log(-log U) - log x.
+        n = alpha.shape[2]
+        zmax = -math.inf
+        best = 0
+        best_key = math.inf
+        for j in range(n):
+            x = alpha[s, a, j]
+            state, g = _gamma(state, 1.0 + x, ke, we, fe)
+            state, u = _uniform(state)
+            e = -math.log1p(-u)  # -log U, U in (0, 1]
+            z = math.log(g) - e / x
+            buf[j] = z
+            zmax = max(zmax, z)
+            key = math.log(e) - math.log(x)
+            if key < best_key:
+                best_key = key
+                best = j
+        if zmax == -math.inf:
+            for j in range(n):
+                buf[j] = 1.0 if j == best else 0.0
+            return state
+        tot = 0.0
+        for j in range(n):
+            buf[j] = math.exp(buf[j] - zmax)
+            tot += buf[j]
+        for j in range(n):
+            buf[j] /= tot
+        return state
+
     @njit(cache=True)
     def stream_seeds(base, b, t, n):
         """Seeds of ``n`` independent streams for (bootstrap ``b``, step tag ``t``)."""
@@ -211,22 +258,26 @@ if HAVE_NUMBA:
             for s in range(n_s):
                 for a in range(n_a):
                     tot = 0.0
-                    if n_grid == 1:  # one value vector: contract on the fly, no buffer
-                        acc1 = 0.0
-                        while tot == 0.0:  # all-underflow is possible only for tiny shapes
+                    if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
+                        if n_grid == 1:  # one value vector: contract on the fly, no buffer
                             acc1 = 0.0
                             for j in range(n_next):
                                 st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
                                 tot += g
                                 acc1 += g * values[0, k, j]
-                        out[0, k, s, a] = acc1 / tot
-                        continue
-                    while tot == 0.0:
-                        for j in range(n_next):
-                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
-                            buf[j] = g
-                            tot += g
-                    inv = 1.0 / tot
+                            if tot > 0.0:
+                                out[0, k, s, a] = acc1 / tot
+                                continue
+                        else:
+                            for j in range(n_next):
+                                st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                                buf[j] = g
+                                tot += g
+                    if tot > 0.0:
+                        inv = 1.0 / tot
+                    else:  # a tiny row, or (about 1e-150 likely) every gamma underflowed
+                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                        inv = 1.0
                     for q in range(n_grid):
                         acc = 0.0
                         for j in range(n_next):
@@ -240,17 +291,22 @@ if HAVE_NUMBA:
         n_s, n_a, n_next = alpha.shape
         for k in prange(n_k):
             st = seeds[k]
+            buf = np.empty(n_next)
             for s in range(n_s):
                 for a in range(n_a):
                     tot = 0.0
-                    while tot == 0.0:
-                        tot = 0.0
+                    if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
                         for j in range(n_next):
                             st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
                             out[k, s, a, j] = g
                             tot += g
-                    for j in range(n_next):
-                        out[k, s, a, j] /= tot
+                    if tot > 0.0:
+                        for j in range(n_next):
+                            out[k, s, a, j] /= tot
+                    else:  # a tiny row, or (about 1e-150 likely) every gamma underflowed
+                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                        for j in range(n_next):
+                            out[k, s, a, j] = buf[j]
 
     @njit(parallel=True, cache=True)
     def dirichlet_policy_rows(alpha, policies, seeds, out, ke, we, fe):
@@ -273,13 +329,16 @@ if HAVE_NUMBA:
             for s in range(n_s):
                 for a in range(n_a):
                     tot = 0.0
-                    while tot == 0.0:
-                        tot = 0.0
+                    if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
                         for j in range(n_next):
                             st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
                             buf[j] = g
                             tot += g
-                    inv = 1.0 / tot
+                    if tot > 0.0:
+                        inv = 1.0 / tot
+                    else:  # a tiny row, or (about 1e-150 likely) every gamma underflowed
+                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                        inv = 1.0
                     for p in range(n_p):
                         w = policies[p, s, a] * inv
                         if w != 0.0:

@@ -20,6 +20,10 @@ for K sampled models. Three samplers share one interface:
 * :class:`NumpySampler`: exact draws with numpy's gamma sampler (always available,
   and the one the loop oracle reads samples from);
 * :class:`NumbaSampler`: the same distribution from fused multi-threaded kernels.
+
+Both draw a Dirichlet row as normalised gamma variates, except rows with tiny pseudo-counts
+(summing below :data:`LOG_SPACE_BELOW`), which are drawn in log space
+(:func:`log_space_dirichlet`): exact for every pseudo-count > 0, with no retry loop.
 """
 
 from __future__ import annotations
@@ -42,6 +46,9 @@ class CategoricalRewards:
 
     values: np.ndarray  #: (V,) the distinct observed rewards
     alpha: np.ndarray  #: (Tm, S, A, V) posterior pseudo-counts
+
+    def __post_init__(self) -> None:
+        check_pseudo_counts(self.alpha, "reward pseudo-counts")
 
     def mean(self, m: int) -> np.ndarray:
         """Posterior-mean expected reward for model step ``m``, shape (S, A)."""
@@ -113,6 +120,9 @@ class TabularPosterior(StepPosterior):
     rewards: CategoricalRewards | NormalGammaRewards
     horizon: int
     stationary: bool
+
+    def __post_init__(self) -> None:
+        check_pseudo_counts(self.alpha, "transition pseudo-counts")
 
     @property
     def n_next(self) -> int:
@@ -249,6 +259,67 @@ def normal_gamma_update(
     return mu, np.broadcast_to(kappa, mu.shape).copy(), np.broadcast_to(alpha, mu.shape).copy(), beta
 
 
+# --- Dirichlet draws -----------------------------------------------------------------
+#: Rows whose pseudo-counts sum below this are drawn in log space. Every gamma variate of a
+#: row underflows to 0 with probability about ``(1e-300) ** sum(alpha)``, so above it (the
+#: default prior, data counts, Perks' reward prior) the ordinary draws are exact to double
+#: precision and keep the bits of every earlier version.
+LOG_SPACE_BELOW = _kernels.LOG_SPACE_BELOW
+
+
+def check_pseudo_counts(alpha: np.ndarray, name: str = "Dirichlet pseudo-counts") -> np.ndarray:
+    """``alpha`` as a float array, every entry finite and > 0.
+
+    Raises:
+        ValueError: for an entry <= 0 or non-finite (the only ones no draw can serve).
+    """
+    a = np.asarray(alpha, dtype=np.float64)
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        bad = a[~(np.isfinite(a) & (a > 0))].flat[0]
+        raise ValueError(f"{name} must be finite and > 0, got {bad}")
+    return a
+
+
+def log_space_dirichlet(rng: np.random.Generator, alpha: np.ndarray) -> np.ndarray:
+    """Exact ``Dir(alpha)`` rows (over the last axis) for any finite ``alpha > 0``, however tiny.
+
+    ``log G(a) = log G(1 + a) + log(U) / a`` with ``G(1 + a) ~ Gamma(1 + a)`` and
+    ``U ~ U(0, 1]``, normalised with logsumexp: nothing underflows, so no draw is retried.
+    Where every log-gamma of a row is ``-inf`` (pseudo-counts below about 1e-307), the row's
+    largest gamma beats the others by a factor of ``exp(1e300)``: the row is one-hot on it,
+    found from ``log(-log U) - log a`` without overflow.
+
+    Raises:
+        ValueError: for a pseudo-count <= 0 or non-finite.
+    """
+    a = check_pseudo_counts(alpha)
+    e = -np.log1p(-rng.random(a.shape))  # -log U, U in (0, 1]
+    with np.errstate(over="ignore", divide="ignore"):
+        z = np.log(rng.standard_gamma(1.0 + a)) - e / a
+        zmax = z.max(axis=-1, keepdims=True)
+        p = np.exp(z - np.where(np.isfinite(zmax), zmax, 0.0))
+        one_hot = ~np.isfinite(zmax[..., 0])
+        if np.any(one_hot):
+            win = np.argmin(np.log(e[one_hot]) - np.log(a[one_hot]), axis=-1)
+            p[one_hot] = np.eye(a.shape[-1])[win]
+    return p / p.sum(axis=-1, keepdims=True)
+
+
+def dirichlet_from_gammas(g: np.ndarray, alpha: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``Dir(alpha)`` rows from ordinary gamma draws ``g`` of ``alpha``, tiny rows redrawn in log space.
+
+    Rows with ``sum(alpha) < LOG_SPACE_BELOW``, and any row whose gammas all underflowed
+    (about ``1e-150`` likely above it), come from :func:`log_space_dirichlet` with ``rng``
+    instead; every other row is ``g / sum(g)``, unchanged.
+    """
+    tot = g.sum(axis=-1, keepdims=True)
+    need = (alpha.sum(axis=-1) < LOG_SPACE_BELOW) | (tot[..., 0] == 0)
+    p = np.divide(g, tot, out=np.zeros_like(g), where=tot > 0)
+    if np.any(need):
+        p[need] = log_space_dirichlet(rng, alpha[need])
+    return p
+
+
 # --- samplers -----------------------------------------------------------------------
 class MeanSampler:
     """The posterior-mean model as a single "sample" (K = 1)."""
@@ -296,15 +367,8 @@ class NumpySampler:
         key = ("P", m)
         if key in self._cache:  # stationary models are reused at every step
             return self._cache[key]
-        alpha = self.posterior.alpha[m]
-        g = self._rng(0, m).standard_gamma(np.broadcast_to(alpha, (self.n_samples, *alpha.shape)))
-        tot = g.sum(axis=-1, keepdims=True)
-        bad = tot[..., 0] == 0  # every gamma underflowed: only for tiny pseudo-counts
-        while np.any(bad):
-            g[bad] = self._rng(2, m).standard_gamma(np.broadcast_to(alpha, g.shape)[bad])
-            tot = g.sum(axis=-1, keepdims=True)
-            bad = tot[..., 0] == 0
-        p = g / tot
+        alpha = np.broadcast_to(self.posterior.alpha[m], (self.n_samples, *self.posterior.alpha[m].shape))
+        p = dirichlet_from_gammas(self._rng(0, m).standard_gamma(alpha), alpha, self._rng(2, m))
         if self.posterior.stationary:
             self._cache[key] = p
         return p
@@ -316,9 +380,8 @@ class NumpySampler:
         rw = self.posterior.rewards
         K = self.n_samples
         if isinstance(rw, CategoricalRewards):
-            w = rng.standard_gamma(np.broadcast_to(rw.alpha[m], (K, *rw.alpha[m].shape)))
-            w /= np.maximum(w.sum(axis=-1, keepdims=True), np.finfo(float).tiny)
-            return w @ rw.values
+            alpha = np.broadcast_to(rw.alpha[m], (K, *rw.alpha[m].shape))
+            return dirichlet_from_gammas(rng.standard_gamma(alpha), alpha, self._rng(4, m)) @ rw.values
         tau = rng.standard_gamma(np.broadcast_to(rw.shape[m], (K, *rw.shape[m].shape))) / rw.rate[m]
         return rw.mu[m] + rng.standard_normal(tau.shape) / np.sqrt(rw.kappa[m] * np.maximum(tau, 1e-300))
 
