@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from sltd_envs.core.checks import check_index
+from sltd_envs.core.checks import check_index, check_indices
 from sltd_envs.core.io import load_npz, save_npz
 
 #: Version of the on-disk layout written by :meth:`DeferralPolicy.save`. Version 2 added
@@ -105,8 +105,13 @@ class DeferralPolicy:
         return bool(self.decisions[t, s])
 
     def defer_batch(self, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Vectorized :meth:`defer` for arrays of states and steps."""
-        return self.decisions[np.asarray(t, dtype=np.int64), np.asarray(obs, dtype=np.int64)]
+        """Vectorized :meth:`defer` for arrays of states and steps.
+
+        Raises:
+            ValueError: for non-integer states or steps, or any outside the policy's range.
+        """
+        s, tt = check_indices(obs, t, self.horizon, self.n_states)
+        return self.decisions[tt, s]
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write ``.npz`` + JSON metadata (never pickle) and return the path written."""

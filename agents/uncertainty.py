@@ -32,8 +32,14 @@ import numpy as np
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd.agent import SLTD
-from agents.sltd.posterior import CategoricalRewards, NormalGammaRewards, NumpySampler, TabularPosterior
-from sltd_envs.core.policies import policy_table
+from agents.sltd.posterior import (
+    CategoricalRewards,
+    NormalGammaRewards,
+    NumpySampler,
+    TabularPosterior,
+    dirichlet_from_gammas,
+)
+from sltd_envs.core.policies import check_fit_inputs, policy_env_ids
 from sltd_envs.core.sampling import categorical, categorical_one
 from sltd_envs.core.tabular import mixture_table
 
@@ -184,9 +190,20 @@ def decompose_uncertainty(
 
     Returns:
         An :class:`UncertaintyDecomposition`.
+
+    Raises:
+        ValueError: for arguments of different envs (ids or sizes), checked before any
+            rollout: the dataset, the policies, the deferral policy and ``env``.
     """
     if isinstance(env, str):
         env = gym.make(env)
+    tar, exp = check_fit_inputs(dataset, target_policy, expert_policy, who="decompose_uncertainty")
+    _check_env(env, dataset, tar.shape, target_policy, expert_policy)
+    rule_shape = np.shape(getattr(deferral_policy, "decisions", None))
+    if rule_shape != tar.shape[:2]:
+        raise ValueError(
+            f"deferral_policy.decisions has shape {rule_shape} but the policies' (T, S) is {tar.shape[:2]}"
+        )
     if n_models < 2 or n_trajectories < 2:
         raise ValueError("n_models and n_trajectories must both be >= 2")
     if getattr(deferral_policy, "permanent", False):
@@ -195,8 +212,6 @@ def decompose_uncertainty(
             "a permanent hand-over policy is not supported"
         )
     agent = agent or SLTD()
-    tar = policy_table(target_policy, "target_policy")
-    exp = policy_table(expert_policy, "expert_policy")
     roll_seq, model_seq, traj_seq = np.random.SeedSequence(seed).spawn(3)
     if start is None:
         start = first_deferral(
@@ -222,8 +237,8 @@ def decompose_uncertainty(
     m_d = posterior.model_step(t_d)
     # Reward distribution of each drawn model at t_d, for the realized first reward.
     if isinstance(rw, CategoricalRewards):
-        w = rng.standard_gamma(np.broadcast_to(rw.alpha[m_d][s_d], (M, A, len(rw.values))))
-        w /= w.sum(axis=-1, keepdims=True)
+        alpha_d = np.broadcast_to(rw.alpha[m_d][s_d], (M, A, len(rw.values)))
+        w = dirichlet_from_gammas(rng.standard_gamma(alpha_d), alpha_d, rng)  # tiny reward priors too
     else:
         tau = rng.standard_gamma(np.broadcast_to(rw.shape[m_d][s_d], (M, A))) / rw.rate[m_d][s_d]
         mu = rw.mu[m_d][s_d] + rng.standard_normal((M, A)) / np.sqrt(rw.kappa[m_d][s_d] * tau)
@@ -266,6 +281,23 @@ def decompose_uncertainty(
         aleatoric=float(y.var(axis=1, ddof=1).mean()),
         outcomes=y,
     )
+
+
+def _check_env(env: gym.Env, dataset: EpisodeDataset, shape: tuple[int, ...], *policies: Any) -> None:
+    """Refuse an ``env`` of another id or size than the dataset and the (T, S, A) policy tables."""
+    env_id = getattr(env.spec, "id", None)
+    data_id = dataset.metadata.get("env_id")
+    if isinstance(env_id, str) and isinstance(data_id, str) and env_id != data_id:
+        raise ValueError(f"the dataset was collected on env {data_id!r} but env is {env_id!r}")
+    ids = policy_env_ids(("target_policy", policies[0]), ("expert_policy", policies[1]))
+    for name, pol_id in ids.items():
+        if isinstance(env_id, str) and pol_id != env_id:
+            raise ValueError(f"the {name} belongs to env {pol_id!r} but env is {env_id!r}")
+    for what, space, n in (("states", env.observation_space, shape[1]), ("actions", env.action_space, shape[2])):
+        if not isinstance(space, gym.spaces.Discrete):
+            raise ValueError(f"decompose_uncertainty needs an env with Discrete {what}, got {space}")
+        if int(space.n) != n:
+            raise ValueError(f"env has {int(space.n)} {what} but the policies have {n}")
 
 
 def _draw(rng: np.random.Generator, probs: np.ndarray) -> np.ndarray:

@@ -60,14 +60,45 @@ def check_seed(seed: Any, *, optional: bool = False) -> int | None:
     return check_count(seed, "seed", minimum=0, expected="a non-negative integer" + (" or None" if optional else ""))
 
 
+def _as_index(value: Any, what: str) -> int:
+    """One integer index: ``int()`` would truncate 3.7 to 3, so only integers pass."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iu" or arr.size != 1:
+        raise ValueError(f"{what} must be an integer, got {value!r}")
+    return int(arr.reshape(-1)[0])
+
+
 def check_index(obs: Any, t: Any, horizon: int, n_states: int) -> tuple[int, int]:
-    """The ``(s, t)`` of a tabular lookup, ``0 <= t < horizon`` and ``0 <= s < n_states``, else ValueError."""
-    s, t = int(obs), int(t)
+    """The ``(s, t)`` of a tabular lookup: integers, ``0 <= t < horizon`` and ``0 <= s < n_states``, else ValueError."""
+    s, t = _as_index(obs, "a discrete state"), _as_index(t, "the step t")
     if not 0 <= t < horizon:
         raise ValueError(f"step t={t} is outside the policy horizon [0, {horizon})")
     if not 0 <= s < n_states:
         raise ValueError(f"state {s} is outside [0, {n_states})")
     return s, t
+
+
+def check_indices(obs: Any, t: Any, horizon: int, n_states: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`check_index` for arrays of states and steps: numpy would wrap -1 and truncate 3.7.
+
+    Raises:
+        ValueError: for non-integer arrays, indices out of range, or shapes that do not broadcast.
+    """
+    s, tt = np.asarray(obs), np.asarray(t)
+    for arr, what in ((s, "discrete states"), (tt, "steps t")):
+        if arr.dtype.kind not in "iu":
+            raise ValueError(f"{what} must be integers, got dtype {arr.dtype}")
+    if tt.size and not (0 <= tt.min() and tt.max() < horizon):
+        bad = tt[(tt < 0) | (tt >= horizon)].flat[0]
+        raise ValueError(f"step t={bad} is outside the policy horizon [0, {horizon})")
+    if s.size and not (0 <= s.min() and s.max() < n_states):
+        bad = s[(s < 0) | (s >= n_states)].flat[0]
+        raise ValueError(f"state {bad} is outside [0, {n_states})")
+    try:
+        np.broadcast_shapes(s.shape, tt.shape)
+    except ValueError:
+        raise ValueError(f"states of shape {s.shape} and steps of shape {tt.shape} do not broadcast") from None
+    return s.astype(np.int64, copy=False), tt.astype(np.int64, copy=False)
 
 
 def check_bool(value: Any, name: str) -> bool:

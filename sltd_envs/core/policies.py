@@ -37,6 +37,9 @@ class TabularPolicy:
     Args:
         table: Probabilities ``pi[t, s, a]`` of shape (T, S, A); rows sum to one.
         name: Short name used in reprs and saved metadata.
+        env_id: The registered id of the env the policy belongs to, when known; the envs set
+            it (see :class:`StampsEnvId`) so that a fit on another env's data is refused.
+            Never saved: it describes where the object came from, not the table.
 
     Example:
         >>> import numpy as np
@@ -45,11 +48,14 @@ class TabularPolicy:
         array([0.5, 0.5])
     """
 
-    def __init__(self, table: np.ndarray, name: str = "policy") -> None:
+    def __init__(self, table: np.ndarray, name: str = "policy", *, env_id: str | None = None) -> None:
         table = validate_policy_table(table, name)
         table.setflags(write=False)  # shared by envs and agents; nobody may mutate it
         self.table = table
         self.name = name
+        if env_id is not None and not isinstance(env_id, str):
+            raise TypeError(f"env_id must be a string or None, got {type(env_id).__name__}")
+        self.env_id = env_id
 
     @property
     def horizon(self) -> int:
@@ -138,6 +144,15 @@ class DiscretizedPolicy:
         self.name = tabular.name
         self.n_actions = tabular.n_actions
 
+    @property
+    def env_id(self) -> str | None:
+        """The env id of the tabular policy over cells."""
+        return self.tabular.env_id
+
+    @env_id.setter
+    def env_id(self, value: str | None) -> None:
+        self.tabular.env_id = value
+
     def action_probs(self, obs: Any, t: int) -> np.ndarray:
         """Probabilities (A,) of the observation's cell at step ``t``."""
         return self.tabular.action_probs(self.discretizer(np.asarray(obs)), t)
@@ -148,6 +163,53 @@ class DiscretizedPolicy:
 
     def __repr__(self) -> str:
         return f"DiscretizedPolicy({self.tabular!r})"
+
+
+class StampsEnvId:
+    """Env mixin: once gymnasium sets the env's spec, its target and expert policies carry the id.
+
+    ``gym.make`` sets ``env.unwrapped.spec`` after the constructor has built the policies,
+    so the id is stamped here rather than passed in; an env built directly has no spec and
+    its policies no id (nothing is checked then).
+    """
+
+    @property
+    def spec(self) -> Any:
+        """The env's :class:`gymnasium.envs.registration.EnvSpec`, or ``None``."""
+        return self.__dict__.get("_spec")
+
+    @spec.setter
+    def spec(self, value: Any) -> None:
+        self.__dict__["_spec"] = value
+        for name in ("target_policy", "expert_policy"):
+            policy = self.__dict__.get(name)
+            if policy is not None and hasattr(policy, "env_id"):
+                policy.env_id = getattr(value, "id", None)
+
+
+def policy_env_ids(*named: tuple[str, Any]) -> dict[str, str]:
+    """The known env ids of ``(name, policy)`` pairs, refusing policies of two envs.
+
+    Raises:
+        ValueError: if two of the policies belong to different envs.
+    """
+    ids = {name: pol.env_id for name, pol in named if isinstance(getattr(pol, "env_id", None), str)}
+    if len(set(ids.values())) > 1:
+        (n1, e1), (n2, e2) = list(ids.items())[:2]
+        raise ValueError(f"the {n1} belongs to env {e1!r} but the {n2} to {e2!r}")
+    return ids
+
+
+def check_same_env(dataset: Any, *named: tuple[str, Any]) -> None:
+    """Refuse policies of another env than the dataset's, where both ids are known.
+
+    Raises:
+        ValueError: naming both env ids.
+    """
+    data_env = (getattr(dataset, "metadata", None) or {}).get("env_id")
+    for name, env_id in policy_env_ids(*named).items():
+        if isinstance(data_env, str) and env_id != data_env:
+            raise ValueError(f"the dataset was collected on env {data_env!r} but the {name} belongs to {env_id!r}")
 
 
 def policy_table(policy: Any, name: str) -> np.ndarray:
@@ -186,8 +248,9 @@ def check_fit_inputs(
 
     Raises:
         TypeError: if ``dataset`` is not a dataset or a policy has no table.
-        ValueError: for non-Discrete observations without ``n_states``, or sizes that
-            disagree between the dataset and the policies.
+        ValueError: for non-Discrete observations without ``n_states``, sizes that
+            disagree between the dataset and the policies, or policies of another env than
+            the dataset's (``metadata["env_id"]`` against the policies' ``env_id``, where known).
     """
     if not all(hasattr(dataset, k) for k in ("observation_space", "action_space", "horizon", "n_actions")):
         raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
@@ -195,6 +258,7 @@ def check_fit_inputs(
         raise ValueError(f"{who} needs Discrete observations; discretize continuous states first")
     target = policy_table(target_policy, "target_policy")
     expert = policy_table(expert_policy, "expert_policy")
+    check_same_env(dataset, ("target_policy", target_policy), ("expert_policy", expert_policy))
     if target.shape != expert.shape:
         raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
     whose = "dataset's" if n_states is None else "dataset's (or discretizer's)"

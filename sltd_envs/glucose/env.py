@@ -11,6 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sltd_envs.core.checks import check_bool
+from sltd_envs.core.policies import StampsEnvId
 from sltd_envs.core.vector import check_reset_options
 from sltd_envs.glucose import policies, task
 from sltd_envs.glucose.params import ADOLESCENTS
@@ -86,7 +87,7 @@ def pair_from_option(value: Any) -> tuple[str, str]:
     return a, b
 
 
-class DiabetesTask:
+class DiabetesTask(StampsEnvId):
     """What :class:`DiabetesDriftEnv` and its vector env build alike: the checked arguments and the policies."""
 
     def _init_task(

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sltd_envs.core.checks import check_bool
+from sltd_envs.core.policies import StampsEnvId
 from sltd_envs.hiv import policies
 from sltd_envs.hiv.cases import HORIZON, VISIT_DAYS, GridDiscretizer, get_case
 from sltd_envs.hiv.cohort import OBS_HIGH, OBS_LOW, OBS_NAMES, Cohort
@@ -25,7 +26,7 @@ def make_policies(case: str, observation: str, discretizer: GridDiscretizer) -> 
     return policies.DiscretizedPolicy(target, discretizer), policies.DiscretizedPolicy(expert, discretizer)
 
 
-class HIVTask:
+class HIVTask(StampsEnvId):
     """What :class:`HIVEnv` and its vector env build alike: the case, discretizer and policies."""
 
     def _init_task(self, case: str, observation: str, mutation: bool) -> tuple[spaces.Space, spaces.Discrete]:

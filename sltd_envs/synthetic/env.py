@@ -8,13 +8,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.policies import StampsEnvId, TabularPolicy
 from sltd_envs.core.sampling import categorical_one
 from sltd_envs.synthetic import model
 from sltd_envs.synthetic.model import SyntheticParams
 
 
-class SyntheticTask:
+class SyntheticTask(StampsEnvId):
     """What :class:`SyntheticEnv` and its vector env build alike: the params, horizon and policies."""
 
     def _init_task(self, params: SyntheticParams | None) -> tuple[spaces.Discrete, spaces.Discrete]:
