@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from sltd_envs.core.checks import check_index, check_indices
+from sltd_envs.core.checks import check_index, check_indices, check_real
 from sltd_envs.core.io import load_npz, save_npz
 
 #: Version of the on-disk layout written by :meth:`DeferralPolicy.save`. Version 2 added
@@ -31,8 +31,10 @@ class DeferralPolicy:
         decisions: ``g(s, t)``, boolean (T, S); defaults to ``probabilities > threshold``.
         threshold: tau used to form ``decisions``.
         method: Name of the agent that produced it.
-        params: JSON-ready hyper-parameters (cost, threshold, ...), saved with the policy.
-        arrays: Extra named float arrays saved with the policy (e.g. value estimates).
+        params: Hyper-parameters (cost, threshold, ...), saved with the policy: numbers,
+            strings, bools, ``None``, lists and string-keyed dicts of them. numpy scalars and
+            arrays are stored as the plain Python values JSON writes, so every policy saves.
+        arrays: Extra named numeric arrays saved with the policy (e.g. value estimates).
         permanent: Whether a deferral hands over *for good*: once ``g(s, t)`` defers, the
             expert acts for the rest of the episode, whatever ``g`` says later (the
             Augmented-MDP baseline). ``False`` (the default) is the per-step rule of SLTD,
@@ -41,7 +43,9 @@ class DeferralPolicy:
             over"); :func:`agents.evaluate` and :func:`agents.exact_value` track the mode.
 
     Raises:
-        ValueError: on shapes that disagree, values outside [0, 1], or NaN.
+        ValueError: on shapes that disagree, values outside [0, 1], NaN, a non-finite
+            threshold, or params that JSON cannot hold.
+        TypeError: for a threshold that is not a real number or a method that is not a string.
 
     Example:
         >>> import numpy as np
@@ -66,6 +70,7 @@ class DeferralPolicy:
             raise ValueError(f"probabilities must have shape (T, S), got {p.shape}")
         if not np.all(np.isfinite(p)) or np.any(p < 0) or np.any(p > 1):
             raise ValueError("probabilities must be finite and lie in [0, 1]")
+        threshold = check_real(threshold, "threshold")  # before the comparison: NaN would defer nowhere
         d = p > threshold if decisions is None else np.asarray(decisions)
         if d.shape != p.shape:
             raise ValueError(f"decisions must have shape {p.shape}, got {d.shape}")
@@ -77,10 +82,14 @@ class DeferralPolicy:
         self.decisions = d
         for arr in (self.probabilities, self.decisions):
             arr.setflags(write=False)
-        self.threshold = float(threshold)
+        self.threshold = threshold
+        if not isinstance(method, str):
+            raise TypeError(f"method must be a string, got {type(method).__name__}")
         self.method = method
-        self.params = dict(params or {})
-        self.arrays = {k: np.asarray(v, dtype=np.float64) for k, v in (arrays or {}).items()}
+        if params is not None and not isinstance(params, dict):
+            raise TypeError(f"params must be a dict, got {type(params).__name__}")
+        self.params = _json_ready(params or {}, "params")
+        self.arrays = {k: _numeric_array(v, f"arrays[{k!r}]") for k, v in (arrays or {}).items()}
         if not isinstance(permanent, (bool, np.bool_)):
             raise TypeError(f"permanent must be a bool, got {type(permanent).__name__}")
         self.permanent = bool(permanent)
@@ -141,18 +150,35 @@ class DeferralPolicy:
             raise ValueError(f"{path} is corrupt: missing probabilities or decisions")
         if arrays["decisions"].dtype != bool:
             raise ValueError(f"{path} is corrupt: decisions must be boolean")
+        threshold = meta.get("threshold", 0.5)
+        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not np.isfinite(threshold):
+            raise ValueError(f"{path} is corrupt: threshold must be a finite number, got {threshold!r}")
+        method = meta.get("method", "custom")
+        if not isinstance(method, str):
+            raise ValueError(f"{path} is corrupt: method must be a string, got {method!r}")
+        params = meta.get("params", {})
+        if not isinstance(params, dict):
+            raise ValueError(f"{path} is corrupt: params must be a JSON object, got {params!r}")
+        for key, arr in arrays.items():
+            if (key == "probabilities" or key.startswith("extra_")) and arr.dtype.kind not in "biuf":
+                raise ValueError(f"{path} is corrupt: {key} must be a numeric array, got dtype {arr.dtype}")
         extras = {k[len("extra_") :]: v for k, v in arrays.items() if k.startswith("extra_")}
-        return cls._from_file(
-            path,
-            meta,
-            arrays["probabilities"],
-            arrays["decisions"],
-            threshold=meta.get("threshold", 0.5),
-            method=meta.get("method", "custom"),
-            params=meta.get("params", {}),
-            arrays=extras,
-            permanent=permanent,
-        )
+        try:
+            return cls._from_file(
+                path,
+                meta,
+                arrays["probabilities"],
+                arrays["decisions"],
+                threshold=threshold,
+                method=method,
+                params=params,
+                arrays=extras,
+                permanent=permanent,
+            )
+        except (TypeError, ValueError) as err:
+            if str(path) in str(err):
+                raise
+            raise ValueError(f"{path} is corrupt: {err}") from None
 
     @classmethod
     def _from_file(cls, path: str | os.PathLike, meta: dict[str, Any], *args: Any, **kwargs: Any) -> DeferralPolicy:
@@ -188,3 +214,34 @@ class DeferralPolicy:
     def always(cls, horizon: int, n_states: int) -> DeferralPolicy:
         """The expert alone: always defer."""
         return cls(np.ones((horizon, n_states)), method="always")
+
+
+def _json_ready(value: Any, where: str) -> Any:
+    """``value`` as the plain Python values JSON writes (numpy scalars and arrays converted).
+
+    Raises:
+        ValueError: naming the entry (``where``) that JSON cannot hold.
+    """
+    if value is None or (isinstance(value, (bool, str, int, float)) and not isinstance(value, np.generic)):
+        return value
+    if isinstance(value, np.generic | np.ndarray) and value.dtype.kind in "biuf":
+        return _json_ready(value.tolist(), where)  # tolist gives Python bools, ints and floats
+    if isinstance(value, dict):
+        for k in value:
+            if not isinstance(k, str):
+                raise ValueError(f"{where} keys must be strings, got {k!r}")
+        return {k: _json_ready(v, f"{where}[{k!r}]") for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    raise ValueError(
+        f"{where} must be JSON-ready (None, a bool, number or string, or lists and dicts of them), "
+        f"got {type(value).__name__}"
+    )
+
+
+def _numeric_array(value: Any, where: str) -> np.ndarray:
+    """``value`` as a float64 array; a string or object array is refused, naming ``where``."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"{where} must be a numeric array, got dtype {arr.dtype}")
+    return arr.astype(np.float64, copy=False)

@@ -178,3 +178,283 @@ def test_evaluate_refuses_a_zero_batch_size():
     u = gym.make("sltd/Synthetic-v0").unwrapped
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         evaluate("sltd/Synthetic-v0", u.target_policy, u.expert_policy, DeferralPolicy.never(15, 8), 4, batch_size=0)
+
+
+# --- items 2 (tiny priors), 3 (deferral indices, env ids) and 6 (policy files, params) ---------------
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import re  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+from agents import SLTD, AugmentedMDP, MadrasDefer, MozannarDefer, decompose_uncertainty  # noqa: E402
+from agents.sltd import ContinuousSLTD  # noqa: E402
+from agents.sltd._kernels import HAVE_NUMBA  # noqa: E402
+from sltd_envs.core.io import save_npz  # noqa: E402
+
+
+@pytest.mark.parametrize(
+    ("prior", "error", "message"),
+    [
+        (0.0, ValueError, "prior and reward_prior must be > 0"),
+        (-1e-300, ValueError, "prior and reward_prior must be > 0"),
+        (np.nan, ValueError, "prior must be finite, got nan"),
+        (np.inf, ValueError, "prior must be finite, got inf"),
+    ],
+)
+def test_sltd_refuses_priors_no_dirichlet_has(prior, error, message):
+    with pytest.raises(error, match=message):
+        SLTD(prior=prior)
+
+
+def test_sltd_fits_with_tiny_priors_finish_for_both_samplers():
+    # 0.1.0 looped forever at prior=1e-4 (numpy sampler) and at 1e-300 (numba): run in a child
+    # process so that a hang fails the test instead of stalling the suite.
+    code = (
+        "import gymnasium as gym, numpy as np, sltd_envs\n"
+        "from agents import SLTD, collect\n"
+        "from agents.sltd import _kernels\n"
+        "env = gym.make('sltd/Synthetic-v0'); u = env.unwrapped\n"
+        "data = collect(env, u.expert_policy, 100, seed=0)\n"
+        "for prior in (1e-4, 1e-300):\n"
+        "    for sampler in ['numpy'] + (['numba'] if _kernels.HAVE_NUMBA else []):\n"
+        "        g = SLTD(n_samples=10, n_bootstraps=2, prior=prior, sampler=sampler, seed=0)"
+        ".fit(data, u.target_policy, u.expert_policy)\n"
+        "        assert np.all(np.isfinite(g.probabilities))\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+RULE = DeferralPolicy(np.tile(np.linspace(0, 1, 8), (15, 1)), threshold=0.5)
+BAD_LOOKUPS = {
+    "float state": ((3.7, 0), "a discrete state must be an integer, got 3.7"),
+    "integral float state": (
+        (np.float64(2.0), 0),
+        re.escape("a discrete state must be an integer, got np.float64(2.0)"),
+    ),
+    "bool state": ((True, 0), "a discrete state must be an integer, got True"),
+    "float step": ((3, 0.5), "the step t must be an integer, got 0.5"),
+    "negative state": ((-1, 0), re.escape("state -1 is outside [0, 8)")),
+    "state too large": ((8, 0), re.escape("state 8 is outside [0, 8)")),
+    "negative step": ((0, -1), re.escape("step t=-1 is outside the policy horizon [0, 15)")),
+    "step too large": ((0, 15), re.escape("step t=15 is outside the policy horizon [0, 15)")),
+}
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_LOOKUPS.values(), ids=BAD_LOOKUPS.keys())
+@pytest.mark.parametrize("who", ["DeferralPolicy.defer", "TabularPolicy.action_probs"])
+def test_tabular_lookups_refuse_bad_indices(who, args, message):
+    lookup = (
+        RULE.defer
+        if who == "DeferralPolicy.defer"
+        else gym.make("sltd/Synthetic-v0").unwrapped.target_policy.action_probs
+    )
+    with pytest.raises(ValueError, match=message):
+        lookup(*args)
+
+
+BAD_BATCHES = {
+    "negative state": (([0, -1], [0, 0]), re.escape("state -1 is outside [0, 8)")),
+    "state too large": (([0, 9], [0, 0]), re.escape("state 9 is outside [0, 8)")),
+    "float states": (([0.0, 3.7], [0, 0]), "discrete states must be integers, got dtype float64"),
+    "negative step": (([0, 1], [-1, 0]), re.escape("step t=-1 is outside the policy horizon [0, 15)")),
+    "step too large": (([0, 1], [0, 15]), re.escape("step t=15 is outside the policy horizon [0, 15)")),
+    "float steps": (([0, 1], [0.5, 1.0]), "steps t must be integers, got dtype float64"),
+    "shapes": (([0, 1], [0, 1, 2]), re.escape("states of shape (2,) and steps of shape (3,) do not broadcast")),
+}
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_BATCHES.values(), ids=BAD_BATCHES.keys())
+def test_defer_batch_refuses_what_numpy_would_wrap_or_truncate(args, message):
+    with pytest.raises(ValueError, match=message):
+        RULE.defer_batch(*(np.asarray(a) for a in args))
+
+
+def test_defer_batch_agrees_with_defer_on_good_indices():
+    obs, t = np.arange(8).repeat(15), np.tile(np.arange(15), 8)
+    assert RULE.defer_batch(obs, t).tolist() == [RULE.defer(o, k) for o, k in zip(obs, t, strict=True)]
+
+
+@pytest.fixture(scope="module")
+def hiv_cases():
+    """Case I grid data, and the grid envs of both cases (same sizes: only the env ids tell them apart)."""
+    one = gym.make("sltd/HIV-CaseI-v0", observation="grid")
+    two = gym.make("sltd/HIV-CaseII-v0", observation="grid")
+    return collect(one, one.unwrapped.expert_policy, 4, seed=0), one.unwrapped, two.unwrapped
+
+
+FIT_AGENTS = {
+    "SLTD-numpy": lambda: SLTD(n_samples=4, n_bootstraps=1, sampler="numpy", seed=0),
+    "SLTD-numba": lambda: SLTD(n_samples=4, n_bootstraps=1, sampler="numba", seed=0),
+    "AugmentedMDP": lambda: AugmentedMDP(cost=0.1),
+    "MozannarDefer": lambda: MozannarDefer(cost=0.1),
+    "MadrasDefer": lambda: MadrasDefer(cost=0.1),
+}
+
+
+@pytest.mark.parametrize("call", ["fit", "fit_grid"])
+@pytest.mark.parametrize("name", list(FIT_AGENTS))
+def test_fits_refuse_policies_of_another_env(hiv_cases, name, call):
+    if name == "SLTD-numba" and not HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    data, _, two = hiv_cases
+    agent = FIT_AGENTS[name]()
+    message = (
+        "the dataset was collected on env 'sltd/HIV-CaseI-v0' but the target_policy belongs to 'sltd/HIV-CaseII-v0'"
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        getattr(agent, call)(data, two.target_policy, two.expert_policy)
+
+
+def test_fits_refuse_a_target_and_an_expert_of_two_envs(hiv_cases):
+    data, one, two = hiv_cases
+    message = "the target_policy belongs to env 'sltd/HIV-CaseI-v0' but the expert_policy to 'sltd/HIV-CaseII-v0'"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        SLTD(n_samples=4, n_bootstraps=1).fit(data, one.target_policy, two.expert_policy)
+
+
+def test_continuous_sltd_refuses_policies_of_another_env():
+    one, two = gym.make("sltd/HIV-CaseI-v0").unwrapped, gym.make("sltd/HIV-CaseII-v0").unwrapped
+    data = collect(gym.make("sltd/HIV-CaseI-v0"), one.expert_policy, 3, seed=0)
+    agent = ContinuousSLTD(discretizer=one.discretizer, n_samples=2, n_bootstraps=1)
+    with pytest.raises(ValueError, match="but the target_policy belongs to 'sltd/HIV-CaseII-v0'"):
+        agent.fit(data, two.target_policy.tabular, two.expert_policy.tabular)
+
+
+def test_policies_of_the_same_env_and_unknown_ids_still_fit(hiv_cases):
+    data, one, two = hiv_cases
+    SLTD(n_samples=2, n_bootstraps=1, seed=0).fit(data, one.target_policy, one.expert_policy)
+    # Tables carry no env id: nothing to compare (sizes are still checked).
+    SLTD(n_samples=2, n_bootstraps=1, seed=0).fit(data, two.target_policy.table, two.expert_policy.table)
+
+
+@pytest.fixture(scope="module")
+def synthetic_setup():
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    return env, collect(env, u.expert_policy, 30, seed=0), u.target_policy, u.expert_policy
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["hiv data", "hiv data, bare tables", "hiv env", "hiv env, bare data and tables", "rule of another shape"],
+)
+def test_decompose_uncertainty_refuses_another_envs_arguments_up_front(synthetic_setup, hiv_cases, case):
+    env, data, tar, exp = synthetic_setup
+    hiv_data, hiv, _ = hiv_cases
+    rule = DeferralPolicy.always(15, 8)
+    hiv_env = gym.make("sltd/HIV-CaseI-v0", observation="grid")
+    args, message = {
+        "hiv data": (
+            (env, hiv_data, tar, exp, rule),
+            "the dataset was collected on env 'sltd/HIV-CaseI-v0' but the target_policy belongs to 'sltd/Synthetic-v0'",
+        ),
+        "hiv data, bare tables": (
+            (env, hiv_data, tar.table, exp.table, rule),
+            "the dataset's horizon is 28 but the policies' is 15",
+        ),
+        "hiv env": (
+            (hiv_env, data, tar, exp, rule),
+            "the dataset was collected on env 'sltd/Synthetic-v0' but env is 'sltd/HIV-CaseI-v0'",
+        ),
+        "hiv env, bare data and tables": (
+            (hiv_env, dataclasses.replace(data, metadata={}), tar.table, exp.table, rule),
+            "env has 100 states but the policies have 8",
+        ),
+        "rule of another shape": (
+            (env, data, tar, exp, DeferralPolicy.always(28, 100)),
+            "deferral_policy.decisions has shape (28, 100) but the policies' (T, S) is (15, 8)",
+        ),
+    }[case]
+    with pytest.raises(ValueError, match=re.escape(message)):
+        decompose_uncertainty(*args, n_models=2, n_trajectories=2)
+
+
+GOOD_META = {"threshold": 0.5, "method": "m", "params": {}, "permanent": False}
+BAD_POLICY_FILES = {
+    "threshold null": ({"threshold": None}, {}, "threshold must be a finite number, got None"),
+    "threshold string": ({"threshold": "abc"}, {}, "threshold must be a finite number, got 'abc'"),
+    "threshold NaN": ({"threshold": float("nan")}, {}, "threshold must be a finite number, got nan"),
+    "threshold bool": ({"threshold": True}, {}, "threshold must be a finite number, got True"),
+    "params list": ({"params": [1, 2]}, {}, re.escape("params must be a JSON object, got [1, 2]")),
+    "params string": ({"params": "c=1"}, {}, "params must be a JSON object, got 'c=1'"),
+    "method number": ({"method": 3}, {}, "method must be a string, got 3"),
+    "string extra": ({}, {"extra_value_mean": np.array(["a", "b"])}, "extra_value_mean must be a numeric array"),
+    "string probabilities": ({}, {"probabilities": np.full((2, 3), "x")}, "probabilities must be a numeric array"),
+    "probabilities > 1": (
+        {},
+        {"probabilities": np.full((2, 3), 2.0)},
+        re.escape("probabilities must be finite and lie in [0, 1]"),
+    ),
+}
+
+
+@pytest.mark.parametrize(("meta", "arrays", "message"), BAD_POLICY_FILES.values(), ids=BAD_POLICY_FILES.keys())
+def test_policy_files_with_bad_metadata_values_name_the_file_and_the_key(tmp_path, meta, arrays, message):
+    path = tmp_path / "bad.npz"
+    base = {"probabilities": np.zeros((2, 3)), "decisions": np.zeros((2, 3), dtype=bool)}
+    save_npz(path, {**base, **arrays}, {**GOOD_META, **meta}, kind="sltd.DeferralPolicy", version=2)
+    with pytest.raises(ValueError, match=re.escape(str(path)) + " is corrupt: " + message):
+        DeferralPolicy.load(path)
+
+
+BAD_POLICIES = {
+    "NaN threshold": ({"threshold": np.nan}, ValueError, "threshold must be finite, got nan"),
+    "inf threshold": ({"threshold": np.inf}, ValueError, "threshold must be finite, got inf"),
+    "None threshold": ({"threshold": None}, TypeError, "threshold must be a real number, got NoneType"),
+    "string threshold": ({"threshold": "0.5"}, TypeError, "threshold must be a real number, got str"),
+    "params not JSON": ({"params": {"f": object()}}, ValueError, r"params\['f'\] must be JSON-ready"),
+    "params key": ({"params": {1: 0.5}}, ValueError, "params keys must be strings, got 1"),
+    "params list": ({"params": [("c", 1)]}, TypeError, "params must be a dict, got list"),
+    "string arrays": ({"arrays": {"v": np.array(["a"])}}, ValueError, r"arrays\['v'\] must be a numeric array"),
+    "method": ({"method": 3}, TypeError, "method must be a string, got int"),
+}
+
+
+@pytest.mark.parametrize(("kwargs", "error", "message"), BAD_POLICIES.values(), ids=BAD_POLICIES.keys())
+def test_deferral_policy_refuses_bad_construction_arguments(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        DeferralPolicy(np.zeros((2, 3)), **kwargs)
+
+
+#: Every agent, built from numpy scalars where it takes numbers.
+NUMPY_ARG_AGENTS = {
+    "SLTD": lambda: SLTD(
+        cost=np.float32(0.05),
+        threshold=np.float64(0.3),
+        n_samples=np.int64(4),
+        n_bootstraps=np.int32(2),
+        prior=np.float32(1.0),
+        reward_prior=np.float64(0.5),
+        sampler="numpy",
+        seed=np.int64(0),
+    ),
+    "SLTD-K1": lambda: SLTD(n_samples=np.int64(1), n_bootstraps=np.int64(1), seed=np.uint8(3)),
+    "AugmentedMDP": lambda: AugmentedMDP(cost=np.float32(0.1), prior=np.float32(1.0)),
+    "MozannarDefer": lambda: MozannarDefer(cost=np.float32(0.1), alpha=np.float64(0.5), l2=np.float32(1e-3)),
+    "MadrasDefer": lambda: MadrasDefer(cost=np.int64(0), l2=np.float32(1.0)),
+}
+
+
+@pytest.mark.parametrize("name", list(NUMPY_ARG_AGENTS))
+def test_every_agents_policy_saves_with_numpy_scalar_arguments(synthetic_setup, tmp_path, name):
+    _, data, tar, exp = synthetic_setup
+    g = NUMPY_ARG_AGENTS[name]().fit(data, tar, exp)
+    assert json.loads(json.dumps(g.params, allow_nan=False)) == g.params  # plain JSON, nothing numpy
+    assert DeferralPolicy.load(g.save(tmp_path / "g.npz")) == g
+
+
+def test_deferral_policy_stores_numpy_params_as_json(tmp_path):
+    params = {
+        "seed": np.int64(0),
+        "c": np.float32(0.5),
+        "grid": (np.int8(1), 2),
+        "edges": np.arange(3.0),
+        "ok": np.bool_(True),
+    }
+    g = DeferralPolicy(np.zeros((2, 3)), params=params)
+    assert g.params == {"seed": 0, "c": 0.5, "grid": [1, 2], "edges": [0.0, 1.0, 2.0], "ok": True}
+    assert type(g.params["seed"]) is int and type(g.params["ok"]) is bool
+    assert DeferralPolicy.load(g.save(tmp_path / "g.npz")) == g

@@ -302,26 +302,3 @@ def test_log_space_dirichlet_refuses_bad_pseudo_counts():
 
     with pytest.raises(ValueError, match="Dirichlet pseudo-counts must be finite and > 0, got -0.5"):
         log_space_dirichlet(np.random.default_rng(0), np.array([[1.0, -0.5]]))
-
-
-def test_fits_with_tiny_priors_finish_for_both_samplers():
-    # Before 0.1.1 the numpy sampler looped forever at prior=1e-4, the numba one at 1e-300.
-    import subprocess
-    import sys
-
-    code = (
-        "import gymnasium as gym, numpy as np, sltd_envs\n"
-        "from agents import SLTD, collect\n"
-        "from agents.sltd import _kernels\n"
-        "env = gym.make('sltd/Synthetic-v0'); u = env.unwrapped\n"
-        "data = collect(env, u.expert_policy, 100, seed=0)\n"
-        "samplers = ['numpy'] + (['numba'] if _kernels.HAVE_NUMBA else [])\n"
-        "for prior in (1e-4, 1e-300):\n"
-        "    for sampler in samplers:\n"
-        "        g = SLTD(n_samples=10, n_bootstraps=2, prior=prior, sampler=sampler, seed=0)"
-        ".fit(data, u.target_policy, u.expert_policy)\n"
-        "        assert np.all(np.isfinite(g.probabilities))\n"
-        "print('ok')\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
