@@ -234,6 +234,22 @@ if HAVE_NUMBA:
             buf[j] /= tot
         return state
 
+    @njit(inline="always", cache=True)
+    def _dirichlet_row(state, alpha, s, a, buf, ke, we, fe):
+        # One Dir(alpha[s, a]) row into buf, scaled: the row is buf / scale. Ordinary rows
+        # leave their raw gammas (scale = their sum, so the division is the one of every
+        # earlier version, bit for bit); tiny rows, and rows whose gammas all underflowed
+        # (about 1e-150 likely above LOG_SPACE_BELOW), come normalised from log space.
+        tot = 0.0
+        if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
+            for j in range(alpha.shape[2]):
+                state, g = _gamma(state, alpha[s, a, j], ke, we, fe)
+                buf[j] = g
+                tot += g
+        if tot > 0.0:
+            return state, tot
+        return _log_dirichlet_row(state, alpha, s, a, buf, ke, we, fe), 1.0
+
     @njit(cache=True)
     def stream_seeds(base, b, t, n):
         """Seeds of ``n`` independent streams for (bootstrap ``b``, step tag ``t``)."""
@@ -257,27 +273,22 @@ if HAVE_NUMBA:
             buf = np.empty(n_next)
             for s in range(n_s):
                 for a in range(n_a):
-                    tot = 0.0
-                    if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
-                        if n_grid == 1:  # one value vector: contract on the fly, no buffer
-                            acc1 = 0.0
-                            for j in range(n_next):
-                                st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
-                                tot += g
-                                acc1 += g * values[0, k, j]
-                            if tot > 0.0:
-                                out[0, k, s, a] = acc1 / tot
-                                continue
-                        else:
-                            for j in range(n_next):
-                                st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
-                                buf[j] = g
-                                tot += g
-                    if tot > 0.0:
-                        inv = 1.0 / tot
-                    else:  # a tiny row, or (about 1e-150 likely) every gamma underflowed
-                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                    if n_grid == 1 and _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
+                        # one value vector: contract on the fly, no buffer
+                        tot = 0.0
+                        acc1 = 0.0
+                        for j in range(n_next):
+                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
+                            tot += g
+                            acc1 += g * values[0, k, j]
+                        if tot > 0.0:
+                            out[0, k, s, a] = acc1 / tot
+                            continue
+                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)  # all underflowed
                         inv = 1.0
+                    else:
+                        st, tot = _dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                        inv = 1.0 / tot
                     for q in range(n_grid):
                         acc = 0.0
                         for j in range(n_next):
@@ -294,19 +305,9 @@ if HAVE_NUMBA:
             buf = np.empty(n_next)
             for s in range(n_s):
                 for a in range(n_a):
-                    tot = 0.0
-                    if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
-                        for j in range(n_next):
-                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
-                            out[k, s, a, j] = g
-                            tot += g
-                    if tot > 0.0:
-                        for j in range(n_next):
-                            out[k, s, a, j] /= tot
-                    else:  # a tiny row, or (about 1e-150 likely) every gamma underflowed
-                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
-                        for j in range(n_next):
-                            out[k, s, a, j] = buf[j]
+                    st, tot = _dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                    for j in range(n_next):
+                        out[k, s, a, j] = buf[j] / tot
 
     @njit(parallel=True, cache=True)
     def dirichlet_policy_rows(alpha, policies, seeds, out, ke, we, fe):
@@ -328,17 +329,8 @@ if HAVE_NUMBA:
                         out[k, p, s, j] = 0.0
             for s in range(n_s):
                 for a in range(n_a):
-                    tot = 0.0
-                    if _row_sum(alpha, s, a) >= LOG_SPACE_BELOW:
-                        for j in range(n_next):
-                            st, g = _gamma(st, alpha[s, a, j], ke, we, fe)
-                            buf[j] = g
-                            tot += g
-                    if tot > 0.0:
-                        inv = 1.0 / tot
-                    else:  # a tiny row, or (about 1e-150 likely) every gamma underflowed
-                        st = _log_dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
-                        inv = 1.0
+                    st, tot = _dirichlet_row(st, alpha, s, a, buf, ke, we, fe)
+                    inv = 1.0 / tot
                     for p in range(n_p):
                         w = policies[p, s, a] * inv
                         if w != 0.0:
