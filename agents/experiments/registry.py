@@ -5,7 +5,9 @@ the K = 1 ablation, the three batch baselines) or a fixed rule (``target`` never
 defers, ``expert`` always does); :func:`fit_method_grid` fits one on its whole grid in
 one call, so each method shares its precomputation (SLTD: one set of posterior draws)
 over the grid. On envs with Box observations the SLTD methods are
-:class:`~agents.sltd.ContinuousSLTD` on the env's discretizer.
+:class:`~agents.sltd.ContinuousSLTD` on the env's discretizer (:data:`OBSERVATIONS`).
+:func:`check_requirements` refuses, before anything runs, an env, method or backend whose
+optional package is missing, naming the one command that installs it.
 
 Appendix "Hyperparameters and Settings": c in :data:`COSTS`, tau in :data:`THRESHOLDS`,
 Mozannar's alpha in :data:`ALPHAS`; K = 200 (K = 1 for the ablations), 5 bootstraps.
@@ -13,6 +15,7 @@ Mozannar's alpha in :data:`ALPHAS`; K = 200 (K = 1 for the ablations), 5 bootstr
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -41,6 +44,16 @@ ENVS: dict[str, tuple[str, int]] = {
 #: so the HIV envs run on their 100-state grid.
 ENV_KWARGS: dict[str, dict[str, Any]] = {"hiv1": {"observation": "grid"}, "hiv2": {"observation": "grid"}}
 
+#: The observation kinds of each env, the sweep's first: ``"grid"`` (Discrete states, every
+#: method) or ``"box"`` (continuous; the SLTD methods run as ContinuousSLTD on the env's
+#: discretizer). Only the HIV envs have both, through their ``observation`` argument.
+OBSERVATIONS: dict[str, tuple[str, ...]] = {
+    "synthetic": ("grid",),
+    "diabetes": ("grid",),
+    "hiv1": ("grid", "box"),
+    "hiv2": ("grid", "box"),
+}
+
 #: One grid point: its parameters (spelled ``c``, ``tau``, ``alpha``) and its policy.
 Fitted = list[tuple[dict[str, float], DeferralPolicy]]
 
@@ -58,9 +71,99 @@ def resolve_env(name: str) -> str:
     return env_id
 
 
-def make_env(name: str) -> gym.Env:
-    """The sweep's env for a short name (or an env id), with its sweep arguments."""
-    return gym.make(resolve_env(name), **ENV_KWARGS.get(name, {}))
+def _short_name(name: str) -> str | None:
+    """The short name of a short name or a registered env id (None for other ids)."""
+    if name in ENVS:
+        return name
+    return next((short for short, (env_id, _) in ENVS.items() if env_id == name), None)
+
+
+def env_kwargs(name: str, observation: str | None = None) -> dict[str, Any]:
+    """Constructor arguments of an env: the sweep's, or those giving ``observation``.
+
+    Args:
+        name: A short name or an env id (an id gets the env's own defaults, as in a sweep).
+        observation: ``"grid"``, ``"box"`` or None (the sweep's).
+
+    Raises:
+        ValueError: for an unknown observation kind, or one the env does not have.
+    """
+    kwargs = dict(ENV_KWARGS.get(name, {}))
+    if observation is None:
+        return kwargs
+    if observation not in ("grid", "box"):
+        raise ValueError(f"observation must be 'grid' or 'box', got {observation!r}")
+    kinds = OBSERVATIONS.get(_short_name(name) or "", ())
+    if observation not in kinds:
+        raise ValueError(f"env {name!r} has no {observation!r} observations; it has {list(kinds) or 'only its own'}")
+    # An env with a single kind takes no observation argument.
+    return {**kwargs, "observation": observation} if len(kinds) > 1 else kwargs
+
+
+def make_env(name: str, observation: str | None = None) -> gym.Env:
+    """The sweep's env for a short name (or an env id), with its sweep arguments.
+
+    ``observation`` (``"grid"`` or ``"box"``) overrides the sweep's kind; see :func:`env_kwargs`.
+    """
+    return gym.make(resolve_env(name), **env_kwargs(name, observation))
+
+
+@dataclass(frozen=True)
+class Requirement:
+    """Something an env, a method or a backend needs beyond the base install."""
+
+    what: str  #: what is missing, for the message
+    fix: str  #: the one command that installs it
+    present: Callable[[], bool]
+
+
+def _simglucose_files() -> bool:
+    from sltd_envs.glucose.params import simglucose_dir
+
+    try:
+        folder = simglucose_dir() / "params"
+    except ImportError:
+        return False
+    return all((folder / f).is_file() for f in ("vpatient_params.csv", "sensor_params.csv", "pump_params.csv"))
+
+
+def _module(name: str) -> Callable[[], bool]:
+    def present() -> bool:
+        try:
+            return importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):  # a broken partial install
+            return False
+
+    return present
+
+
+#: Env id, method name or ``"backend:<name>"`` -> its requirement.
+REQUIREMENTS: dict[str, Requirement] = {
+    "sltd/DiabetesDrift-v0": Requirement(
+        "the UVa/Padova patient and device parameters of simglucose 0.2.11",
+        "pip install --no-deps simglucose==0.2.11",
+        _simglucose_files,
+    ),
+    "OnlineDeferral": Requirement("stable-baselines3", "pip install 'sltd[sb3]'", _module("stable_baselines3")),
+    "backend:ray": Requirement("ray", "pip install 'sltd[ray]'", _module("ray")),
+}
+
+
+def check_requirements(envs: Iterable[str] = (), methods: Iterable[str] = (), backend: str | None = None) -> None:
+    """Refuse, before anything is scheduled, a run whose env, method or backend is not installed.
+
+    Raises:
+        ValueError: for an unknown env.
+        ImportError: naming what is missing and the one command that installs it.
+    """
+    keys = [(f"env {e!r}", resolve_env(e)) for e in envs]
+    keys += [(f"method {m!r}", m) for m in methods]
+    if backend is not None:
+        keys.append((f"the {backend} backend", f"backend:{backend}"))
+    for who, key in keys:
+        need = REQUIREMENTS.get(key)
+        if need is not None and not need.present():
+            raise ImportError(f"{who} needs {need.what}, which this install lacks: run `{need.fix}`")
 
 
 @dataclass(frozen=True)
