@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.experiments import plots
 from agents.experiments.backends import run_sweep
-from agents.experiments.registry import ENVS, METHODS, available_envs, make_env
+from agents.experiments.registry import ENVS, METHODS, available_envs, check_requirements, make_env
 from agents.experiments.report import format_table, summarize
 from agents.experiments.study import deferral_maps
 from agents.experiments.tasks import TaskConfig, make_tasks
@@ -31,6 +32,7 @@ def reproduce(
     envs: list[str],
     *,
     out: str | os.PathLike = "sltd-results",
+    echo: Callable[[str], None] | None = None,
     profile: str = "fast",
     seeds: int | None = None,
     methods: list[str] | None = None,
@@ -43,12 +45,27 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run the study for ``envs`` and write ``results.jsonl``, ``table.md`` and figures to ``out``.
 
+    Every env's requirements are checked before the first task runs.
+
+    Args:
+        echo: Called with each table as soon as the sweep is done, then with a line for
+            each figure before it is drawn and after it is written (None: silent).
+
     Returns:
         ``{"summary": ..., "tables": {env: str}, "figures": [paths]}``.
+
+    Raises:
+        ValueError: for an unknown profile or env.
+        ImportError: for an env whose optional package is missing, with the command that installs it.
     """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
     envs = available_envs() if envs == ["all"] else envs
+    for env in envs:
+        if env not in ENVS or env not in available_envs():  # the figures need a short name's settings
+            raise ValueError(f"unknown or unavailable env {env!r}; choose from {available_envs() + ['all']}")
+    check_requirements(envs, backend=backend)
+    say = echo or (lambda _: None)
     cfg = config or STUDY
     out = Path(out)
     tasks = make_tasks(envs, range(seeds or PROFILES[profile]), methods or list(METHODS), cfg)
@@ -56,31 +73,44 @@ def reproduce(
     summary = summarize(rows)
     tables = {env: format_table(summary.get(env, {}), env) for env in envs}
     (out / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")
+    for table in tables.values():
+        say(f"{table}\n")
+    say(f"wrote {out / 'table.md'}")
     paths: list[Path] = []
     if figures:
         for env in envs:
-            paths += _figures(env, rows, summary, out / "figures", cfg)
+            say(f"drawing figures for {env} in {out / 'figures'} (each refits on the batch data)")
+            paths += _figures(env, rows, summary, out / "figures", cfg, say)
     return {"summary": summary, "tables": tables, "figures": paths, "rows": rows}
 
 
-def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, cfg: TaskConfig) -> list[Path]:
+def _figures(
+    env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, cfg: TaskConfig, say: Callable[[str], None]
+) -> list[Path]:
+    def wrote(path: Path) -> Path:
+        say(f"  wrote {path}")
+        return path
+
     e = make_env(env)
     u = e.unwrapped
     tar, exp = u.target_policy, u.expert_policy
-    paths = [plots.plot_tradeoff(rows, env, folder / f"{env}_tradeoff.png")]
+    paths = [wrote(plots.plot_tradeoff(rows, env, folder / f"{env}_tradeoff.png"))]
+    say("  deferral maps: fitting every SLTD variant at c = 0")
     data = collect(e, exp, n_episodes=cfg.n_episodes or ENVS[env][1], seed=0)
     maps = deferral_maps(data, tar, exp, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
-    paths.append(plots.plot_deferral_maps(maps, folder / f"{env}_deferral_maps.png", title=f"{env}, c = 0"))
+    paths.append(wrote(plots.plot_deferral_maps(maps, folder / f"{env}_deferral_maps.png", title=f"{env}, c = 0")))
     best = summary[env].get("SLTD")
     if best is None:
         return paths
     p = best.params
+    say(f"  trajectories: SLTD at its best point (c = {p['c']:g}, tau = {p['tau']:g}), target and expert, 300 episodes")
     agent = SLTD(cost=p["c"], threshold=p["tau"], n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
     g = agent.fit(data, tar, exp)
     T, S = g.probabilities.shape
     rules = {"target": DeferralPolicy.never(T, S), "expert": DeferralPolicy.always(T, S), "SLTD": g}
     runs = {name: rollouts(e, tar, exp, rule, n_episodes=300, seed=1) for name, rule in rules.items()}
-    paths.append(plots.plot_trajectories(runs, folder / f"{env}_trajectories.png", title=env))
+    paths.append(wrote(plots.plot_trajectories(runs, folder / f"{env}_trajectories.png", title=env)))
+    say("  uncertainty: decomposing SLTD's first deferrals on all the data and on 1/20 of it")
     # As the paper's Table "interpret_decomp": the batch data of the sweep, and a low-data
     # regime in which modeling (epistemic) uncertainty is visible.
     decomps = {}
@@ -93,5 +123,5 @@ def _figures(env: str, rows: list[dict[str, Any]], summary: dict, folder: Path, 
         except ValueError:  # that fit never defers: nothing to decompose
             continue
     if decomps:
-        paths.append(plots.plot_uncertainty(decomps, folder / f"{env}_uncertainty.png"))
+        paths.append(wrote(plots.plot_uncertainty(decomps, folder / f"{env}_uncertainty.png")))
     return paths
