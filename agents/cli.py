@@ -5,9 +5,16 @@ Examples::
     sltd collect --env synthetic --episodes 1000 --seed 0 --out data.npz
     sltd fit --data data.npz --env synthetic --method SLTD --cost 0.2 --threshold 0.4 --out g.npz
     sltd evaluate --env synthetic --policy g.npz --episodes 1000
+    sltd collect --env hiv1 --observation box --episodes 100 --out hiv.npz   # ContinuousSLTD data
+    sltd fit --data hiv.npz --env hiv1 --method SLTD --cost 0.1 --out hiv_g.npz
+    sltd fit --data data.npz --env synthetic --method OnlineDeferral --timesteps 20000 --out online.npz
     sltd sweep --env synthetic --seeds 5 --backend process --results results.jsonl
     sltd report --results results.jsonl --figures figures/
     sltd reproduce --env synthetic
+
+Errors past the argument checks (a missing or corrupt file, a bad value, a missing optional
+package) print one line, ``sltd: error: ...``, and exit with status 1; ``--debug`` shows the
+traceback instead.
 """
 
 from __future__ import annotations
@@ -16,17 +23,60 @@ import argparse
 import dataclasses
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-import gymnasium as gym
+from gymnasium import spaces
+
+#: The method ``fit`` adds to the registry's: online training with stable-baselines3.
+ONLINE = "OnlineDeferral"
+
+
+class CommandError(SystemExit):
+    """A failed command: its one-line message is printed, the exit status is ``code``.
+
+    A :class:`SystemExit` so that the console script exits without a traceback; ``str()``
+    is the message, so callers (and tests) can read what went wrong.
+    """
+
+    def __init__(self, message: str, code: int = 1) -> None:
+        super().__init__(code)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _one_line(err: BaseException) -> str:
+    """The message of an error on one line (library messages may wrap an install command)."""
+    if isinstance(err, OSError) and err.strerror and err.filename:
+        text = f"{err.strerror}: {err.filename}"
+    else:
+        text = str(err) or type(err).__name__
+    text = " ".join(text.split())
+    # The library's typed errors name the problem; anything else is a bug worth a traceback.
+    if not isinstance(err, (ValueError, TypeError, OSError, ImportError)):
+        text = f"{type(err).__name__}: {text} (rerun with --debug for the traceback)"
+    return text
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows each option's default; options without one (None, flags) say theirs in words."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or isinstance(action.default, bool):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _env_arg(name: str) -> str:
     from agents.experiments.registry import resolve_env
 
     try:
-        return resolve_env(name)
+        resolve_env(name)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from err
+    return name  # kept as given: a short name gets the sweep's env arguments
 
 
 def _positive(kind: type):
@@ -42,45 +92,118 @@ def _positive(kind: type):
     return parse
 
 
-def _policies(env_id: str):
-    u = gym.make(env_id).unwrapped
-    return u.target_policy, u.expert_policy
+def _kind(space: spaces.Space) -> str:
+    return "box" if isinstance(space, spaces.Box) else "grid"
+
+
+def _on_cells(policy: Any, discretizer: Any) -> Any:
+    """A rule over grid cells as a :class:`DiscretizedDeferralPolicy`, which reads Box observations."""
+    from agents.sltd import DiscretizedDeferralPolicy
+
+    if isinstance(policy, DiscretizedDeferralPolicy):
+        return policy
+    return DiscretizedDeferralPolicy(
+        discretizer,
+        policy.probabilities,
+        policy.decisions,
+        threshold=policy.threshold,
+        method=policy.method,
+        params=policy.params,
+        arrays=policy.arrays,
+        permanent=policy.permanent,
+    )
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     from agents import collect
+    from agents.experiments.registry import check_requirements, make_env
 
-    env = gym.make(args.env)
+    check_requirements([args.env])
+    env = make_env(args.env, args.observation)
     policy = getattr(env.unwrapped, f"{args.policy}_policy")
     data = collect(env, policy, n_episodes=args.episodes, seed=args.seed)
     path = data.save(args.out)
-    print(f"wrote {data} to {path}")
+    print(f"wrote {data} ({_kind(env.observation_space)} observations) to {path}")
     return 0
+
+
+def _fit_agent(args: argparse.Namespace, env: Any, box: bool) -> Any:
+    """The agent of ``--method``: a registered method (ContinuousSLTD on Box data) or the online one."""
+    from agents.experiments.registry import FixedRule, make_agent
+    from agents.sltd import ContinuousSLTD
+
+    if args.method == ONLINE:
+        from agents import OnlineDeferral
+
+        if box:
+            raise ValueError(f"{ONLINE} trains on grid observations: collect the data with --observation grid")
+        return OnlineDeferral(env, cost=args.cost, algo=args.algo, total_timesteps=args.timesteps, seed=args.seed)
+    discretizer = env.unwrapped.discretizer if box else None
+    agent = make_agent(
+        args.method, n_samples=args.samples, n_bootstraps=args.bootstraps, seed=args.seed, discretizer=discretizer
+    )
+    if box and not isinstance(agent, (ContinuousSLTD, FixedRule)):
+        raise ValueError(
+            f"{args.method} needs grid observations, and these data are Box: collect them with "
+            "--observation grid (on Box data the SLTD methods run as ContinuousSLTD)"
+        )
+    return agent
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from agents import EpisodeDataset
-    from agents.experiments.registry import fit_method_grid, make_agent
+    from agents.experiments.registry import check_requirements, fit_method_grid, make_env, resolve_env
 
+    check_requirements([args.env], [args.method])
     data = EpisodeDataset.load(args.data)
-    tar, exp = _policies(args.env)
-    try:
-        agent = make_agent(args.method, n_samples=args.samples, n_bootstraps=args.bootstraps, seed=args.seed)
-    except ValueError as err:
-        raise SystemExit(f"sltd fit: {err}") from err
+    kind = _kind(data.observation_space)
+    if args.observation not in (None, kind):
+        raise ValueError(f"{args.data} holds {kind} observations, not {args.observation}")
+    collected_on = data.metadata.get("env_id")
+    if collected_on is not None and collected_on != resolve_env(args.env):
+        raise ValueError(f"{args.data} was collected on {collected_on}, not on {resolve_env(args.env)}")
+    env = make_env(args.env, kind)
+    u = env.unwrapped
+    box = kind == "box"
+    # ContinuousSLTD plans over the grid's cells: the env's policies as tables over them.
+    tar, exp = (u.target_policy.tabular, u.expert_policy.tabular) if box else (u.target_policy, u.expert_policy)
+    agent = _fit_agent(args, env, box)
     grid = {"costs": [args.cost], "thresholds": [args.threshold], "alphas": [args.alpha]}
     [(params, policy)] = fit_method_grid(agent, data, tar, exp, **grid)
+    if box:  # a fixed rule over the cells, too, must read Box observations
+        policy = _on_cells(policy, u.discretizer)
     path = policy.save(args.out)
     print(f"wrote {policy} ({params}) to {path}")
     return 0
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from agents import DeferralPolicy, evaluate, exact_value
+def _load_policy(path: str) -> Any:
+    """A saved policy, as the class that wrote it: over cells (with a grid) or over states."""
+    from agents import DeferralPolicy
+    from agents.deferral import POLICY_KIND, READABLE_POLICY_VERSIONS
+    from agents.sltd import DiscretizedDeferralPolicy
+    from sltd_envs.core.io import load_npz
 
-    tar, exp = _policies(args.env)
-    policy = DeferralPolicy.load(args.policy)
-    env = gym.make(args.env)
+    _, meta = load_npz(path, kind=POLICY_KIND, versions=READABLE_POLICY_VERSIONS)
+    return (DiscretizedDeferralPolicy if "discretizer" in meta else DeferralPolicy).load(path)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from agents import evaluate, exact_value
+    from agents.experiments.registry import check_requirements, make_env
+    from agents.sltd import DiscretizedDeferralPolicy
+
+    check_requirements([args.env])
+    policy = _load_policy(args.policy)
+    # By default a policy fitted on Box data is evaluated on Box observations, others on the sweep's.
+    observation = args.observation or ("box" if isinstance(policy, DiscretizedDeferralPolicy) else None)
+    env = make_env(args.env, observation)
+    u = env.unwrapped
+    tar, exp = u.target_policy, u.expert_policy
+    if isinstance(env.observation_space, spaces.Box):
+        if not hasattr(u, "discretizer"):
+            raise ValueError(f"{args.env} has Box observations and no discretizer for a policy over states")
+        policy = _on_cells(policy, u.discretizer)
     res = evaluate(env, tar, exp, policy, n_episodes=args.episodes, seed=args.seed)
     print(
         f"Monte-Carlo ({args.episodes} episodes): value {res.value_mean:.3f} ± {res.value_se2:.3f} (2 s.e.), "
@@ -107,13 +230,15 @@ def _sweep_config(args: argparse.Namespace):
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from agents.experiments.backends import run_sweep
-    from agents.experiments.registry import METHODS, available_envs
+    from agents.experiments.registry import METHODS, available_envs, check_requirements
     from agents.experiments.report import format_table, summarize
     from agents.experiments.reproduce import PROFILES
     from agents.experiments.tasks import make_tasks
 
     envs = available_envs() if args.env == ["all"] else args.env
     seeds = range(args.seeds or PROFILES[args.profile])
+    # Every env, method and the backend is checked before the first task is scheduled.
+    check_requirements(envs, args.methods or (), args.backend)
     try:
         tasks = make_tasks(envs, seeds, args.methods or list(METHODS), _sweep_config(args))
     except ValueError as err:
@@ -132,18 +257,21 @@ def cmd_report(args: argparse.Namespace) -> int:
     from agents.experiments.report import format_table, summarize
     from agents.experiments.results import load_results
 
-    try:
-        rows = load_results(args.results)
-    except ValueError as err:
-        raise SystemExit(f"sltd report: {err}") from err
+    if not Path(args.results).exists():
+        raise FileNotFoundError(f"no complete results in {args.results}: no such file")
+    rows = load_results(args.results)
     if not rows:
-        raise SystemExit(f"sltd report: no complete results in {args.results}")
+        raise ValueError(f"no complete results in {args.results}")
     summary = summarize(rows)
     for env in sorted(summary):
         print(format_table(summary[env], env))
         if args.figures:
             print(f"wrote {plots.plot_tradeoff(rows, env, f'{args.figures}/{env}_tradeoff.png')}")
     return 0
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)  # seen at once, also when stdout is a file or a pipe
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -153,7 +281,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         res = reproduce(
             [args.env],
             out=args.out,
-            profile="full" if args.full else "fast",
+            echo=_say,  # the tables as soon as the sweep is done, then what the figures do
+            profile="full" if args.full else args.profile,
             seeds=args.seeds,
             backend=args.backend,
             workers=args.workers,
@@ -164,96 +293,147 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         )
     except ValueError as err:
         raise SystemExit(f"sltd reproduce: {err}") from err
-    for table in res["tables"].values():
-        print(table)
-        print()
-    for p in res["figures"]:
-        print(f"wrote {p}")
+    if res["figures"]:
+        print(f"done: {len(res['figures'])} figures in {Path(args.out) / 'figures'}")
     return 0
 
 
 def _add_sweep_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seeds", type=_positive(int), help="number of seeds (0..n-1)")
-    p.add_argument("--backend", choices=["local", "process", "ray"], default="local")
+    # One default profile for sweep and reproduce: the fast one (the README's main command).
+    p.add_argument("--profile", choices=["fast", "full"], default="fast", help="fast: 2 seeds; full: the paper's 5")
+    p.add_argument("--seeds", type=_positive(int), help="number of seeds 0..n-1 (default: the profile's)")
+    p.add_argument("--backend", choices=["local", "process", "ray"], default="local", help="where tasks run")
     p.add_argument("--workers", type=_positive(int), help="process-pool size or CPUs of a local Ray cluster")
     p.add_argument("--address", help="Ray cluster address ('auto' joins a running cluster)")
     p.add_argument("--episodes", type=_positive(int), help="batch episodes (default: per env)")
-    p.add_argument("--samples", type=_positive(int), help="K posterior samples (default 200)")
-    p.add_argument("--bootstraps", type=_positive(int), help="bootstraps (default 5)")
-    p.add_argument("--eval-episodes", type=_positive(int), help="Monte-Carlo episodes for the best point (1000)")
-    p.add_argument("--screen-episodes", type=_positive(int), help="MC episodes per grid point without exact values")
+    p.add_argument("--samples", type=_positive(int), help="K posterior samples (default: 200)")
+    p.add_argument("--bootstraps", type=_positive(int), help="bootstraps (default: 5)")
+    p.add_argument(
+        "--eval-episodes", type=_positive(int), help="Monte-Carlo episodes for the best point (default: 1000)"
+    )
+    p.add_argument(
+        "--screen-episodes", type=_positive(int), help="MC episodes per grid point without exact values (default: 100)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _observation_option(p: argparse.ArgumentParser, default_text: str) -> None:
+    p.add_argument("--observation", choices=["grid", "box"], help=f"grid states or Box observations ({default_text})")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``sltd`` command."""
-    parser = argparse.ArgumentParser(
-        prog="sltd", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(prog="sltd", description=__doc__, formatter_class=_HelpFormatter)
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
+    # --debug after the subcommand, too; SUPPRESS keeps a subcommand from resetting the top-level one.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback of an error"
+    )
 
-    p = sub.add_parser("collect", help="collect batch data with an env's expert or target policy")
-    p.add_argument("--env", type=_env_arg, required=True, help="short name (synthetic, diabetes, ...) or env id")
-    p.add_argument("--policy", choices=["expert", "target"], default="expert")
-    p.add_argument("--episodes", type=_positive(int), default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    def add(name: str, help_text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name, help=help_text, description=help_text, parents=[common], formatter_class=_HelpFormatter
+        )
+
+    p = add("collect", "collect batch data with an env's expert or target policy")
+    p.add_argument("--env", type=_env_arg, required=True, help="short name (synthetic, diabetes, hiv1, hiv2) or env id")
+    _observation_option(p, "default: the sweep's, grid for hiv1 and hiv2")
+    p.add_argument("--policy", choices=["expert", "target"], default="expert", help="the behaviour policy")
+    p.add_argument("--episodes", type=_positive(int), default=1000, help="episodes to collect")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.add_argument("--out", required=True, help="output .npz (JSON metadata inside)")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("fit", help="fit one method at one parameter setting and save the DeferralPolicy")
+    p = add("fit", "fit one method at one parameter setting and save the DeferralPolicy")
     p.add_argument("--data", required=True, help="an EpisodeDataset .npz")
     p.add_argument("--env", type=_env_arg, required=True, help="env whose target and expert policies to use")
-    p.add_argument("--method", default="SLTD", help="SLTD, SLTD-stationary, SLTD-one_step, SLTD (K=1), ...")
-    p.add_argument("--cost", type=float, default=0.0)
-    p.add_argument("--threshold", type=float, default=0.5)
+    _observation_option(p, "default: the data's; on box data SLTD runs as ContinuousSLTD")
+    p.add_argument(
+        "--method",
+        default="SLTD",
+        help="SLTD, SLTD-stationary, SLTD-one_step, their (K=1) ablations such as 'SLTD (K=1)', "
+        f"Augmented-MDP, Mozannar, Madras, target, expert, or {ONLINE} (needs stable-baselines3)",
+    )
+    p.add_argument("--cost", type=float, default=0.0, help="deferral cost c")
+    p.add_argument("--threshold", type=float, default=0.5, help="SLTD's tau")
     p.add_argument("--alpha", type=float, default=1.0, help="Mozannar's alpha")
-    p.add_argument("--samples", type=_positive(int), default=200)
-    p.add_argument("--bootstraps", type=_positive(int), default=5)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True)
+    p.add_argument("--samples", type=_positive(int), default=200, help="SLTD's K posterior samples")
+    p.add_argument("--bootstraps", type=_positive(int), default=5, help="SLTD's bootstraps")
+    p.add_argument("--timesteps", type=_positive(int), default=20_000, help=f"{ONLINE}: environment steps")
+    p.add_argument("--algo", choices=["DQN", "PPO"], default="DQN", help=f"{ONLINE}: stable-baselines3 algorithm")
+    p.add_argument("--seed", type=int, default=0, help="seed of the method")
+    p.add_argument("--out", required=True, help="output .npz of the DeferralPolicy")
     p.set_defaults(func=cmd_fit)
 
-    p = sub.add_parser("evaluate", help="evaluate a saved DeferralPolicy (Monte-Carlo, and exact when possible)")
-    p.add_argument("--env", type=_env_arg, required=True)
+    p = add("evaluate", "evaluate a saved DeferralPolicy (Monte-Carlo, and exact when possible)")
+    p.add_argument("--env", type=_env_arg, required=True, help="short name or env id")
+    _observation_option(p, "default: box for a policy fitted on box data, else the sweep's")
     p.add_argument("--policy", required=True, help="a DeferralPolicy .npz")
-    p.add_argument("--episodes", type=_positive(int), default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=_positive(int), default=1000, help="Monte-Carlo episodes")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("sweep", help="sweep the paper's grids: one task per (env, seed, method), resumable")
+    p = add("sweep", "sweep the paper's grids: one task per (env, seed, method), resumable")
     p.add_argument("--env", nargs="+", default=["synthetic"], help="short names, or 'all'")
-    p.add_argument("--methods", nargs="+", help="default: every available method")
+    p.add_argument("--methods", nargs="+", help="default: every registered method")
     p.add_argument("--results", default="results.jsonl", help="append-only JSON-lines results file")
-    p.add_argument("--profile", choices=["fast", "full"], default="full")
     _add_sweep_options(p)
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("report", help="tables (and trade-off figures) from a results file")
-    p.add_argument("--results", default="results.jsonl")
-    p.add_argument("--figures", help="folder for PNG figures")
+    p = add("report", "tables (and trade-off figures) from a results file")
+    p.add_argument("--results", default="results.jsonl", help="a results file of sltd sweep or reproduce")
+    p.add_argument("--figures", help="folder for PNG figures (default: none)")
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("reproduce", help="run the study and print the paper's tables, write figures")
+    p = add("reproduce", "run the study and print the paper's tables, write figures")
     p.add_argument("--env", default="synthetic", help="synthetic, diabetes, hiv1, hiv2 or all")
     p.add_argument("--out", default="sltd-results", help="folder for results.jsonl, table.md, figures/")
-    p.add_argument("--full", action="store_true", help="the paper's protocol (5 seeds) instead of the fast default")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--full", action="store_true", help="the paper's protocol: the same as --profile full")
+    p.add_argument("--no-figures", action="store_true", help="tables only")
     _add_sweep_options(p)
     p.set_defaults(func=cmd_reproduce)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``sltd`` console script."""
-    args = build_parser().parse_args(argv)
-    if args.command == "reproduce" and args.env != "all":
-        from agents.experiments.registry import ENVS, available_envs
+def _command_message(err: SystemExit, command: str) -> str:
+    """The message of a command's ``SystemExit("sltd <command>: ...")``, without that prefix."""
+    text = " ".join(str(err.code).split())
+    prefix = f"sltd {command}: "
+    return text[len(prefix) :] if text.startswith(prefix) else text
 
-        if args.env not in ENVS or args.env not in available_envs():
-            raise SystemExit(
-                f"sltd reproduce: unknown or unavailable env {args.env!r}; choose from {available_envs() + ['all']}"
-            )
-    return int(args.func(args) or 0)
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sltd`` console script.
+
+    Raises:
+        SystemExit: status 2 for bad arguments (argparse), 1 (:class:`CommandError`) for
+            every later error, printed as one line ``sltd: error: ...`` on stderr.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CommandError:
+        raise
+    except SystemExit as err:  # a command's own "sltd <command>: ..." exit
+        if not isinstance(err.code, str):
+            raise
+        if args.debug and err.__cause__ is not None:
+            raise err.__cause__ from None
+        message = _command_message(err, args.command)
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        message, code = "interrupted", 130
+        print(f"sltd: {message}", file=sys.stderr)
+        raise CommandError(message, code) from None
+    except Exception as err:  # past argparse: one line, no traceback (unless --debug)
+        if args.debug:
+            raise
+        message = _one_line(err)
+    print(f"sltd: error: {message}", file=sys.stderr)
+    raise CommandError(message) from None
 
 
 if __name__ == "__main__":
