@@ -178,3 +178,70 @@ def test_evaluate_refuses_a_zero_batch_size():
     u = gym.make("sltd/Synthetic-v0").unwrapped
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         evaluate("sltd/Synthetic-v0", u.target_policy, u.expert_policy, DeferralPolicy.never(15, 8), 4, batch_size=0)
+
+
+# --- issue 14, items 9 and 10: the study's registry (env arguments, requirements) -------
+@pytest.mark.parametrize(
+    ("name", "observation", "error", "message"),
+    [
+        ("synthetic", "box", ValueError, r"env 'synthetic' has no 'box' observations; it has \['grid'\]"),
+        ("diabetes", "box", ValueError, r"env 'diabetes' has no 'box' observations; it has \['grid'\]"),
+        ("sltd/Synthetic-v0", "box", ValueError, r"env 'sltd/Synthetic-v0' has no 'box' observations"),
+        ("hiv1", "pixels", ValueError, "observation must be 'grid' or 'box', got 'pixels'"),
+        ("hiv1", 1, ValueError, "observation must be 'grid' or 'box', got 1"),
+        ("mars", "grid", ValueError, "unknown or unavailable env 'mars'"),
+    ],
+)
+def test_make_env_refuses_observations_an_env_lacks(name, observation, error, message):
+    from agents.experiments.registry import make_env
+
+    with pytest.raises(error, match=message):
+        make_env(name, observation)
+
+
+def _hide_module(monkeypatch, module):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == module else real(name, *a))
+
+
+@pytest.mark.parametrize(
+    ("hidden", "kwargs", "error", "message"),
+    [
+        (None, {"envs": ["mars"]}, ValueError, "unknown or unavailable env 'mars'"),
+        (
+            "simglucose",
+            {"envs": ["synthetic", "diabetes"]},
+            ImportError,
+            r"env 'diabetes' needs .* simglucose 0\.2\.11, which this install lacks: "
+            r"run `pip install --no-deps simglucose==0\.2\.11`",
+        ),
+        (
+            "simglucose",
+            {"envs": ["sltd/DiabetesDrift-v0"]},
+            ImportError,
+            r"env 'sltd/DiabetesDrift-v0' needs .*`pip install --no-deps simglucose==0\.2\.11`",
+        ),
+        (
+            "stable_baselines3",
+            {"methods": ["OnlineDeferral"]},
+            ImportError,
+            r"method 'OnlineDeferral' needs stable-baselines3, which this install lacks: "
+            r"run `pip install 'sltd\[sb3\]'`",
+        ),
+        (
+            "ray",
+            {"backend": "ray"},
+            ImportError,
+            r"the ray backend needs ray, which this install lacks: run `pip install 'sltd\[ray\]'`",
+        ),
+    ],
+)
+def test_check_requirements_names_the_one_command_that_fixes_it(hidden, kwargs, error, message, monkeypatch):
+    from agents.experiments.registry import check_requirements
+
+    if hidden:
+        _hide_module(monkeypatch, hidden)
+    with pytest.raises(error, match=message):
+        check_requirements(**kwargs)
