@@ -32,6 +32,8 @@ def reproduce(
     envs: list[str],
     *,
     out: str | os.PathLike = "sltd-results",
+    # Called with each table as soon as the sweep is done, then with a line per figure
+    # before it is drawn and after it is written (None: silent).
     echo: Callable[[str], None] | None = None,
     profile: str = "fast",
     seeds: int | None = None,
@@ -45,18 +47,13 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run the study for ``envs`` and write ``results.jsonl``, ``table.md`` and figures to ``out``.
 
-    Every env's requirements are checked before the first task runs.
-
-    Args:
-        echo: Called with each table as soon as the sweep is done, then with a line for
-            each figure before it is drawn and after it is written (None: silent).
-
     Returns:
         ``{"summary": ..., "tables": {env: str}, "figures": [paths]}``.
 
     Raises:
         ValueError: for an unknown profile or env.
-        ImportError: for an env whose optional package is missing, with the command that installs it.
+        ImportError: before the first task runs, for an env whose optional package is
+            missing, with the command that installs it.
     """
     if profile not in PROFILES:
         raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
