@@ -33,18 +33,20 @@ ONLINE = "OnlineDeferral"
 
 
 class CommandError(SystemExit):
-    """A failed command: its one-line message is printed, the exit status is ``code``.
+    """A failed command: ``sltd: error: <message>`` is printed, the exit status is ``code``.
 
-    A :class:`SystemExit` so that the console script exits without a traceback; ``str()``
-    is the message, so callers (and tests) can read what went wrong.
+    A :class:`SystemExit` so that the console script exits without a traceback. ``str()``
+    is ``"sltd <command>: <message>"``, the text of 0.1.0's ``SystemExit`` messages, so
+    callers (and tests) read what went wrong, and where.
     """
 
-    def __init__(self, message: str, code: int = 1) -> None:
+    def __init__(self, message: str, code: int = 1, command: str | None = None) -> None:
         super().__init__(code)
         self.message = message
+        self.command = command
 
     def __str__(self) -> str:
-        return self.message
+        return f"sltd {self.command}: {self.message}" if self.command else self.message
 
 
 def _one_line(err: BaseException) -> str:
@@ -425,15 +427,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         if args.debug:
             raise
-        message, code = "interrupted", 130
-        print(f"sltd: {message}", file=sys.stderr)
-        raise CommandError(message, code) from None
+        print("sltd: interrupted", file=sys.stderr)
+        raise CommandError("interrupted", 130, args.command) from None
     except Exception as err:  # past argparse: one line, no traceback (unless --debug)
         if args.debug:
             raise
         message = _one_line(err)
     print(f"sltd: error: {message}", file=sys.stderr)
-    raise CommandError(message) from None
+    raise CommandError(message, command=args.command) from None
 
 
 if __name__ == "__main__":
