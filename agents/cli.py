@@ -239,8 +239,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     envs = available_envs() if args.env == ["all"] else args.env
     seeds = range(args.seeds or PROFILES[args.profile])
-    # Every env, method and the backend is checked before the first task is scheduled.
-    check_requirements(envs, args.methods or (), args.backend)
+    # Every env and the backend are checked before the first task is scheduled.
+    check_requirements(envs, backend=args.backend)
     try:
         tasks = make_tasks(envs, seeds, args.methods or list(METHODS), _sweep_config(args))
     except ValueError as err:

@@ -31,7 +31,6 @@ def _value(out: str) -> float:
         ("synthetic", None, spaces.Discrete),
         ("diabetes", None, spaces.Discrete),
         ("hiv1", None, spaces.Discrete),  # the sweep's default: the 100-state grid
-        ("hiv1", "grid", spaces.Discrete),
         ("hiv1", "box", spaces.Box),
         ("hiv2", None, spaces.Discrete),
         ("hiv2", "box", spaces.Box),
