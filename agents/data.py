@@ -71,9 +71,12 @@ def space_from_json(desc: Any) -> spaces.Space:
             shape = tuple(
                 check_count(d, "Box shape entry", minimum=0, expected="a non-negative integer") for d in shape
             )
-            low = np.array(desc["low"], dtype=np.float64).reshape(shape)
-            high = np.array(desc["high"], dtype=np.float64).reshape(shape)
-            return spaces.Box(low, high, shape=shape, dtype=np.dtype(desc["dtype"]))
+            dtype = np.dtype(desc["dtype"])
+            # The bounds were written from the space's own dtype: cast back to it, so Box does
+            # not warn that float64 bounds lose precision in a float32 space.
+            low = np.array(desc["low"], dtype=np.float64).reshape(shape).astype(dtype)
+            high = np.array(desc["high"], dtype=np.float64).reshape(shape).astype(dtype)
+            return spaces.Box(low, high, shape=shape, dtype=dtype)
     except (KeyError, TypeError, ValueError, OverflowError) as err:
         raise ValueError(f"malformed space description {desc!r}: {err}") from err
     raise ValueError(f"unknown space type {desc.get('type')!r}")

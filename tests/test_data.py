@@ -302,3 +302,14 @@ def test_from_episodes_and_concatenate_round_trip(synthetic_data):
         EpisodeDataset.concatenate([])
     with pytest.raises(ValueError, match="share their spaces and horizon"):
         EpisodeDataset.concatenate([d, ragged])
+
+
+def test_box_dataset_round_trip_raises_no_warning(tmp_path):
+    import warnings
+
+    env = gym.make("sltd/HIV-CaseI-v0")
+    data = collect(env, env.unwrapped.expert_policy, 2, seed=0)
+    path = data.save(tmp_path / "box")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. "Box low's precision lowered by casting to float32"
+        assert EpisodeDataset.load(path) == data
