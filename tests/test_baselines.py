@@ -34,8 +34,12 @@ def _random_model(rng, T=3, S=3, A=2):
     return P, R, tar, exp
 
 
-def _enumerate_paths(P, R, tar, exp, g, cost, s0=0):
-    """Permanent hand-over rule g, path by path: (value, cost-penalized value, expected expert steps)."""
+def _enumerate_paths(P, R, tar, exp, g, cost, s0=0, permanent=True):
+    """Deferral rule g, path by path: (value, cost-penalized value, expected expert steps).
+
+    ``permanent``: the first deferral hands over for good (the cost is paid once); otherwise
+    every step draws its own deferral from g (control returns to the target).
+    """
     T, S, A = R.shape
     value = penalized = expert_steps = 0.0
     # A path is (s_0, a_0, s_1, a_1, ...); the mode is derived along it, never tabulated.
@@ -57,24 +61,34 @@ def _enumerate_paths(P, R, tar, exp, g, cost, s0=0):
                 for s2 in range(S):
                     p = prob * p_hand * pi[a] * P[t, s, a, s2]
                     if p > 0:
-                        stack.append((t + 1, s2, mode, p, ret + R[t, s, a], paid + extra, n_exp + mode))
+                        handed_next = mode and permanent
+                        stack.append((t + 1, s2, handed_next, p, ret + R[t, s, a], paid + extra, n_exp + mode))
     return value, penalized, expert_steps / T
 
 
 # --- permanent hand-over: exact_value against path enumeration ---------------------------
 @pytest.mark.parametrize("stochastic", [False, True])
-def test_exact_value_of_permanent_rules_matches_path_enumeration(stochastic):
+def test_exact_value_of_permanent_and_per_step_rules_matches_path_enumeration(stochastic):
     rng = np.random.default_rng(11)
     P, R, tar, exp = _random_model(rng)
+    gaps = []
     for _ in range(5):
         g = rng.random((3, 3)) if stochastic else (rng.random((3, 3)) < 0.4).astype(float)
-        value, _, freq = _enumerate_paths(P, R, tar, exp, g, 0.0)
-        ex = exact_value(P, R, tar, exp, g, permanent=True)
-        assert ex.value_mean == pytest.approx(value, abs=1e-10)
-        assert ex.defer_frequency == pytest.approx(freq, abs=1e-10)
-        # The per-step rule is a different policy (and the flag is what selects it).
-        per_step = exact_value(P, R, tar, exp, g)
-        assert per_step.value_mean == pytest.approx(exact_value(P, R, tar, exp, g, permanent=False).value_mean)
+        for permanent in (True, False):
+            value, _, freq = _enumerate_paths(P, R, tar, exp, g, 0.0, permanent=permanent)
+            ex = exact_value(P, R, tar, exp, g, permanent=permanent)
+            assert ex.value_mean == pytest.approx(value, abs=1e-10), permanent
+            assert ex.defer_frequency == pytest.approx(freq, abs=1e-10), permanent
+        # A bare array is a per-step rule by default; a DeferralPolicy's flag selects the mode.
+        per_step = _enumerate_paths(P, R, tar, exp, g, 0.0, permanent=False)[0]
+        assert exact_value(P, R, tar, exp, g).value_mean == pytest.approx(per_step, abs=1e-10)
+        flagged = DeferralPolicy(g, g > 0.5, permanent=True) if not stochastic else None
+        if flagged is not None:
+            assert exact_value(P, R, tar, exp, flagged).value_mean == pytest.approx(
+                _enumerate_paths(P, R, tar, exp, g, 0.0)[0], abs=1e-10
+            )
+        gaps.append(abs(_enumerate_paths(P, R, tar, exp, g, 0.0)[0] - per_step))
+    assert max(gaps) > 0.05  # the two modes are different policies on these models
 
 
 # --- Augmented-MDP: the DP against brute force over every permanent rule -------------------
@@ -136,10 +150,24 @@ def test_augmented_mdp_behavior_expert_model(synth):
     g_pol = AugmentedMDP(cost=0.0).fit(data, tar, exp)
     g_beh = AugmentedMDP(cost=0.0, expert_model="behavior").fit(data, tar, exp)
     assert g_beh.params["expert_model"] == "behavior"
-    # The data were logged by the expert: its action frequencies estimate its table (300
-    # draws at (t=0, s=0): s.e. 0.023), and the two estimates of V^0 at the start agree.
-    np.testing.assert_allclose(behavior_policy(data)[0, 0], exp.table[0, 0], atol=0.1)
-    assert g_beh.arrays["defer_value"][0, 0] == pytest.approx(g_pol.arrays["defer_value"][0, 0], abs=0.5)
+    # The data were logged by the expert: its action frequencies at (t=0, s=0) estimate its
+    # table within 4 binomial s.e. of the visits there (every episode starts in state 0).
+    tr = data.transitions()
+    n = int(np.sum((tr["t"] == 0) & (tr["obs"] == 0)))
+    p = exp.table[0, 0]
+    assert n == data.n_episodes
+    np.testing.assert_array_less(np.abs(behavior_policy(data)[0, 0] - p), 4 * np.sqrt(p * (1 - p) / n))
+
+    # And the two estimates of V^0 at the start agree within 3 bootstrap s.e. of their
+    # difference (the behaviour estimate's error at every visited cell feeds into it).
+    def gap(d):
+        beh = AugmentedMDP(cost=0.0, expert_model="behavior").fit(d, tar, exp).arrays["defer_value"][0, 0]
+        return beh - AugmentedMDP(cost=0.0).fit(d, tar, exp).arrays["defer_value"][0, 0]
+
+    rng = np.random.default_rng(0)
+    se = np.std([gap(data.bootstrap(rng)) for _ in range(20)], ddof=1)
+    assert 0 < se < 0.5  # the bound is informative: V^0 is about 2.5 here
+    assert abs(gap(data)) < 3 * se
 
 
 # --- Mozannar et al.: L_CE^alpha -------------------------------------------------------------
@@ -275,10 +303,24 @@ def test_mozannar_defers_where_the_expert_is_myopically_right(synth):
     assert not g.decisions[:, 5].any()  # expert wrong: the recommender wins
     # A cost above the action effect removes the deferral.
     assert not MozannarDefer(cost=5.0, alpha=0.0).fit(toy, tar, exp).decisions.any()
-    # alpha = 1 is the consistent case: at c = 0, deferring wins where the expert's
-    # logged action is the best one more often than not.
+    # alpha = 1 is the consistent case. On one-hot features the softmax's argmax per cell is
+    # that of the cell's summed L_CE^1 weights, computed here from the loss itself: with
+    # myopic costs c(a) = -r_hat(t, s, a) and c = 0, the weight of ⊥ is max c - c(m) per
+    # logged step (m the expert's action), that of action a is max c - c(a). At c = 0 ⊥
+    # cannot win strictly where every logged action is the cell's best one, and loses
+    # wherever the expert sometimes took a worse one.
     g1 = MozannarDefer(cost=0.0, alpha=1.0).fit(toy, tar, exp)
-    np.testing.assert_array_equal(g1.probabilities > 0.5, g1.decisions)
+    r_hat = myopic_rewards(toy)
+    tr = toy.transitions()
+    c_i = -r_hat[tr["t"], tr["obs"]]  # (N, A)
+    c_full = np.column_stack([c_i, c_i[np.arange(len(c_i)), tr["action"]]])
+    w = np.zeros((15, 8, 3))
+    np.add.at(w, (tr["t"], tr["obs"]), c_full.max(axis=1, keepdims=True) - c_full)
+    strict = w[..., 2] > w[..., :2].max(axis=-1) + 1e-9
+    assert not strict.any()
+    np.testing.assert_array_equal(g1.decisions, strict)
+    worse = w[..., 2] < w[..., :2].max(axis=-1) - 1e-9  # cells where the expert sometimes erred
+    assert worse[:3, 0].all()  # state 0 early: the expert sometimes took a1, so ⊥ loses there
 
 
 # --- Madras et al.: the rejector -----------------------------------------------------------
@@ -369,8 +411,7 @@ def test_deterministic_and_records_its_parameters(synth, name, tmp_path):
     assert a.params["cost"] == 0.1
     if name == "Mozannar":
         assert a.params["alpha"] == 0.5
-    assert a.probabilities.shape == (15, 8)
-    np.testing.assert_array_equal(a.probabilities > 0.5, a.decisions)
+    assert a.probabilities.shape == (15, 8) and a.decisions.dtype == bool
     loaded = DeferralPolicy.load(a.save(tmp_path / "g"))
     assert loaded == a and loaded.permanent == (name == "Augmented-MDP")
 

@@ -51,7 +51,7 @@ def test_monte_carlo_agrees_with_exact_for_permanent_rules(setup, which, path):
     assert abs(exact.value_mean - per_step.value_mean) > 0.3  # the flag changes the policy
     target = env if path == "loop" else VEC_ID
     reps = 2 if path == "loop" else 4  # the plain loop is the slow one
-    within = 0
+    within, means, se2s = 0, [], []
     for k in range(reps):
         mc = evaluate(target, tar, exp, policy, n_episodes=1000, seed=200 + k, vectorized=path == "vector")
         err = abs(mc.value_mean - exact.value_mean)
@@ -59,7 +59,24 @@ def test_monte_carlo_agrees_with_exact_for_permanent_rules(setup, which, path):
         assert err < 1.75 * mc.value_se2
         assert abs(mc.defer_frequency - exact.defer_frequency) < 0.03
         assert mc.first_deferral == pytest.approx(exact.first_deferral, abs=0.3)
+        means.append(mc.value_mean)
+        se2s.append(mc.value_se2)
     assert within >= reps // 2  # "within two s.e." is a 95% statement: allow one miss in two
+    # Power: the pooled episodes sit within 2.5 s.e. of the rule's exact value and more than
+    # 2 s.e. from each slightly wrong rule's (hand-over region shifted one step later or
+    # earlier, or the same table read as a per-step rule) that differs from it by > 0.5.
+    pooled, pooled_se2 = float(np.mean(means)), float(np.sqrt(np.sum(np.square(se2s))) / len(se2s))
+    assert abs(pooled - exact.value_mean) < 1.25 * pooled_se2
+    d = policy.decisions
+    wrong = {
+        "one step later": exact_value(P, R, tar, exp, np.roll(d, 1, axis=0), permanent=True),
+        "one step earlier": exact_value(P, R, tar, exp, np.roll(d, -1, axis=0), permanent=True),
+        "per-step": per_step,
+    }
+    distinct = {k: w.value_mean for k, w in wrong.items() if abs(w.value_mean - exact.value_mean) > 0.5}
+    assert len(distinct) >= 2, distinct  # the check has power on both rules
+    for name, value in distinct.items():
+        assert abs(pooled - value) > pooled_se2, name
 
 
 def test_vector_env_stand_in_matches_the_loop_for_per_step_rules(setup):

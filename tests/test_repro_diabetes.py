@@ -3,16 +3,22 @@
 The env is the registered ``sltd/DiabetesDrift-v0``: the original patient
 (adolescent#001), on which the target was learned without drift, drifts into another
 adolescent every day; the expert is the epsilon-greedy (0.05) policy learned on drifting
-days. The fast test uses a reduced grid and budget; the full protocol is ``slow``.
+days. The fast tests use a reduced grid and budget; the full protocol is ``slow``. Every
+claim compares policies on the same evaluation days (one evaluation seed), so it is a
+paired difference that must exceed two of its s.e.; claims that did not hold when measured
+are strict xfails whose reason gives the measured figure.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import functools
+
 import pytest
 
 from agents.experiments.diabetes import reproduce_diabetes
+from agents.experiments.hiv import paired_difference
 from agents.experiments.paper import PAPER
+from tests.tables import assert_paper_columns, assert_row, params_text, parse_table
 
 
 @pytest.fixture(scope="module")
@@ -32,19 +38,42 @@ def small():
     )
 
 
-def test_small_reproduction_runs_and_prints(small):
+def _paired(res, a: str, b: str) -> tuple[float, float]:
+    """(mean of a - b over the common evaluation days, two s.e. of it)."""
+    return paired_difference(res[a].mc, res[b].mc)
+
+
+def test_small_reproduction_prints_its_results(small):
     assert small.dataset.n_episodes == 10  # the paper's batch size
-    table = small.table()
-    for name in ("SLTD", "target", "expert"):
-        assert name in small.results
-        assert name in table
-    assert "36.931" in table  # the paper's SLTD value sits beside ours
+    rows = parse_table(small.table())
+    assert set(rows) == set(small.results) == {"SLTD", "target", "expert"}
+    assert_paper_columns(rows, "diabetes")
+    for name, res in small.results.items():
+        defer = None if name in ("target", "expert") else res.mc.defer_frequency
+        assert_row(rows[name], res.mc.value_mean, res.mc.value_se2, defer, res.score.value_mean)
+        assert rows[name].params == params_text(res.params)
+        assert res.mc.n_episodes == 200
+    # The screen column is the chosen point's screen, the best of the method's grid.
+    screens = [p.score.value_mean for p in small.rows if p.method == "SLTD"]
+    assert len(screens) == 4 and rows["SLTD"].score == round(max(screens), 3)
 
 
-def test_sltd_is_at_least_as_good_as_the_expert(small):
-    """SLTD can always fall back on deferring everywhere, so its best grid point is not worse."""
-    sltd, exp = small.results["SLTD"].mc, small.results["expert"].mc
-    assert sltd.value_mean >= exp.value_mean - exp.value_se2
+def test_sltd_beats_the_target_and_is_not_clearly_worse_than_the_expert(small):
+    """SLTD can fall back on deferring everywhere; measured SLTD - target +3.252 +- 2.215, - expert -0.059 +- 0.113."""
+    diff, se2 = _paired(small.results, "SLTD", "target")
+    assert diff > se2, (diff, se2)
+    diff, se2 = _paired(small.results, "SLTD", "expert")
+    assert diff > -se2, (diff, se2)  # not clearly worse on the same days
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured (reduced budget, seed 0): SLTD - expert -0.059 +- 0.113 (paired, 200 days): "
+    "SLTD (c=0.1, tau=0) defers nearly everywhere and is not clearly better than the expert",
+)
+def test_sltd_clearly_beats_the_expert_small(small):
+    diff, se2 = _paired(small.results, "SLTD", "expert")
+    assert diff > se2
 
 
 def test_drift_hurts_the_target_more_than_the_expert(small):
@@ -53,18 +82,39 @@ def test_drift_hurts_the_target_more_than_the_expert(small):
     Both are evaluated on the same days (one evaluation seed: same patients, meals and
     sensor noise), so the comparison is paired: the day-by-day difference must exceed
     two of its standard errors, which is far tighter than comparing two unpaired
-    intervals (day-to-day variation is shared by both policies).
+    intervals (day-to-day variation is shared by both policies). Measured +3.311 +- 2.210.
     """
-    tar, exp = small.results["target"].mc, small.results["expert"].mc
-    diff = exp.returns - tar.returns
-    assert diff.mean() - 2.0 * diff.std(ddof=1) / np.sqrt(len(diff)) > 0.0
+    diff, se2 = _paired(small.results, "expert", "target")
+    assert diff > se2, (diff, se2)
+
+
+@functools.cache
+def full():
+    """The full protocol (the paper's grids, K=200, 5 bootstraps, 1000 days), once."""
+    return reproduce_diabetes(seed=0)
 
 
 @pytest.mark.slow
 def test_full_protocol():
-    rep = reproduce_diabetes(seed=0)
+    # Measured (seed 0, paired over 1000 days): expert - target +5.018 +- 1.050; against the
+    # target every SLTD variant +4.791 (SLTD) to +6.094 (SLTD-one_step), each > 2 s.e.
+    rep = full()
     assert set(PAPER["diabetes"]) <= set(rep.results)
-    tar, exp = rep.results["target"].mc, rep.results["expert"].mc
-    best = max(r.mc.value_mean for n, r in rep.results.items() if n.startswith("SLTD"))
-    assert exp.value_mean > tar.value_mean
-    assert best >= exp.value_mean
+    diff, se2 = _paired(rep.results, "expert", "target")
+    assert diff > se2, (diff, se2)
+    for name in rep.results:
+        if name.startswith("SLTD"):
+            diff, se2 = _paired(rep.results, name, "target")
+            assert diff > se2, (name, diff, se2)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured (full protocol, seed 0, paired over 1000 days): SLTD - expert -0.226 +- 0.726 "
+    "(SLTD c=2, tau=0.4); only SLTD-one_step is ahead (+1.076 +- 0.571), and it is the best of six "
+    "variants on the very days that report it",
+)
+def test_full_protocol_sltd_clearly_beats_the_expert():
+    diff, se2 = _paired(full().results, "SLTD", "expert")
+    assert diff > se2

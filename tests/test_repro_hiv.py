@@ -2,17 +2,20 @@
 
 The fast version runs Case I in the paper's low-data regime (DEFAULT_BATCH = 20 batch
 patients) with a reduced budget (K=10, one bootstrap, a 3 x 2 (c, tau) grid, a
-150-rollout MLE model, 50 evaluation episodes) and checks the claims on the MLE model's
-exact values, which carry no Monte-Carlo noise; it also checks the Case II design on
+150-rollout MLE model that ranks the grid) and checks the claims on a held-out
+Monte-Carlo evaluation (1000 episodes on one evaluation seed, apart from the data and the
+model): paired differences over the same patients, more than two of their s.e. It also
+checks the K=1 ablation in Case II at a reduced budget and the Case II design on
 per-subtype Monte-Carlo diagnostics (300 episodes). The full protocol (both cases, the
-paper's grid, 1000 episodes, Monte-Carlo claims) is marked slow. Claims that did not
-hold when measured are xfail with the measured numbers, not tuned away.
+paper's grid, 1000 episodes) is marked slow. Claims that did not hold when measured are
+strict xfails with the measured numbers, not tuned away.
 """
 
 from __future__ import annotations
 
 import functools
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -25,17 +28,20 @@ from agents.experiments.hiv import (
     paired_difference,
     reproduce_hiv,
 )
+from agents import exact_value
+from agents.experiments.paper import PAPER
 from agents.experiments.ranking import model_from_counts
+from tests.tables import assert_paper_columns, assert_row, params_text, parse_table
 
 
-def _small(n_episodes: int):
+def _small(n_episodes: int, case: str = "I", n_eval: int = 1000):
     return reproduce_hiv(
-        "I",
+        case,
         n_episodes=n_episodes,
         n_samples=10,
         n_bootstraps=1,
         n_model=150,
-        n_eval=50,
+        n_eval=n_eval,
         costs=(0.0, 0.2, 1.0),
         thresholds=(0.4, 1.0),
         variants=("full",),
@@ -56,12 +62,22 @@ def small_default():
 
 
 def test_small_reproduction_prints_the_table(small_default):
-    assert small_default.dataset.n_episodes == DEFAULT_BATCH
-    table = small_default.table()
-    for name in ("SLTD", "SLTD (K=1)", "target", "expert"):
-        assert name in small_default.results and name in table
-    assert "14.792" in table  # the paper's SLTD value sits beside ours
-    assert sum(row.method == "SLTD" for row in small_default.rows) == 6  # every grid point was screened
+    """The printed figures are the results', the MLE column is recomputed on the model, beside the paper's."""
+    rep = small_default
+    assert rep.dataset.n_episodes == DEFAULT_BATCH
+    rows = parse_table(rep.table())
+    assert set(rows) == set(rep.results) == {"SLTD", "SLTD (K=1)", "target", "expert"}
+    assert_paper_columns(rows, "hiv1")
+    assert rows["SLTD"].paper[0] == PAPER["hiv1"]["SLTD"][0]
+    P, R, d0 = rep.model
+    tar, exp = (getattr(gym.make(ENV_IDS["I"]).unwrapped, k).tabular for k in ("target_policy", "expert_policy"))
+    for name, res in rep.results.items():
+        mle = exact_value(P, R, tar, exp, res.policy.decisions, d0)  # recomputed on the ranking's model
+        defer = None if name in ("target", "expert") else res.mc.defer_frequency
+        assert_row(rows[name], res.mc.value_mean, res.mc.value_se2, defer, mle.value_mean)
+        assert rows[name].params == params_text(res.params)
+        assert res.mc.n_episodes == 1000
+    assert sum(row.method == "SLTD" for row in rep.rows) == 6  # every grid point was screened
 
 
 def test_mle_model_is_a_distribution():
@@ -88,29 +104,40 @@ def test_mle_model_fallbacks():
     np.testing.assert_array_equal(P[:, 1, 0], [[0, 1]] * 3)
 
 
-def test_sltd_beats_target_and_expert_under_the_mle_model(small):
-    res = small.results
-    assert res["SLTD"].score.value_mean > max(res["target"].score.value_mean, res["expert"].score.value_mean)
-    # Neither base policy dominates in the redesigned Case I: the target is better overall.
-    assert res["target"].score.value_mean > res["expert"].score.value_mean
+def _clearly_better(res, a: str, b: str) -> tuple[float, float]:
+    """Paired (a - b, 2 s.e.) over the held-out evaluation's common patients; asserts a clear gap."""
+    diff, se2 = paired_difference(res[a].mc, res[b].mc)
+    assert diff > se2, f"{a} - {b}: {diff:+.3f} +- {se2:.3f}"
+    return diff, se2
 
 
-def test_sltd_beats_target_and_expert_under_the_mle_model_default_batch(small_default):
-    # Measured: SLTD 3.023 (c=0, tau=0.4) > target 3.001 > expert -0.176. Before the one MLE model
-    # (whose never-seen (s, a) are self-loops, not the pooled counts of s) this budget picked tau=1,
-    # which never defers (SLTD = target = 3.246).
-    res = small_default.results
-    assert res["SLTD"].score.value_mean > max(res["target"].score.value_mean, res["expert"].score.value_mean)
+@pytest.mark.parametrize("which", ["small", "small_default"])
+def test_sltd_beats_target_and_expert_held_out(which, request):
+    # Ranked on the MLE model, judged on 1000 held-out episodes (paired). Measured (seed 0):
+    # 50 patients: SLTD - target +1.050 +- 0.177, SLTD - expert +3.430 +- 0.168 (c=0, tau=0.4);
+    # 20 patients: +0.419 +- 0.188 and +2.800 +- 0.188. A pick of tau = 1 (never defers) would
+    # be the target itself: a zero difference.
+    res = request.getfixturevalue(which).results
+    assert 0.1 < res["SLTD"].mc.defer_frequency < 0.9
+    _clearly_better(res, "SLTD", "target")
+    _clearly_better(res, "SLTD", "expert")
+    # Neither base policy dominates in the redesigned Case I: the target is better overall
+    # (measured +2.380 +- 0.191).
+    _clearly_better(res, "target", "expert")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured: in Case I the K=1 ablation is not worse than SLTD under the MLE model at reduced "
-    "budgets (4.03 vs 3.73 at K=10, one bootstrap, 50 patients); see the issue-6 report",
-)
-def test_k1_ablation_not_better_under_the_mle_model(small):
-    res = small.results
-    assert res["SLTD"].score.value_mean >= res["SLTD (K=1)"].score.value_mean
+def test_k1_ablation_worse_held_out(small):
+    # Measured (50 patients, K=10, seed 0): SLTD - SLTD (K=1) +0.251 +- 0.160 on the held-out
+    # episodes (20 patients: +0.232 +- 0.178), although the MLE model that ranked the grids
+    # scores K=1 higher (4.03 against 3.73): it is judged on the model that picked it.
+    _clearly_better(small.results, "SLTD", "SLTD (K=1)")
+
+
+def test_k1_ablation_clearly_worse_in_case2_small_budget():
+    # Case II's hidden subtype: measured (20 patients, K=10, 300 held-out episodes, seed 0)
+    # SLTD - SLTD (K=1) +3.127 +- 0.587 (1000 episodes: +3.130 +- 0.324).
+    rep = _small(DEFAULT_BATCH, "II", n_eval=300)
+    _clearly_better(rep.results, "SLTD", "SLTD (K=1)")
 
 
 def test_case2_is_a_deferral_problem():

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+from agents import evaluate, exact_value
 from agents.experiments.synthetic import PAPER_SYNTHETIC
 from sltd_envs.synthetic import model
+from tests.tables import assert_paper_columns, assert_row, params_text, parse_table
 
 RISKY = list(model.RISKY_STATES)
 
@@ -58,17 +61,26 @@ def test_sltd_beats_its_variants(rep):
         assert r["SLTD"].exact.value_mean > r[variant].exact.value_mean, variant
 
 
-def test_table_lists_every_method_beside_the_paper(rep):
-    table = rep.table()
-    for name in (
-        "SLTD",
-        "SLTD (K=1)",
-        "SLTD-stationary",
-        "SLTD-stationary (K=1)",
-        "SLTD-one_step",
-        "SLTD-one_step (K=1)",
-        "target",
-        "expert",
-    ):
-        assert name in rep.results and name in table
-        assert f"{PAPER_SYNTHETIC[name][0]:.3f}" in table
+def test_table_prints_the_recomputed_figures_beside_the_paper(rep):
+    """Every printed figure is the one recomputed here from the chosen policies, the grid and the paper."""
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    P, R = u.transition_model()
+    tar, exp = u.target_policy, u.expert_policy
+    rows = parse_table(rep.table())
+    assert set(rows) == set(rep.results) >= set(PAPER_SYNTHETIC) - {"Augmented-MDP", "Mozannar", "Madras"}
+    assert_paper_columns(rows, "synthetic")
+    for name, res in rep.results.items():
+        exact = exact_value(P, R, tar, exp, res.policy)
+        # The report's evaluation: 1000 episodes on the reproduction's evaluation seed (seed + 1).
+        mc = evaluate(env, tar, exp, res.policy, n_episodes=1000, seed=1)
+        defer = None if name in ("target", "expert") else mc.defer_frequency
+        assert_row(rows[name], mc.value_mean, mc.value_se2, defer, exact.value_mean)
+        assert rows[name].seeds == 1
+        # The best params: the grid point of highest exact value (ties: lower deferral frequency).
+        grid = [(p.params, exact_value(P, R, tar, exp, p.policy)) for p in rep.rows if p.method == name]
+        best = max(grid, key=lambda pe: (pe[1].value_mean, -pe[1].defer_frequency))
+        assert exact.value_mean == pytest.approx(best[1].value_mean, abs=1e-12), name
+        assert rows[name].params == params_text(res.params), name
+        assert len(grid) > 1 or name in ("target", "expert"), name
+    assert rows["target"].score == -1.793 and rows["expert"].score == 5.495

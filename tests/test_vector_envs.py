@@ -53,6 +53,26 @@ def test_vector_env_seeding(env_id):
     assert run(env_id, 3) != run(env_id, 4)
 
 
+def _pooled_chi2(counts: np.ndarray, P: np.ndarray) -> tuple[float, int]:
+    """(p-value, dof) of the pooled chi-square of next-state counts against P, over cells seen >= 30 times.
+
+    A count where P says "impossible" rejects outright (p-value 0).
+    """
+    from scipy import stats
+
+    stat = dof = 0
+    for t, s, a in zip(*np.nonzero(counts.sum(-1) >= 30), strict=True):
+        n = counts[t, s, a]
+        sup = P[t, s, a] > 0
+        if np.any(n[~sup] > 0):
+            return 0.0, dof
+        if sup.sum() > 1:
+            e = n.sum() * P[t, s, a, sup]
+            stat += ((n[sup] - e) ** 2 / e).sum()
+            dof += sup.sum() - 1
+    return float(stats.chi2.sf(stat, dof)), int(dof)
+
+
 def test_synthetic_vector_env_matches_true_model():
     env = gym.make("sltd/Synthetic-v0").unwrapped
     P, _ = env.transition_model()
@@ -67,19 +87,14 @@ def test_synthetic_vector_env_matches_true_model():
         np.add.at(counts, (t, obs, a, nxt), 1)
         obs = nxt
     assert trunc.all()
-    # Pooled chi-square over well-visited cells.
-    stat = dof = 0
-    for t, s, a in zip(*np.nonzero(counts.sum(-1) >= 30), strict=True):
-        n = counts[t, s, a]
-        sup = P[t, s, a] > 0
-        assert np.all(n[~sup] == 0)
-        if sup.sum() > 1:
-            e = n.sum() * P[t, s, a, sup]
-            stat += ((n[sup] - e) ** 2 / e).sum()
-            dof += sup.sum() - 1
-    from scipy import stats
-
-    assert dof > 50 and stats.chi2.sf(stat, dof) > 1e-3
+    p_value, dof = _pooled_chi2(counts, P)
+    assert dof > 50 and p_value > 1e-3
+    # Power: the same counts reject a slightly wrong model, the drift window one step late
+    # (P[t - 1] at step t) or early (P[t + 1]), and the model without drift (P[0] throughout).
+    late = np.concatenate([P[:1], P[:-1]])
+    early = np.concatenate([P[1:], P[-1:]])
+    for name, wrong in (("late", late), ("early", early), ("no drift", np.broadcast_to(P[:1], P.shape))):
+        assert _pooled_chi2(counts, wrong)[0] < 1e-6, name
     # NEXT_STEP autoreset: the call after truncation resets to state 0 at t = 0 with zero reward.
     obs, r, term, trunc, info = envs.step(np.zeros(envs.num_envs, dtype=int))
     assert np.all(obs == 0) and np.all(info["t"] == 0) and np.all(r == 0) and not trunc.any()
