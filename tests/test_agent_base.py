@@ -128,7 +128,7 @@ def test_keyword_form_keys_in_row_major_order(synth):
 )
 def test_unknown_grid_keyword_is_named(synth, make, bad):
     data, tar, exp = synth
-    with pytest.raises(TypeError, match=bad):
+    with pytest.raises(TypeError, match=rf"fit_grid got an unexpected keyword argument '{bad}'"):
         make().fit_grid(data, tar, exp, **{bad: [0.5]})
 
 
@@ -150,5 +150,5 @@ def test_repr_is_built_from_the_parameters():
     assert repr(MadrasDefer()) == "MadrasDefer(cost=0.0, features='onehot', l2=0.001)"
     assert repr(SLTD(seed=3)).startswith("SLTD(cost=0.0, threshold=0.5, n_samples=200, n_bootstraps=5, variant='full'")
     assert repr(SLTD(seed=3)).endswith("seed=3)")
-    with pytest.raises(TypeError, match="abstract"):
+    with pytest.raises(TypeError, match="instantiate abstract class DeferralAgent"):
         DeferralAgent()

@@ -423,7 +423,7 @@ def test_deterministic_and_records_its_parameters(synth, name, tmp_path):
         (lambda: AugmentedMDP(cost="0.1"), TypeError, "cost must be a real number"),
         (lambda: AugmentedMDP(cost=float("nan")), ValueError, "cost must be finite"),
         (lambda: AugmentedMDP(prior=0.0), ValueError, "prior must be > 0"),
-        (lambda: AugmentedMDP(expert_model="oracle"), ValueError, "expert_model"),
+        (lambda: AugmentedMDP(expert_model="oracle"), ValueError, r"expert_model must be one of \('policy', 'behavior'\), got 'oracle'"),
         (lambda: MozannarDefer(alpha=-0.5), ValueError, "alpha must be >= 0"),
         (lambda: MozannarDefer(alpha=True), TypeError, "alpha must be a real number"),
         (lambda: MozannarDefer(features="poly"), ValueError, "features must be one of"),

@@ -10,7 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sltd_envs  # noqa: F401
-from agents import OnlineDeferral
+from agents import OnlineDeferral, exact_value
 from agents.baselines.online import DEFER, FOLLOW, TargetOrDeferWrapper
 
 pytest.importorskip("stable_baselines3")
@@ -82,10 +82,35 @@ def test_online_fit_exports_the_greedy_policy_deterministically(policies, algo, 
     # The exported table is what the model itself would do on each one-hot (s, t).
     actions, _ = agent.model.predict(np.eye(120, dtype=np.float32), deterministic=True)
     np.testing.assert_array_equal(g.decisions.ravel(), actions == DEFER)
-    np.testing.assert_array_equal(g.decisions, g.probabilities > 0.5)
+    # The exported score is the model's own, recomputed from its network here.
+    obs = agent.model.policy.obs_to_tensor(np.eye(120, dtype=np.float32))[0]
+    with torch.no_grad():
+        if algo == "DQN":
+            q = agent.model.q_net(obs).numpy().astype(np.float64)
+            score = 1 / (1 + np.exp(q[:, FOLLOW] - q[:, DEFER]))
+        else:
+            score = agent.model.policy.get_distribution(obs).distribution.probs.numpy()[:, DEFER]
+    np.testing.assert_allclose(g.probabilities.ravel(), score, rtol=1e-6, atol=1e-7)
     again = OnlineDeferral("sltd/Synthetic-v0", cost=0.1, algo=algo, total_timesteps=steps, seed=4).fit(None, tar, exp)
     assert again == g
     np.testing.assert_allclose(again.probabilities, g.probabilities)
+
+
+def test_online_dqn_learns_to_beat_target_and_expert(policies):
+    """After a fixed budget the exported rule's exact value beats both base policies.
+
+    Measured (DQN, c = 0, 6000 steps, exact values; target -1.793, expert 5.495): seeds 0-3
+    give 7.920, 6.750, 8.016, 7.672. Before training (1 step) seed 0 defers everywhere (5.495).
+    """
+    tar, exp = policies
+    P, R = gym.make("sltd/Synthetic-v0").unwrapped.transition_model()
+    never, always = (exact_value(P, R, tar, exp, np.full((15, 8), float(d))).value_mean for d in (0, 1))
+    untrained = OnlineDeferral("sltd/Synthetic-v0", cost=0.0, total_timesteps=1, seed=0).fit(None, tar, exp)
+    trained = OnlineDeferral("sltd/Synthetic-v0", cost=0.0, total_timesteps=6000, seed=0).fit(None, tar, exp)
+    value = exact_value(P, R, tar, exp, trained).value_mean
+    assert always > never and value > always + 1.0
+    assert value > exact_value(P, R, tar, exp, untrained).value_mean + 1.0
+    assert 0 < trained.decisions.mean() < 1  # it learned where to defer, not "always"
 
 
 def test_online_fit_checks_the_dataset_like_offline_agents(policies):

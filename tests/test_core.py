@@ -63,7 +63,7 @@ def test_validation_errors():
     rng = np.random.default_rng(2)
     P, R, pi = random_model(rng)
     validate_model(P, R)
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=r"P must have shape \(T, S, A, S\), got \(4, 5, 3, 2\)"):
         validate_model(P[..., :2], R)
     bad = P.copy()
     bad[0, 0, 0, 0] += 0.5
@@ -71,11 +71,11 @@ def test_validation_errors():
         validate_model(bad, R)
     bad = P.copy()
     bad[0, 0, 0, 0] = np.nan
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match=r"P and R must be finite \(found NaN or inf\)"):
         validate_model(bad, R)
     with pytest.raises(ValueError, match="sum to 1"):
         validate_policy_table(pi * 2)
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=r"policy table must have shape \(T, S, A\), got \(5, 3\)"):
         validate_policy_table(pi[0])
 
 
@@ -104,7 +104,7 @@ def test_predict_protocol_tracks_step():
     assert acts.tolist() == [0, 0] and state.tolist() == [1, 1]
     acts, state = pol.predict(np.array([0, 1]), state=state, episode_start=np.array([False, True]), deterministic=True)
     assert acts.tolist() == [1, 0] and state.tolist() == [2, 1]
-    with pytest.raises(ValueError, match="rng"):
+    with pytest.raises(ValueError, match="stochastic predict needs a seeded rng"):
         pol.predict(np.array([0]))
     acts, _ = pol.predict(np.array([0]), rng=np.random.default_rng(0))
     assert acts.tolist() == [0]

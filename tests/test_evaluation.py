@@ -77,14 +77,14 @@ def test_evaluate_is_seeded_and_never_cost_penalized(setup, vectorized):
 
 def test_evaluate_bad_input(setup):
     env, tar, exp, _, _, policy = setup
-    with pytest.raises(ValueError, match="n_episodes"):
+    with pytest.raises(ValueError, match="n_episodes must be an integer >= 2, got 1"):
         evaluate(env, tar, exp, policy, n_episodes=1)
-    with pytest.raises(TypeError, match="defer"):
+    with pytest.raises(TypeError, match=r"deferral_policy must have a defer\(obs, t\) method"):
         evaluate(env, tar, exp, object(), n_episodes=10)
     P, R = env.unwrapped.transition_model()
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=r"deferral decisions must have shape \(15, 8\), got \(3, 8\)"):
         exact_value(P, R, tar, exp, np.zeros((3, 8)))
-    with pytest.raises(ValueError, match="initial_state"):
+    with pytest.raises(ValueError, match=r"initial_state 9 is outside \[0, 8\)"):
         exact_value(P, R, tar, exp, policy, initial_state=9)
 
 
@@ -131,14 +131,14 @@ def test_decomposition_matches_exact_moments(setup):
 
 def test_decomposition_bad_input(setup):
     env, tar, exp, data, agent, policy = setup
-    with pytest.raises(ValueError, match="n_models"):
+    with pytest.raises(ValueError, match="n_models and n_trajectories must both be >= 2"):
         decompose_uncertainty(env, data, tar, exp, policy, n_models=1)
     with pytest.raises(ValueError, match="never deferred"):
         decompose_uncertainty(env, data, tar, exp, DeferralPolicy.never(15, 8))
-    with pytest.raises(ValueError, match="outside"):
+    with pytest.raises(ValueError, match=r"start \(20, 0\) is outside the horizon/state space"):
         decompose_uncertainty(env, data, tar, exp, policy, start=(20, 0))
     permanent = DeferralPolicy(policy.probabilities, policy.decisions, permanent=True)
-    with pytest.raises(ValueError, match="permanent"):
+    with pytest.raises(ValueError, match="a permanent hand-over policy is not supported"):
         decompose_uncertainty(env, data, tar, exp, permanent)
 
 
@@ -193,5 +193,5 @@ def test_evaluate_many_bad_input(setup):
         evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8)], n_episodes=1)
     with pytest.raises(ValueError, match="max_envs must be a positive integer"):
         evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8)], max_envs=0)
-    with pytest.raises(TypeError, match="defer"):
+    with pytest.raises(TypeError, match=r"every deferral policy must have a defer\(obs, t\) method"):
         evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8), object()])

@@ -127,7 +127,7 @@ def test_cgm_noise_statistics():
     assert 9.0 < noise.std() < 14.0  # simglucose: about 11.4 mg/dL
     lag1 = np.corrcoef(noise[:, :-1].ravel(), noise[:, 1:].ravel())[0, 1]
     assert lag1 > 0.99
-    with pytest.raises(ValueError, match="innovations"):
+    with pytest.raises(ValueError, match="need 101 innovations per patient for 1441 readings, got 5"):
         devices.cgm_noise(z[:, :5], sensor, n_read)
 
 
@@ -146,7 +146,7 @@ def test_random_meals_follow_the_scenario():
 def test_pump_limits():
     pump = params.pump_params("Insulet")
     np.testing.assert_allclose(devices.pump_rate([-1.0, 0.0, 0.01, 50.0], pump, "basal"), [0.0, 0.0, 0.01, 30.0])
-    with pytest.raises(ValueError, match="kind"):
+    with pytest.raises(ValueError, match="kind must be 'bolus' or 'basal', got 'drip'"):
         devices.pump_rate(0.1, pump, "drip")
 
 
@@ -329,7 +329,7 @@ def test_bad_input_raises_clear_errors():
         env.reset(options={"speed": float("nan")})
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"patient": A})
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
         DiabetesDriftEnv().step(0)
     env.reset(seed=0)
     for bad in (25, -1, 2.5, "3", None):
@@ -409,7 +409,7 @@ def test_vector_env_replicas_repeat_a_lone_reset():
 
 
 def test_vector_env_bad_arguments():
-    with pytest.raises(ValueError, match="max_episode_steps"):
+    with pytest.raises(ValueError, match=r"max_episode_steps must be an integer in \[1, 96\], got 200"):
         DiabetesDriftVectorEnv(num_envs=2, max_episode_steps=200)
     with pytest.raises(ValueError, match="speed must be finite"):
         DiabetesDriftVectorEnv(num_envs=2, speed=-3)

@@ -54,7 +54,7 @@ def test_baseline_gives_no_insulin_when_low():
 
 
 def test_epsilon_soft_rejects_bad_epsilon():
-    with pytest.raises(ValueError, match="epsilon"):
+    with pytest.raises(ValueError, match=r"epsilon must lie in \[0, 1\], got 1.5"):
         epsilon_soft(policies.baseline_greedy(), 1.5, N_ACTIONS)
 
 
@@ -185,10 +185,10 @@ def test_n_step_q_bootstraps_from_its_own_table():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"n_step": 0}, "n_step"),
-        ({"n_step": -3}, "n_step"),
-        ({"n_step": 2, "window": 2}, "window"),
-        ({"n_step": 4, "window": -1}, "window"),
+        ({"n_step": 0}, "n_step must be at least 1, got 0"),
+        ({"n_step": -3}, "n_step must be at least 1, got -3"),
+        ({"n_step": 2, "window": 2}, r"window must lie in \[0, n_step\), got window=2, n_step=2"),
+        ({"n_step": 4, "window": -1}, r"window must lie in \[0, n_step\), got window=-1, n_step=4"),
     ],
 )
 def test_n_step_q_rejects_bad_input(kwargs, match):

@@ -73,7 +73,7 @@ def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="unknown case"):
         tabular_policies("III")
     env = gym.make("sltd/HIV-CaseII-v0").unwrapped
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
         env.step(0)
 
 

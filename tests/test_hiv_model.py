@@ -293,7 +293,7 @@ def test_malformed_state_raises():
         Adams2004().rhs(np.array([1, 1, 1, 1, np.nan, 1.0]), 0.0, 0.0)
     with pytest.raises(ValueError, match=r"shape \(15,\)"):
         ResistanceModel().simulate(UNHEALTHY_STATE, 0.0, 0.0, days=1.0)
-    with pytest.raises(ValueError, match="numeric"):
+    with pytest.raises(ValueError, match="state must be numeric with 6 compartments"):
         Adams2004().rhs(["a"] * 6, 0.0, 0.0)
 
 

@@ -194,9 +194,19 @@ def test_numba_and_numpy_samplers_agree_on_synthetic(synthetic):
     _, tar, exp, data = synthetic
     a = SLTD(cost=0.05, threshold=0.2, n_samples=400, n_bootstraps=1, seed=0, sampler="numpy").fit(data, tar, exp)
     b = SLTD(cost=0.05, threshold=0.2, n_samples=400, n_bootstraps=1, seed=0, sampler="numba").fit(data, tar, exp)
-    # The decisions feed back into the DP; where both defer identically, compare g~ at one step.
-    diff = np.abs(a.probabilities - b.probabilities)
-    assert np.mean(diff) < 0.05 and np.max(diff[-1]) < 0.15
+    # g~(s, t) is the fraction of K = 400 draws in which deferring wins, given the decisions
+    # after t (they feed back into the DP). Wherever both fits decided alike after t, the two
+    # are independent binomial estimates of one probability: they must agree within 4 s.e.
+    # of their difference (a 6e-5 two-sided tail per cell, over about 80 cells).
+    n, compared = 400, 0
+    for t in range(15):
+        if not np.array_equal(a.decisions[t + 1 :], b.decisions[t + 1 :]):
+            continue
+        p = (a.probabilities[t] + b.probabilities[t]) / 2
+        se = np.sqrt(2 * p * (1 - p) / n)
+        np.testing.assert_array_less(np.abs(a.probabilities[t] - b.probabilities[t]), 4 * se + 1e-12)
+        compared += int(np.sum((p > 0) & (p < 1)))
+    assert compared >= 40  # measured: 73 non-degenerate cells over the last 10 steps
 
 
 def test_same_seed_same_result_different_seed_different(synthetic):
@@ -246,17 +256,17 @@ def test_bad_input(synthetic):
         SLTD(cost=-0.1)
     with pytest.raises(ValueError, match=r"threshold \(tau\) must lie in \[0, 1\]"):
         SLTD(threshold=1.5)
-    with pytest.raises(ValueError, match="n_samples"):
+    with pytest.raises(ValueError, match=r"n_samples \(K\) must be >= 1, got 0"):
         SLTD(n_samples=0)
-    with pytest.raises(ValueError, match="n_bootstraps"):
+    with pytest.raises(ValueError, match="n_bootstraps must be >= 1, got 0"):
         SLTD(n_bootstraps=0)
-    with pytest.raises(ValueError, match="variant"):
+    with pytest.raises(ValueError, match=r"variant must be one of \('full', 'stationary', 'one_step'\), got 'greedy'"):
         SLTD(variant="greedy")
-    with pytest.raises(ValueError, match="prior"):
+    with pytest.raises(ValueError, match="prior and reward_prior must be > 0"):
         SLTD(prior=0.0)
     with pytest.raises(TypeError, match="cost must be a real number"):
         SLTD(cost="0.1")
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match="cost must be finite, got nan"):
         SLTD(cost=float("nan"))
     agent = SLTD(n_samples=2, n_bootstraps=1, seed=0)
     short = TabularPolicy(tar.table[:10])
@@ -273,7 +283,7 @@ def test_bad_input(synthetic):
     bad[0, 0] = [0.7, 0.7]
     with pytest.raises(ValueError, match="sum to 1"):
         agent.fit(data, bad, exp)
-    with pytest.raises(TypeError, match="EpisodeDataset"):
+    with pytest.raises(TypeError, match="dataset must be an EpisodeDataset, got dict"):
         agent.fit({"obs": []}, tar, exp)
     with pytest.raises(TypeError, match="tabular policy"):
         agent.fit(data, object(), exp)
@@ -291,10 +301,10 @@ def test_deferral_policy_round_trip_and_errors(tmp_path, synthetic):
         g.defer(0, 15)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         DeferralPolicy(np.full((2, 2), 1.5))
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=r"decisions must have shape \(2, 2\), got \(2, 3\)"):
         DeferralPolicy(np.zeros((2, 2)), np.zeros((2, 3), bool))
     path.write_bytes(b"garbage")
-    with pytest.raises(ValueError, match="corrupt"):
+    with pytest.raises(ValueError, match=r"g\.npz is corrupt"):
         DeferralPolicy.load(path)
     data.save(tmp_path / "d")
     with pytest.raises(ValueError, match="not a sltd.DeferralPolicy"):

@@ -171,21 +171,21 @@ def test_continuous_sltd_fits_saves_and_defers_on_observations(tmp_path):
 def test_bad_input_raises_clear_errors(tmp_path):
     data = box_dataset()
     tar, exp = tables()
-    with pytest.raises(ValueError, match="ContinuousSLTD"):
+    with pytest.raises(ValueError, match=r"for Box observations use agents\.sltd\.ContinuousSLTD\(discretizer=\.\.\.\)"):
         SLTD(n_samples=2, n_bootstraps=1).fit(data, tar, exp)
     with pytest.raises(TypeError, match="needs a discretizer"):
         ContinuousSLTD(n_samples=2)
-    with pytest.raises(TypeError, match="edges"):
+    with pytest.raises(TypeError, match=r"discretizer must be a BoxGrid or have per-feature inner \.edges"):
         ContinuousSLTD(discretizer=lambda obs: 0)
-    with pytest.raises(ValueError, match="columns"):
+    with pytest.raises(ValueError, match=r"the discretizer reads observation columns \(0, 7\) but the dataset's observations have 3 column\(s\)"):
         ContinuousSLTD(discretizer=BoxGrid(((0.0,), (1.0,)), features=(0, 7))).fit(data, tar, exp)
     with pytest.raises(ValueError, match="state count"):
         ContinuousSLTD(discretizer=BoxGrid(((0.0,),))).fit(data, tar, exp)
-    with pytest.raises(ValueError, match="sampler"):
+    with pytest.raises(ValueError, match="ContinuousSLTD draws with numpy: sampler must be 'auto' or 'numpy'"):
         ContinuousSLTD(discretizer=GRID, sampler="numba")
     with pytest.raises(ValueError, match="strictly increasing"):
         BoxGrid(((1.0, 0.0),))
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=r"observations must have shape \(N, D\) with D > 1 \(the grid reads columns \(0, 1\)\), got \(3, 1\)"):
         GRID.transform(np.zeros((3, 1)))
     discrete = EpisodeDataset(
         observations=np.zeros(2, int),
@@ -201,7 +201,7 @@ def test_bad_input_raises_clear_errors(tmp_path):
     )
     with pytest.raises(ValueError, match="Box observations"):
         ContinuousSLTD(discretizer=GRID).fit(discrete, tar[:1], exp[:1])
-    with pytest.raises(ValueError, match="cells"):
+    with pytest.raises(ValueError, match="the grid has 6 cells but the policy 5 states"):
         DiscretizedDeferralPolicy(GRID, np.zeros((T, 5)))
     plain = DeferralPolicy(np.zeros((T, 6))).save(tmp_path / "plain")
     with pytest.raises(ValueError, match="no discretizer"):

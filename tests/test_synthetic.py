@@ -154,7 +154,7 @@ def test_exact_value_matches_monte_carlo(env, true_model):
 
 
 def test_bad_params():
-    with pytest.raises(TypeError, match="SyntheticParams"):
+    with pytest.raises(TypeError, match="params must be a SyntheticParams, got dict"):
         gym.make("sltd/Synthetic-v0", params={"stall": 0.1})
 
 

@@ -42,7 +42,7 @@ def test_vector_env_basics(env_id):
     obs, r, term, trunc, info = envs.step(np.full(3, envs.single_action_space.start))
     assert r.shape == (3,) and term.dtype == bool and trunc.dtype == bool
     assert np.all(np.isfinite(r))
-    with pytest.raises(ValueError, match="num_envs"):
+    with pytest.raises(ValueError, match="num_envs must be a positive integer, got 0"):
         make(env_id, n=0)
     envs.close()
 

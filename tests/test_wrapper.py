@@ -90,13 +90,13 @@ def test_bad_inputs():
     with pytest.raises(TypeError, match="Discrete action space"):
         DeferralWrapper(box_env, expert_policy=TabularPolicy(np.full((1, 1, 1), 1.0)))
     base = gym.make("sltd/Synthetic-v0")
-    with pytest.raises(ValueError, match="cost"):
+    with pytest.raises(ValueError, match=r"cost must be finite and >= 0, got -1\.0"):
         DeferralWrapper(base, cost=-1.0)
-    with pytest.raises(ValueError, match="cost"):
+    with pytest.raises(ValueError, match="cost must be finite and >= 0, got nan"):
         DeferralWrapper(base, cost=float("nan"))
-    with pytest.raises(TypeError, match="cost"):
+    with pytest.raises(TypeError, match="cost must be a real number, got str"):
         DeferralWrapper(base, cost="1")
-    with pytest.raises(TypeError, match="action_probs"):
+    with pytest.raises(TypeError, match=r"expert_policy must have an action_probs\(obs, t\) method"):
         DeferralWrapper(base, expert_policy=object())
     env = DeferralWrapper(base)
     env.reset(seed=0)
@@ -104,30 +104,51 @@ def test_bad_inputs():
         env.step(3)
 
 
+def _wrapped_policy_table(actions: np.ndarray, expert: np.ndarray) -> np.ndarray:
+    """The base env's (T, S, A) policy of a wrapped-env rule ``actions[t, s]`` (the last action defers)."""
+    A = expert.shape[-1]
+    table = np.where((actions == A)[..., None], expert, 0.0)
+    t, s = np.nonzero(actions < A)
+    table[t, s, actions[t, s]] = 1.0
+    return table
+
+
 def test_sb3_learns_on_wrapped_env():
-    """A real PPO agent trains on the wrapped env and beats the uniform policy."""
+    """A real PPO agent trains on the wrapped env and beats the uniform policy, in exact values.
+
+    The wrapped env observes the state only, so the trained greedy policy is a stationary
+    rule a(s) over {a0, a1, defer}: its exact value on the true model is computed here, and
+    the Monte-Carlo returns of SB3's own evaluation agree with it within 3 s.e.
+    """
     sb3 = pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
+    from sltd_envs.core.tabular import policy_q_values
+
     def make():
         return DeferralWrapper(gym.make("sltd/Synthetic-v0"), cost=0.0)
 
-    model = sb3.PPO("MlpPolicy", make(), n_steps=256, batch_size=64, seed=0, device="cpu", verbose=0)
-    model.learn(total_timesteps=6000)
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a tiny network: more threads only contend on a shared machine
+    try:
+        model = sb3.PPO("MlpPolicy", make(), n_steps=256, batch_size=64, seed=0, device="cpu", verbose=0)
+        model.learn(total_timesteps=6000)
+    finally:
+        torch.set_num_threads(threads)
     eval_env = Monitor(make())
     eval_env.reset(seed=99)
-    trained, _ = evaluate_policy(model, eval_env, n_eval_episodes=200, deterministic=True)
+    returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=200, deterministic=True, return_episode_rewards=True)
 
-    env = make()
-    env.reset(seed=5)
-    rng = np.random.default_rng(105)
-    returns = []
-    for _ in range(200):
-        env.reset()
-        total, done = 0.0, False
-        while not done:
-            _, r, term, trunc, _ = env.step(int(rng.integers(3)))
-            total, done = total + r, term or trunc
-        returns.append(total)
-    assert trained > np.mean(returns) + 1.0
+    u = make().unwrapped
+    P, R = u.transition_model()
+    expert = u.expert_policy.table
+    greedy, _ = model.predict(np.arange(8), deterministic=True)
+    trained = policy_q_values(P, R, _wrapped_policy_table(np.tile(greedy, (15, 1)), expert))[1][0, 0]
+    uniform = policy_q_values(P, R, (2 * np.full_like(expert, 0.5) + expert) / 3)[1][0, 0]
+    se = np.std(returns, ddof=1) / np.sqrt(len(returns))
+    assert abs(np.mean(returns) - trained) < 3 * se  # SB3's view of the wrapped env is the true model's
+    # Measured (seed 0): the greedy rule plays a0 everywhere, worth 12.78 against -1.26 for the
+    # uniform rule (the target is worth -1.79, the expert 5.50); Monte-Carlo 12.57 +- 0.64 (1 s.e.).
+    assert trained > uniform + 3.0
