@@ -147,7 +147,6 @@ def test_augmented_mdp_plans_on_the_posterior_mean(synth):
 
 def test_augmented_mdp_behavior_expert_model(synth):
     _, tar, exp, data = synth
-    g_pol = AugmentedMDP(cost=0.0).fit(data, tar, exp)
     g_beh = AugmentedMDP(cost=0.0, expert_model="behavior").fit(data, tar, exp)
     assert g_beh.params["expert_model"] == "behavior"
     # The data were logged by the expert: its action frequencies at (t=0, s=0) estimate its
@@ -423,7 +422,11 @@ def test_deterministic_and_records_its_parameters(synth, name, tmp_path):
         (lambda: AugmentedMDP(cost="0.1"), TypeError, "cost must be a real number"),
         (lambda: AugmentedMDP(cost=float("nan")), ValueError, "cost must be finite"),
         (lambda: AugmentedMDP(prior=0.0), ValueError, "prior must be > 0"),
-        (lambda: AugmentedMDP(expert_model="oracle"), ValueError, r"expert_model must be one of \('policy', 'behavior'\), got 'oracle'"),
+        (
+            lambda: AugmentedMDP(expert_model="oracle"),
+            ValueError,
+            r"expert_model must be one of \('policy', 'behavior'\), got 'oracle'",
+        ),
         (lambda: MozannarDefer(alpha=-0.5), ValueError, "alpha must be >= 0"),
         (lambda: MozannarDefer(alpha=True), TypeError, "alpha must be a real number"),
         (lambda: MozannarDefer(features="poly"), ValueError, "features must be one of"),

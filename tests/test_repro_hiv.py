@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from agents import exact_value
 from agents.experiments.hiv import (
     DEFAULT_BATCH,
     ENV_IDS,
@@ -28,7 +29,6 @@ from agents.experiments.hiv import (
     paired_difference,
     reproduce_hiv,
 )
-from agents import exact_value
 from agents.experiments.paper import PAPER
 from agents.experiments.ranking import model_from_counts
 from tests.tables import assert_paper_columns, assert_row, params_text, parse_table

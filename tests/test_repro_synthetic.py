@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import gymnasium as gym
-import numpy as np
 import pytest
 
 from agents import evaluate, exact_value
+from agents.experiments.hiv import paired_difference
 from agents.experiments.synthetic import PAPER_SYNTHETIC
 from sltd_envs.synthetic import model
 from tests.tables import assert_paper_columns, assert_row, params_text, parse_table
@@ -47,12 +47,11 @@ def test_one_step_defers_around_state_6_and_is_not_pre_emptive(rep):
 def test_value_ordering(rep):
     r = rep.results
     assert r["SLTD"].exact.value_mean > r["expert"].exact.value_mean > r["target"].exact.value_mean
-    # And in the Monte-Carlo evaluation, beyond the two standard errors of both.
-    gap = r["SLTD"].mc.value_mean - r["expert"].mc.value_mean
-    assert gap > np.hypot(r["SLTD"].mc.value_se2, r["expert"].mc.value_se2)
-    assert r["expert"].mc.value_mean - r["target"].mc.value_mean > np.hypot(
-        r["expert"].mc.value_se2, r["target"].mc.value_se2
-    )
+    # And in the Monte-Carlo evaluation (every method on the same evaluation seed), each paired
+    # difference beyond two of its s.e.
+    for a, b in (("SLTD", "expert"), ("expert", "target")):
+        diff, se2 = paired_difference(r[a].mc, r[b].mc)
+        assert diff > se2, (a, b, diff, se2)
 
 
 def test_sltd_beats_its_variants(rep):

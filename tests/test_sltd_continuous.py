@@ -171,13 +171,18 @@ def test_continuous_sltd_fits_saves_and_defers_on_observations(tmp_path):
 def test_bad_input_raises_clear_errors(tmp_path):
     data = box_dataset()
     tar, exp = tables()
-    with pytest.raises(ValueError, match=r"for Box observations use agents\.sltd\.ContinuousSLTD\(discretizer=\.\.\.\)"):
+    with pytest.raises(
+        ValueError, match=r"for Box observations use agents\.sltd\.ContinuousSLTD\(discretizer=\.\.\.\)"
+    ):
         SLTD(n_samples=2, n_bootstraps=1).fit(data, tar, exp)
     with pytest.raises(TypeError, match="needs a discretizer"):
         ContinuousSLTD(n_samples=2)
     with pytest.raises(TypeError, match=r"discretizer must be a BoxGrid or have per-feature inner \.edges"):
         ContinuousSLTD(discretizer=lambda obs: 0)
-    with pytest.raises(ValueError, match=r"the discretizer reads observation columns \(0, 7\) but the dataset's observations have 3 column\(s\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"the discretizer reads observation columns \(0, 7\) but the dataset's observations have 3 column\(s\)",
+    ):
         ContinuousSLTD(discretizer=BoxGrid(((0.0,), (1.0,)), features=(0, 7))).fit(data, tar, exp)
     with pytest.raises(ValueError, match="state count"):
         ContinuousSLTD(discretizer=BoxGrid(((0.0,),))).fit(data, tar, exp)
@@ -185,7 +190,10 @@ def test_bad_input_raises_clear_errors(tmp_path):
         ContinuousSLTD(discretizer=GRID, sampler="numba")
     with pytest.raises(ValueError, match="strictly increasing"):
         BoxGrid(((1.0, 0.0),))
-    with pytest.raises(ValueError, match=r"observations must have shape \(N, D\) with D > 1 \(the grid reads columns \(0, 1\)\), got \(3, 1\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"observations must have shape \(N, D\) with D > 1 \(the grid reads columns \(0, 1\)\), got \(3, 1\)",
+    ):
         GRID.transform(np.zeros((3, 1)))
     discrete = EpisodeDataset(
         observations=np.zeros(2, int),
