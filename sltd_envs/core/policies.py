@@ -79,7 +79,7 @@ class TabularPolicy:
 
     def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
         """Draw one action for ``obs`` at step ``t`` with the caller's generator."""
-        return categorical_one(self.action_probs(obs, t), rng.random())
+        return categorical_one(self.action_probs(obs, t), rng.random(), check=False)  # a validated table
 
     def greedy(self, obs: Any, t: int) -> int:
         """The most probable action (ties go to the lowest index)."""

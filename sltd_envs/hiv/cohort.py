@@ -75,7 +75,7 @@ class Cohort:
         for i, rng in zip(np.atleast_1d(idx), rngs, strict=True):
             mult = np.exp(PATIENT_SIGMA * rng.standard_normal(len(PATIENT_PARAMS)))
             x6 = base_x * np.exp(INITIAL_SIGMA * rng.standard_normal(6))
-            sub = categorical_one(self._subtype_p, rng.random())
+            sub = categorical_one(self._subtype_p, rng.random(), "the case's subtype mix")
             self.multipliers[i] = mult
             self.subtype[i] = sub
             model = self._strain_model(sub)

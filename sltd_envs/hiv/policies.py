@@ -90,5 +90,3 @@ def tabular_policies(case: str) -> tuple[TabularPolicy, TabularPolicy]:
     else:
         raise ValueError(f"unknown case {case!r}; expected one of ['I', 'II']")
     return target, expert
-
-

@@ -149,7 +149,7 @@ class SyntheticEnv(SyntheticTask, gym.Env):
             raise RuntimeError(f"the episode is over after {self.horizon} steps; call reset()")
         s, t, a = self._state, self._t, int(action)
         reward = float(self._R[t, s, a])
-        self._state = categorical_one(self._P[t, s, a], self.np_random.random())
+        self._state = categorical_one(self._P[t, s, a], self.np_random.random(), check=False)  # P validated once
         self._t = t + 1
         return self._state, reward, False, False, {"t": self._t}
 

@@ -63,7 +63,7 @@ class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
         reset_now = self._needs_reset.copy()
         s, t = self._state, np.minimum(self._t, self.horizon - 1)
         rewards = self._R[t, s, a]
-        nxt = categorical(self._P[t, s, a], self.np_random.random(self.num_envs))
+        nxt = categorical(self._P[t, s, a], self.np_random.random(self.num_envs), check=False)  # P validated once
         self._state = np.where(reset_now, model.START_STATE, nxt)
         self._t = np.where(reset_now, 0, self._t + 1)
         rewards = np.where(reset_now, 0.0, rewards)
