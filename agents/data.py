@@ -351,6 +351,91 @@ class EpisodeDataset:
             metadata=dict(metadata or {}),
         )
 
+    @classmethod
+    def from_records(
+        cls,
+        records: Any,
+        *,
+        observation_space: spaces.Space | None = None,
+        action_space: spaces.Discrete | None = None,
+        horizon: int | None = None,
+        metadata: dict[str, Any] | None = None,
+        columns: Mapping[str, Any] | None = None,
+    ) -> EpisodeDataset:
+        """A dataset from a table of logged rows, one row per step.
+
+        Each row holds an episode id, the step index within the episode, the state, the
+        action, the reward, the next state and separate ``terminated`` and ``truncated``
+        flags; the default column names are :data:`RECORD_COLUMNS` (``"episode"``,
+        ``"step"``, ``"state"``, ``"action"``, ``"reward"``, ``"next_state"``,
+        ``"terminated"``, ``"truncated"``). Rows may come in any order: they are sorted by
+        episode id, then step (a stable sort), so the episodes follow their sorted ids.
+        :meth:`to_records` is the inverse.
+
+        Args:
+            records: A pandas ``DataFrame`` (pandas is not needed otherwise) or any mapping
+                of column names to equal-length arrays or lists, e.g. a dict of arrays.
+            observation_space: The state space. ``None`` infers ``Discrete(m + 1)``, with
+                ``m`` the largest state or next state in the records: pass the env's space
+                when some states were never logged, since the state count shapes the model.
+                A ``Box`` space takes state columns of shape (rows, ``*space.shape``).
+            action_space: The (Discrete) action space; ``None`` infers ``Discrete(m + 1)``
+                from the largest action, likewise.
+            horizon: The horizon T (steps lie in ``[0, T)``); ``None`` takes the longest episode.
+            metadata: Free-form JSON-ready information for the dataset.
+            columns: Maps a default name to the records' own, e.g. ``{"state": "obs"}``.
+
+        Returns:
+            An :class:`EpisodeDataset`.
+
+        Raises:
+            TypeError: if ``records`` is not a mapping or DataFrame, or a space is of a kind
+                the dataset does not hold.
+            ValueError: for no rows, missing columns, columns of unequal lengths or
+                non-numeric values, and, naming the episode and the row (its position in
+                the input), steps that do not count 0, 1, ... (a gap, a duplicate, a start
+                other than 0), a step beyond ``horizon``, non-integer or out-of-space states
+                and actions, a NaN or infinite reward, a flag that is not 0/1, a
+                ``next_state`` that disagrees with the next row's state, or a terminated or
+                truncated flag before an episode's last step.
+
+        Example:
+            >>> rows = {"episode": [1, 0, 0], "step": [0, 1, 0], "state": [2, 1, 0],
+            ...         "action": [0, 1, 1], "reward": [0.0, 1.0, 0.5], "next_state": [3, 3, 1],
+            ...         "terminated": [True, True, False], "truncated": [False, False, False]}
+            >>> data = EpisodeDataset.from_records(rows)
+            >>> data.episode_lengths.tolist(), data.observations.tolist(), data.n_states
+            ([2, 1], [0, 1, 3, 2, 3], 4)
+        """
+        return cls(
+            **_Records(records, columns).arrays(observation_space, action_space, horizon),
+            metadata=dict(metadata or {}),
+        )
+
+    def to_records(self, columns: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
+        """The dataset as a table of rows, one per step: the inverse of :meth:`from_records`.
+
+        Args:
+            columns: Maps a default name of :data:`RECORD_COLUMNS` to the name to write.
+
+        Returns:
+            A dict of fresh column arrays (``pandas.DataFrame(data.to_records())`` makes a
+            frame of a Discrete-state dataset); episodes are numbered 0, 1, ... in order.
+        """
+        names = _record_names(columns)
+        tr = self.transitions()
+        rows = {
+            "episode": np.repeat(np.arange(self.n_episodes), self.episode_lengths),
+            "step": self.timesteps.copy(),
+            "state": tr["obs"],
+            "action": self.actions.copy(),
+            "reward": self.rewards.copy(),
+            "next_state": tr["next_obs"],
+            "terminated": self.terminations.copy(),
+            "truncated": self.truncations.copy(),
+        }
+        return {names[k]: v for k, v in rows.items()}
+
     def _same_spaces(self, other: EpisodeDataset) -> bool:
         spaces_of = ("observation_space", "action_space")
         return all(space_to_json(getattr(self, k)) == space_to_json(getattr(other, k)) for k in spaces_of)
@@ -465,6 +550,260 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     total = int(lengths.sum())
     offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
     return np.arange(total) + offsets
+
+
+#: Default column names of :meth:`EpisodeDataset.from_records` and :meth:`EpisodeDataset.to_records`.
+RECORD_COLUMNS = ("episode", "step", "state", "action", "reward", "next_state", "terminated", "truncated")
+
+
+def _record_names(columns: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Each default record column name mapped to the caller's name for it."""
+    if columns is None:
+        columns = {}
+    if not isinstance(columns, Mapping):
+        raise TypeError(f"columns must map default column names to yours, got {type(columns).__name__}")
+    unknown = [k for k in columns if k not in RECORD_COLUMNS]
+    if unknown:
+        raise ValueError(
+            f"columns= has unknown key(s) {unknown}; the keys are the default names {list(RECORD_COLUMNS)}"
+        )
+    names = {k: columns.get(k, k) for k in RECORD_COLUMNS}
+    theirs = list(names.values())
+    shared = sorted({str(v) for v in theirs if theirs.count(v) > 1})
+    if shared:
+        raise ValueError(f"columns= maps two fields to the same column(s) {shared}")
+    return names
+
+
+def _py(value: Any) -> Any:
+    """A numpy scalar as the Python value it holds, so messages read ``3``, not ``np.int64(3)``."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
+class _Records:
+    """The columns of :meth:`EpisodeDataset.from_records`, with messages naming episodes and input rows."""
+
+    def __init__(self, records: Any, columns: Mapping[str, Any] | None) -> None:
+        self.names = _record_names(columns)
+        self.index: Any = None  # a DataFrame's row labels, for messages
+        if isinstance(records, Mapping):
+            raw = records
+        elif hasattr(records, "columns") and hasattr(records, "index") and hasattr(records, "__getitem__"):
+            # A pandas DataFrame, duck-typed: pandas stays optional.
+            raw = {c: records[c] for c in records.columns}
+            self.index = records.index
+        else:
+            raise TypeError(f"records must be a pandas DataFrame or a mapping of columns, got {type(records).__name__}")
+        missing = [theirs for theirs in self.names.values() if theirs not in raw]
+        if missing:
+            found = [str(c) for c in raw]
+            raise ValueError(f"records lack the column(s) {missing} (found {found}); columns= maps other names")
+        self.cols: dict[str, np.ndarray] = {}
+        for ours, theirs in self.names.items():
+            col = raw[theirs]
+            col = col.to_numpy() if hasattr(col, "to_numpy") else np.asarray(col)
+            if col.ndim == 0:
+                raise ValueError(f"column {theirs!r} must hold one value per row, got a scalar")
+            self.cols[ours] = col
+        lengths = {self.names[k]: len(v) for k, v in self.cols.items()}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"record columns differ in length: {lengths}")
+        self.n = len(self.cols["episode"])
+        if self.n == 0:
+            raise ValueError("records hold no rows; a dataset needs at least one episode")
+        self.codes = self._episode_codes()
+
+    # --- messages ------------------------------------------------------------------
+    def row(self, i: int) -> str:
+        """Input row ``i``, with its DataFrame label when that differs from the position."""
+        label = None if self.index is None else _py(self.index[i])
+        return f"row {i}" if label is None or label == i else f"row {i} (index {label!r})"
+
+    def where(self, i: int) -> str:
+        return f"episode {_py(self.cols['episode'][i])!r}, {self.row(i)}"
+
+    # --- columns -------------------------------------------------------------------
+    def _episode_codes(self) -> np.ndarray:
+        """Episode numbers 0..N-1 in the order of the sorted episode ids."""
+        ep, name = self.cols["episode"], self.names["episode"]
+        if ep.ndim != 1:
+            raise ValueError(f"column {name!r} must hold one value per row, got shape {ep.shape}")
+        if ep.dtype.kind == "O":
+            # Object columns (pandas strings, lists of ids): sortable only if all strings or all numbers.
+            kinds = {"str" if isinstance(v, str) else "num" if isinstance(_py(v), (int, float)) else "?" for v in ep}
+            if len(kinds) != 1 or "?" in kinds:
+                raise ValueError(f"episode ids (column {name!r}) must be all numbers or all strings, to be sorted")
+            ep = np.asarray(ep.tolist())
+        if ep.dtype.kind not in "biufUS":
+            raise ValueError(f"episode ids (column {name!r}) must be numbers or strings, got dtype {ep.dtype}")
+        if ep.dtype.kind == "f" and not np.all(np.isfinite(ep)):
+            i = int(np.flatnonzero(~np.isfinite(ep))[0])
+            raise ValueError(f"episode ids (column {name!r}) must be finite: {self.row(i)} has {_py(ep[i])}")
+        return np.unique(ep, return_inverse=True)[1].reshape(-1)
+
+    def ints(self, key: str) -> np.ndarray:
+        """A 1-d integer column, or a ValueError naming the first bad row."""
+        arr, name = self.cols[key], self.names[key]
+        if arr.ndim != 1:
+            raise ValueError(f"column {name!r} must hold one value per row, got shape {arr.shape}")
+        if arr.dtype.kind == "f":
+            bad = ~np.isfinite(arr) | (arr != np.round(arr))
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"column {name!r} must hold integers: {self.where(i)} has {_py(arr[i])}")
+        elif arr.dtype.kind not in "iub":
+            raise ValueError(f"column {name!r} must be numeric, got dtype {arr.dtype}")
+        return arr.astype(np.int64)
+
+    def floats(self, key: str, shape: tuple[int, ...] = ()) -> np.ndarray:
+        """A finite float column of rows of ``shape``, or a ValueError naming the first bad row."""
+        arr, name = self.cols[key], self.names[key]
+        if arr.dtype.kind == "O" and shape:
+            try:  # a DataFrame column of arrays
+                arr = np.stack([np.asarray(v, dtype=np.float64) for v in arr])
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"column {name!r} must hold arrays of shape {shape}: {err}") from err
+        if arr.dtype.kind not in "iubf":
+            raise ValueError(f"column {name!r} must be numeric, got dtype {arr.dtype}")
+        if arr.shape[1:] != shape:
+            raise ValueError(f"column {name!r} must hold rows of shape {shape}, got {arr.shape[1:]}")
+        arr = arr.astype(np.float64)
+        bad = ~np.isfinite(arr.reshape(self.n, -1)).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{name!r} must be finite (no NaN or inf): {self.where(i)} has {arr[i].tolist()}")
+        return arr
+
+    def flags(self, key: str) -> np.ndarray:
+        """A 1-d boolean column (bools, or numbers that are 0 or 1)."""
+        arr, name = self.cols[key], self.names[key]
+        if arr.ndim != 1:
+            raise ValueError(f"column {name!r} must hold one value per row, got shape {arr.shape}")
+        if arr.dtype.kind == "b":
+            return arr.astype(bool)
+        if arr.dtype.kind not in "iuf":
+            raise ValueError(f"column {name!r} must hold booleans, got dtype {arr.dtype}")
+        bad = (arr != 0) & (arr != 1)  # NaN is neither
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"column {name!r} must hold booleans (or 0/1): {self.where(i)} has {_py(arr[i])}")
+        return arr == 1
+
+    def in_discrete(self, key: str, values: np.ndarray, space: spaces.Discrete) -> None:
+        lo, hi = int(space.start), int(space.start + space.n)
+        bad = (values < lo) | (values >= hi)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{self.names[key]!r} {values[i]} is outside the space {space} "
+                f"(values in [{lo}, {hi})): {self.where(i)}"
+            )
+
+    # --- the dataset -----------------------------------------------------------------
+    def states(self, space: spaces.Space | None) -> tuple[spaces.Space, np.ndarray, np.ndarray]:
+        """The observation space and the state and next-state columns, checked against it."""
+        if space is None or isinstance(space, spaces.Discrete):
+            s, s2 = self.ints("state"), self.ints("next_state")
+            # A state never logged cannot be inferred: Discrete(max + 1) is the smallest space that fits.
+            space = space if space is not None else spaces.Discrete(max(int(s.max()), int(s2.max()), 0) + 1)
+            self.in_discrete("state", s, space)
+            self.in_discrete("next_state", s2, space)
+            return space, s, s2
+        space_to_json(space)  # TypeError for kinds the dataset does not hold
+        shape = tuple(space.shape)
+        low = np.broadcast_to(space.low, shape).reshape(-1)
+        high = np.broadcast_to(space.high, shape).reshape(-1)
+        out = []
+        for key in ("state", "next_state"):
+            arr = self.floats(key, shape)
+            flat = arr.reshape(self.n, -1)
+            bad = ((flat < low) | (flat > high)).any(axis=1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"{self.names[key]!r} lies outside the Box bounds: {self.where(i)}")
+            out.append(arr)
+        return space, out[0], out[1]
+
+    def arrays(
+        self, observation_space: spaces.Space | None, action_space: spaces.Discrete | None, horizon: int | None
+    ) -> dict[str, Any]:
+        """The :class:`EpisodeDataset` constructor's arguments (all but ``metadata``)."""
+        steps = self.ints("step")
+        order = np.lexsort((steps, self.codes))  # stable: by episode, then step
+        codes, t = self.codes[order], steps[order]
+        first = np.r_[True, codes[1:] != codes[:-1]]
+        last = np.r_[codes[1:] != codes[:-1], True]
+        step_name = self.names["step"]
+        starts = np.flatnonzero(first & (t != 0))
+        if starts.size:
+            i = int(order[starts[0]])
+            raise ValueError(f"{self.where(i)}: the episode starts at {step_name} {t[starts[0]]}, not 0")
+        jump = np.r_[0, np.diff(t)]
+        bad = np.flatnonzero(~first & (jump != 1))
+        if bad.size:
+            k = int(bad[0])
+            i, j = int(order[k - 1]), int(order[k])
+            ep = f"episode {_py(self.cols['episode'][i])!r}"
+            if jump[k] == 0:
+                raise ValueError(f"{ep} has {step_name} {t[k]} twice: {self.row(i)} and {self.row(j)}")
+            raise ValueError(
+                f"{ep} jumps from {step_name} {t[k - 1]} ({self.row(i)}) to {t[k]} ({self.row(j)}): "
+                f"steps {t[k - 1] + 1}..{t[k] - 1} are missing"
+            )
+        lengths = np.bincount(codes)
+        if horizon is None:
+            horizon = int(lengths.max())
+        horizon = check_count(horizon, "horizon")
+        beyond = np.flatnonzero(t >= horizon)
+        if beyond.size:
+            i = int(order[beyond[0]])
+            raise ValueError(f"{self.where(i)}: {step_name} {t[beyond[0]]} is beyond the horizon {horizon}")
+
+        actions = self.ints("action")
+        if action_space is None:
+            action_space = spaces.Discrete(max(int(actions.max()), 0) + 1)
+        if not isinstance(action_space, spaces.Discrete):
+            raise TypeError(f"actions must come from a Discrete space, got {type(action_space).__name__}")
+        self.in_discrete("action", actions, action_space)
+        observation_space, s, s2 = self.states(observation_space)
+        rewards = self.floats("reward")
+        terminated, truncated = self.flags("terminated"), self.flags("truncated")
+
+        s, s2 = s[order], s2[order]
+        differs = (s2[:-1] != s[1:]).reshape(self.n - 1, -1).any(axis=1) & ~last[:-1]
+        if differs.any():
+            k = int(np.flatnonzero(differs)[0])
+            i, j = int(order[k]), int(order[k + 1])
+            raise ValueError(
+                f"{self.where(i)}: {self.names['next_state']!r} {s2[k].tolist()} at {step_name} {t[k]} disagrees "
+                f"with the {self.names['state']!r} {s[k + 1].tolist()} of the next step ({self.row(j)})"
+            )
+        end_of = np.flatnonzero(last)[codes]  # each sorted row's episode's last row
+        for key, flag in (("terminated", terminated), ("truncated", truncated)):
+            early = np.flatnonzero(flag[order] & ~last)
+            if early.size:
+                k = int(early[0])
+                raise ValueError(
+                    f"{self.where(int(order[k]))}: {self.names[key]!r} at {step_name} {t[k]}, before the episode's "
+                    f"last step {t[end_of[k]]} ({self.row(int(order[end_of[k]]))}): only the last step may end it"
+                )
+        # Step k of episode i is observation row k + i; each episode's final row follows its last step.
+        observations = np.empty((self.n + len(lengths), *s.shape[1:]), dtype=s.dtype)
+        observations[np.arange(self.n) + codes] = s
+        ends = np.flatnonzero(last)
+        observations[ends + codes[ends] + 1] = s2[ends]
+        return {
+            "observations": observations,
+            "actions": actions[order],
+            "rewards": rewards[order],
+            "timesteps": t,
+            "terminations": terminated[order],
+            "truncations": truncated[order],
+            "episode_lengths": lengths,
+            "observation_space": observation_space,
+            "action_space": action_space,
+            "horizon": horizon,
+        }
 
 
 def collect(

@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from gymnasium import spaces
 
-from sltd_envs.core.checks import check_index
+from sltd_envs.core.checks import check_count, check_index
 from sltd_envs.core.sampling import categorical_one
 from sltd_envs.core.tabular import validate_policy_table
 
@@ -56,6 +56,35 @@ class TabularPolicy:
         if env_id is not None and not isinstance(env_id, str):
             raise TypeError(f"env_id must be a string or None, got {type(env_id).__name__}")
         self.env_id = env_id
+
+    @classmethod
+    def stationary(
+        cls, table: np.ndarray, horizon: int, name: str = "policy", *, env_id: str | None = None
+    ) -> TabularPolicy:
+        """A policy that acts the same at every step: an (S, A) table tiled to (T, S, A).
+
+        Args:
+            table: Probabilities ``pi[s, a]`` of shape (S, A); rows sum to one.
+            horizon: The number of decision steps T (for a Gymnasium env, its ``max_episode_steps``).
+            name, env_id: As for the constructor.
+
+        Raises:
+            ValueError: if ``table`` is not 2-d or not a table of probabilities, or
+                ``horizon`` is not a positive integer.
+
+        Example:
+            >>> pi = TabularPolicy.stationary(np.array([[0.2, 0.8], [1.0, 0.0]]), horizon=3)
+            >>> pi.table.shape, pi.action_probs(0, t=2)
+            ((3, 2, 2), array([0.2, 0.8]))
+        """
+        horizon = check_count(horizon, "horizon")
+        table = np.asarray(table, dtype=np.float64)
+        if table.ndim != 2:
+            raise ValueError(f"a stationary {name} table must have shape (S, A), got {table.shape}")
+        # Check the (S, A) rows once, before tiling them T times.
+        validate_policy_table(table[None], name)
+        # A real copy, not a stride-0 broadcast view: callers may copy and edit single steps.
+        return cls(np.tile(table, (horizon, 1, 1)), name=name, env_id=env_id)
 
     @property
     def horizon(self) -> int:
