@@ -601,7 +601,13 @@ class _Records:
         self.cols: dict[str, np.ndarray] = {}
         for ours, theirs in self.names.items():
             col = raw[theirs]
-            col = col.to_numpy() if hasattr(col, "to_numpy") else np.asarray(col)
+            if hasattr(col, "to_numpy"):
+                col = col.to_numpy()
+            elif not isinstance(col, np.ndarray):
+                # numpy would turn [1, "a"] into ["1", "a"]: lists holding strings stay objects, checked as such.
+                col = np.asarray(col)
+                if col.dtype.kind in "US":
+                    col = np.asarray(raw[theirs], dtype=object)
             if col.ndim == 0:
                 raise ValueError(f"column {theirs!r} must hold one value per row, got a scalar")
             self.cols[ours] = col
@@ -645,7 +651,8 @@ class _Records:
         """A 1-d integer column, or a ValueError naming the first bad row."""
         arr, name = self.cols[key], self.names[key]
         if arr.ndim != 1:
-            raise ValueError(f"column {name!r} must hold one value per row, got shape {arr.shape}")
+            hint = "; vector states need a Box observation_space=" if key in ("state", "next_state") else ""
+            raise ValueError(f"column {name!r} must hold one value per row, got shape {arr.shape}{hint}")
         if arr.dtype.kind == "f":
             bad = ~np.isfinite(arr) | (arr != np.round(arr))
             if bad.any():

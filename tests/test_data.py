@@ -313,3 +313,218 @@ def test_box_dataset_round_trip_raises_no_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # e.g. "Box low's precision lowered by casting to float32"
         assert EpisodeDataset.load(path) == data
+
+
+# --- issue 13 item 7: EpisodeDataset.from_records / to_records -----------------------------
+
+
+def _rows(**changes):
+    """Two episodes of logged rows, the second listed first: episode 1 (rows 0-1), episode 0 (rows 2-4)."""
+    rows = {
+        "episode": [1, 1, 0, 0, 0],
+        "step": [0, 1, 0, 1, 2],
+        "state": [2, 0, 0, 1, 2],
+        "action": [1, 0, 0, 1, 0],
+        "reward": [0.5, 1.0, 0.0, -1.0, 2.0],
+        "next_state": [0, 1, 1, 2, 3],
+        "terminated": [False, False, False, False, True],
+        "truncated": [False, True, False, False, False],
+    }
+    for key, value in changes.items():
+        if value is None:
+            del rows[key]
+        else:
+            rows[key] = value
+    return rows
+
+
+def _kw(data):
+    return {"observation_space": data.observation_space, "action_space": data.action_space, "horizon": data.horizon}
+
+
+def test_from_records_sorts_rows_and_infers_spaces():
+    data = EpisodeDataset.from_records(_rows(), metadata={"source": "log"})
+    assert data.episode_lengths.tolist() == [3, 2]  # episodes by sorted id, steps in order
+    assert data.observations.tolist() == [0, 1, 2, 3, 2, 0, 1]
+    assert data.actions.tolist() == [0, 1, 0, 1, 0]
+    assert data.rewards.tolist() == [0.0, -1.0, 2.0, 0.5, 1.0]
+    assert data.terminations.tolist() == [False, False, True, False, False]
+    assert data.truncations.tolist() == [False, False, False, False, True]
+    assert data.observation_space == spaces.Discrete(4) and data.action_space == spaces.Discrete(2)
+    assert data.horizon == 3 and data.metadata == {"source": "log"}
+    # Explicit spaces and horizon win; 0/1 flags, integral float steps and string ids are accepted.
+    wide = EpisodeDataset.from_records(
+        _rows(
+            episode=["b", "b", "a", "a", "a"],
+            step=[0.0, 1.0, 0.0, 1.0, 2.0],
+            terminated=[0, 0, 0, 0, 1],
+        ),
+        observation_space=spaces.Discrete(6),
+        action_space=spaces.Discrete(3),
+        horizon=10,
+    )
+    assert wide.observations.tolist() == data.observations.tolist()
+    assert (wide.n_states, wide.n_actions, wide.horizon) == (6, 3, 10)
+
+
+def test_to_records_round_trips_and_is_a_copy(synthetic_data):
+    d = synthetic_data
+    rec = d.to_records()
+    assert list(rec) == ["episode", "step", "state", "action", "reward", "next_state", "terminated", "truncated"]
+    assert all(len(v) == d.n_transitions for v in rec.values())
+    assert EpisodeDataset.from_records(rec, **_kw(d)) == d
+    rec["action"][:] = 0
+    rec["state"][:] = 0
+    assert EpisodeDataset.from_records(d.to_records(), **_kw(d)) == d  # the dataset was not touched
+    renamed = d.to_records(columns={"state": "obs", "next_state": "obs2", "episode": "id"})
+    assert {"obs", "obs2", "id"} <= set(renamed) and "state" not in renamed
+    back = EpisodeDataset.from_records(
+        renamed, columns={"state": "obs", "next_state": "obs2", "episode": "id"}, **_kw(d)
+    )
+    assert back == d
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_from_records_round_trips_any_row_order(synthetic_data, seed):
+    d = synthetic_data
+    rec = d.to_records()
+    perm = np.random.default_rng(seed).permutation(d.n_transitions)
+    assert EpisodeDataset.from_records({k: v[perm] for k, v in rec.items()}, **_kw(d)) == d
+    # Lists instead of arrays, episode ids relabelled to other (still increasing) numbers.
+    lists = {k: v[perm].tolist() for k, v in rec.items()}
+    lists["episode"] = [10 * e + 7 for e in lists["episode"]]
+    assert EpisodeDataset.from_records(lists, **_kw(d)) == d
+
+
+def test_from_records_round_trips_ragged_and_box_episodes():
+    ragged = collect(ContinuousToy(), Uniform(3), n_episodes=12, seed=4)
+    assert len(set(ragged.episode_lengths.tolist())) > 1
+    rec = ragged.to_records()
+    assert rec["state"].shape == (ragged.n_transitions, 2)
+    perm = np.random.default_rng(0).permutation(ragged.n_transitions)
+    assert EpisodeDataset.from_records({k: v[perm] for k, v in rec.items()}, **_kw(ragged)) == ragged
+    with pytest.raises(
+        ValueError, match=rf"'state' must hold one value per row, got shape \({ragged.n_transitions}, 2\); vector"
+    ):
+        EpisodeDataset.from_records(rec)  # Box states need their space
+
+
+def test_from_records_reads_a_pandas_dataframe(synthetic_data):
+    pd = pytest.importorskip("pandas")
+    d = synthetic_data
+    frame = pd.DataFrame(d.to_records()).sample(frac=1.0, random_state=0)  # shuffled, index labels kept
+    assert EpisodeDataset.from_records(frame, **_kw(d)) == d
+    assert EpisodeDataset.from_records(frame.reset_index(drop=True), **_kw(d)) == d
+    named = frame.rename(columns={"state": "s", "action": "a"})
+    assert EpisodeDataset.from_records(named, columns={"state": "s", "action": "a"}, **_kw(d)) == d
+    # String episode ids (an object column) sort like the numbers they spell when zero-padded.
+    padded = frame.assign(episode=frame["episode"].map(lambda e: f"ep{e:03d}"))
+    assert EpisodeDataset.from_records(padded, **_kw(d)) == d
+    # Messages name the row by position and, where it differs, by the frame's index label.
+    bad = frame.copy()
+    bad.iloc[0, bad.columns.get_loc("reward")] = np.nan
+    label, episode = frame.index[0], frame["episode"].iloc[0]
+    with pytest.raises(ValueError, match=rf"'reward' must be finite .*: episode {episode}, row 0 \(index {label}\)"):
+        EpisodeDataset.from_records(bad, **_kw(d))
+    # A Box dataset as a frame with a column of arrays.
+    box = collect(ContinuousToy(), Uniform(3), n_episodes=4, seed=1)
+    rec = box.to_records()
+    frame = pd.DataFrame({k: list(v) if v.ndim > 1 else v for k, v in rec.items()})
+    assert EpisodeDataset.from_records(frame, **_kw(box)) == box
+
+
+@pytest.mark.parametrize(
+    ("rows", "kwargs", "match"),
+    [
+        (
+            _rows(step=[0, 1, 0, 2, 3]),
+            {},
+            r"episode 0 jumps from step 0 \(row 2\) to 2 \(row 3\): steps 1..1 are missing",
+        ),
+        (_rows(step=[0, 1, 0, 1, 1]), {}, r"episode 0 has step 1 twice: row 3 and row 4"),
+        (_rows(step=[1, 2, 0, 1, 2]), {}, r"episode 1, row 0: the episode starts at step 1, not 0"),
+        (_rows(step=[0, 1, -1, 0, 1]), {}, r"episode 0, row 2: the episode starts at step -1, not 0"),
+        (_rows(), {"horizon": 2}, r"episode 0, row 4: step 2 is beyond the horizon 2"),
+        (_rows(), {"horizon": 0}, r"horizon must be a positive integer"),
+        (
+            _rows(next_state=[0, 1, 1, 0, 3]),
+            {},
+            r"episode 0, row 3: 'next_state' 0 at step 1 disagrees with the 'state' 2 of the next step \(row 4\)",
+        ),
+        (
+            _rows(terminated=[False, False, True, False, True]),
+            {},
+            r"episode 0, row 2: 'terminated' at step 0, before the episode's last step 2 \(row 4\)",
+        ),
+        (
+            _rows(truncated=[True, True, False, False, False]),
+            {},
+            r"episode 1, row 0: 'truncated' at step 0, before the episode's last step 1 \(row 1\)",
+        ),
+        (
+            _rows(),
+            {"observation_space": spaces.Discrete(3)},
+            r"'next_state' 3 is outside the space Discrete\(3\).*episode 0, row 4",
+        ),
+        (_rows(state=[2, 0, -1, 1, 2]), {}, r"'state' -1 is outside the space Discrete\(4\).*episode 0, row 2"),
+        (
+            _rows(),
+            {"action_space": spaces.Discrete(1)},
+            r"'action' 1 is outside the space Discrete\(1\).*episode 1, row 0",
+        ),
+        (_rows(action=[1, 0, 0, 1, -2]), {}, r"'action' -2 is outside the space .*episode 0, row 4"),
+        (_rows(state=[2, 0, 0, 1.5, 2]), {}, r"column 'state' must hold integers: episode 0, row 3 has 1.5"),
+        (_rows(step=[0, 1, 0, np.nan, 2]), {}, r"column 'step' must hold integers: episode 0, row 3 has nan"),
+        (
+            _rows(reward=[0.5, 1.0, np.nan, -1.0, 2.0]),
+            {},
+            r"'reward' must be finite \(no NaN or inf\): episode 0, row 2",
+        ),
+        (
+            _rows(reward=[0.5, np.inf, 0.0, -1.0, 2.0]),
+            {},
+            r"'reward' must be finite \(no NaN or inf\): episode 1, row 1",
+        ),
+        (_rows(reward=["a", "b", "c", "d", "e"]), {}, r"column 'reward' must be numeric"),
+        (
+            _rows(terminated=[0, 0, 0, 0, 2]),
+            {},
+            r"column 'terminated' must hold booleans \(or 0/1\): episode 0, row 4 has 2",
+        ),
+        (
+            _rows(truncated=[0, 1, 0, 0, np.nan]),
+            {},
+            r"column 'truncated' must hold booleans \(or 0/1\): episode 0, row 4",
+        ),
+        (_rows(truncated=None), {}, r"records lack the column\(s\) \['truncated'\]"),
+        (_rows(state=None, next_state=None), {}, r"lack the column\(s\) \['state', 'next_state'\]"),
+        (_rows(), {"columns": {"state": "obs"}}, r"lack the column\(s\) \['obs'\].*columns= maps other names"),
+        (_rows(), {"columns": {"obs": "state"}}, r"columns= has unknown key\(s\) \['obs'\]"),
+        (
+            _rows(),
+            {"columns": {"next_state": "state"}},
+            r"columns= maps two fields to the same column\(s\) \['state'\]",
+        ),
+        (_rows(reward=[0.5, 1.0, 0.0, -1.0]), {}, r"record columns differ in length: .*'reward': 4"),
+        (_rows(reward=1.0), {}, r"column 'reward' must hold one value per row, got a scalar"),
+        ({k: [] for k in _rows()}, {}, r"records hold no rows"),
+        (_rows(episode=[1, 1, 0, 0, np.nan]), {}, r"episode ids \(column 'episode'\) must be finite: row 4 has nan"),
+        (_rows(episode=[1, 1, "a", "a", "a"]), {}, r"must be all numbers or all strings"),
+        (_rows(episode=np.array([1, 1, None, 0, 0], dtype=object)), {}, r"must be all numbers or all strings"),
+    ],
+)
+def test_from_records_rejects_bad_rows(rows, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        EpisodeDataset.from_records(rows, **kwargs)
+
+
+def test_from_records_rejects_wrong_types():
+    with pytest.raises(TypeError, match="records must be a pandas DataFrame or a mapping of columns, got list"):
+        EpisodeDataset.from_records([_rows()])
+    with pytest.raises(TypeError, match="actions must come from a Discrete space"):
+        EpisodeDataset.from_records(_rows(), action_space=spaces.Box(0, 1, shape=(1,)))
+    with pytest.raises(TypeError, match="columns must map default column names to yours"):
+        EpisodeDataset.from_records(_rows(), columns=["state"])
+    box = spaces.Box(-1.0, 1.0, shape=(2,))
+    with pytest.raises(ValueError, match=r"column 'state' must hold rows of shape \(2,\), got \(\)"):
+        EpisodeDataset.from_records(_rows(), observation_space=box)
