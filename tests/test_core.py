@@ -108,3 +108,40 @@ def test_predict_protocol_tracks_step():
         pol.predict(np.array([0]))
     acts, _ = pol.predict(np.array([0]), rng=np.random.default_rng(0))
     assert acts.tolist() == [0]
+
+
+# --- issue 13 item 1: TabularPolicy.stationary ------------------------------------------------
+
+
+def test_stationary_policy_is_the_tiled_table():
+    table = np.random.default_rng(4).dirichlet(np.ones(3), size=5)
+    pol = TabularPolicy.stationary(table, horizon=4, name="pi", env_id="sltd/Synthetic-v0")
+    tiled = TabularPolicy(np.tile(table, (4, 1, 1)), name="pi")
+    np.testing.assert_array_equal(pol.table, tiled.table)
+    assert (pol.horizon, pol.n_states, pol.n_actions) == (4, 5, 3)
+    assert pol.name == "pi" and pol.env_id == "sltd/Synthetic-v0"
+    for t in range(4):
+        np.testing.assert_array_equal(pol.action_probs(2, t), table[2])
+    with pytest.raises(ValueError, match="read-only"):
+        pol.table[0, 0, 0] = 1.0
+    table[0] = [1.0, 0.0, 0.0]  # the policy holds its own copy
+    np.testing.assert_array_equal(pol.table[:, 0], tiled.table[:, 0])
+    assert TabularPolicy.stationary(table.tolist(), 1).table.shape == (1, 5, 3)  # lists too
+
+
+@pytest.mark.parametrize(
+    ("table", "horizon", "match"),
+    [
+        (np.full((2, 3, 2), 0.5), 4, r"a stationary policy table must have shape \(S, A\), got \(2, 3, 2\)"),
+        (np.full(3, 1 / 3), 4, r"a stationary policy table must have shape \(S, A\), got \(3,\)"),
+        (np.full((3, 2), 0.4), 4, "rows must sum to 1 over actions"),
+        (np.array([[1.5, -0.5]]), 4, "finite non-negative probabilities"),
+        (np.array([[np.nan, 1.0]]), 4, "finite non-negative probabilities"),
+        (np.full((3, 2), 0.5), 0, "horizon must be a positive integer, got 0"),
+        (np.full((3, 2), 0.5), 2.5, "horizon must be a positive integer, got 2.5"),
+        (np.full((3, 2), 0.5), True, "horizon must be a positive integer, got True"),
+    ],
+)
+def test_stationary_policy_rejects_bad_input(table, horizon, match):
+    with pytest.raises(ValueError, match=match):
+        TabularPolicy.stationary(table, horizon)
