@@ -5,7 +5,8 @@ the expert acts. A *permanent* deferral policy (``deferral_policy.permanent``, e
 Augmented-MDP baseline) hands over for good: after its first deferral the expert acts for
 the rest of the episode, and those steps count as deferred. Values are the env's own
 returns, never cost-penalized (as in the paper); the deferral frequency is the fraction
-of all steps that were deferred.
+of the steps taken that were deferred, E[deferred steps] / E[steps taken], in both (an
+episode that terminates early takes fewer steps; a tabular model's absorbing sink takes none).
 """
 
 from __future__ import annotations
@@ -243,31 +244,53 @@ def exact_value(
     initial_state: int | np.ndarray = 0,
     *,
     permanent: bool | None = None,
+    sink: int | None = None,
 ) -> EvalResult:
     """Exact value and expected deferral frequency of the composed policy (no sampling).
+
+    The deferral frequency is E[deferred steps] / E[steps taken], the figure
+    :func:`evaluate` estimates by Σ deferred / Σ steps. Without a sink every episode
+    takes T steps, so it is E[deferred steps] / T. Steps in an absorbing *sink* (where
+    :func:`sltd_envs.core.tabular_model` sends terminated episodes) are not taken: the
+    rule is never consulted there, and they count neither as deferred nor as steps.
+
+    Policies and rules may cover the env's S states while the model has S + 1 (as
+    :func:`~sltd_envs.core.tabular_model` returns): the model's last state is then the
+    sink, padded with a uniform action row that never defers (any row gives the same
+    value there), and an initial distribution of shape (S,) gets zero sink mass.
 
     Args:
         P: True transitions (T, S, A, S).
         R: True expected rewards (T, S, A).
-        target_policy, expert_policy: Tabular policies (``.table``) or (T, S, A) arrays.
+        target_policy, expert_policy: Tabular policies (``.table``) or (T, S, A) arrays,
+            or (T, S - 1, A) to leave out the sink.
         deferral_policy: A :class:`DeferralPolicy` or a (T, S) array of decisions (or
-            deferral probabilities, for a stochastic rule).
-        initial_state: A start state index, or an initial distribution of shape (S,).
+            deferral probabilities, for a stochastic rule); (T, S - 1) leaves out the sink.
+        initial_state: A start state index, or an initial distribution of shape (S,)
+            (or (S - 1,) with the sink left out).
         permanent: Whether the first deferral hands over for good; ``None`` (the
             default) reads ``deferral_policy.permanent`` (``False`` for a bare array).
+        sink: Index of the absorbing, zero-reward state whose steps are not taken, for
+            tables that already cover it; ``None`` means the last state when a table
+            leaves it out, else no sink.
 
     Returns:
         An :class:`EvalResult` with ``value_se2 = 0``; ``first_deferral`` is the
         expected first-deferral step among episodes that defer.
+
+    Raises:
+        ValueError: on shapes that disagree, a ``sink`` that is not absorbing with zero
+            reward, or a start in the sink.
     """
     P, R = validate_model(P, R)
     T, S, _ = R.shape
     tar = policy_table(target_policy, "target_policy")
     exp = policy_table(expert_policy, "expert_policy")
-    if tar.shape != R.shape or exp.shape != R.shape:
-        raise ValueError(f"policy tables must have shape {R.shape}, got {tar.shape} and {exp.shape}")
     g = deferral_policy.decisions if isinstance(deferral_policy, DeferralPolicy) else np.asarray(deferral_policy)
     g = g.astype(np.float64)
+    tar, exp, g, initial_state, sink = _pad_sink(P, R, tar, exp, g, initial_state, sink)
+    if tar.shape != R.shape or exp.shape != R.shape:
+        raise ValueError(f"policy tables must have shape {R.shape}, got {tar.shape} and {exp.shape}")
     if g.shape != (T, S):
         raise ValueError(f"deferral decisions must have shape {(T, S)}, got {g.shape}")
     if np.ndim(initial_state) == 0:
@@ -278,15 +301,23 @@ def exact_value(
         d0 = np.asarray(initial_state, dtype=np.float64)
         if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
             raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
+    live = None
+    if sink is not None:
+        if d0[sink] > 0:
+            raise ValueError(f"initial_state puts mass on the sink state {sink}: an episode must take a step")
+        live = np.arange(S) != sink
+        g[:, sink] = 0.0  # the rule is never consulted where no step is taken
     if permanent is None:
         permanent = is_permanent(deferral_policy)
     if permanent:
-        value, freq = _permanent_value(P, R, tar, exp, g, d0)
+        value, freq = _permanent_value(P, R, tar, exp, g, d0, live)
     else:
         mix = mixture_table(tar, exp, g)
         _, V = policy_q_values(P, R, mix)
         occ = state_occupancy(P, mix, d0)[:T]
-        freq = float((occ * g).sum() / T)
+        # Without a sink every episode takes T steps (dividing by T keeps the old bits).
+        steps = T if live is None else occ[:, live].sum()
+        freq = float((occ * g).sum() / steps)
         value = float(d0 @ V[0])
     # First deferral: propagate the mass that has not deferred yet (the same for a
     # permanent rule: before its first deferral it follows the target either way).
@@ -299,8 +330,62 @@ def exact_value(
     return EvalResult(value_mean=value, value_se2=0.0, defer_frequency=freq, first_deferral=first)
 
 
+def _pad_sink(
+    P: np.ndarray,
+    R: np.ndarray,
+    tar: np.ndarray,
+    exp: np.ndarray,
+    g: np.ndarray,
+    initial_state: int | np.ndarray,
+    sink: int | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | np.ndarray, int | None]:
+    """Pad tables that leave out the model's last state, and check the sink.
+
+    A table over S - 1 states on an S-state model means the last state is the sink
+    (absorbing, zero reward): policies get a uniform row there, the rule never defers.
+    Other shapes pass through, for the callers' shape errors to name.
+    """
+    T, S, A = R.shape
+    short = [x.ndim >= 2 and x.shape[1] == S - 1 for x in (tar, exp, g)]
+    short.append(np.ndim(initial_state) == 1 and np.shape(initial_state) == (S - 1,))
+    if sink is not None:
+        if isinstance(sink, bool) or not isinstance(sink, (int, np.integer)) or not 0 <= sink < S:
+            raise ValueError(f"sink must be a state index in [0, {S}), got {sink!r}")
+        if any(short) and sink != S - 1:
+            raise ValueError(f"tables over {S - 1} states leave out state {S - 1}, but sink={sink}")
+        if not _is_sink(P, R, int(sink)):
+            raise ValueError(f"state {sink} is not an absorbing zero-reward sink, so its steps cannot be left out")
+    elif any(short) and _is_sink(P, R, S - 1):
+        sink = S - 1
+    else:
+        return tar, exp, g, initial_state, None  # the callers' shape checks name any mismatch
+    sink = int(sink)
+    if short[0]:
+        tar = np.insert(tar, sink, 1.0 / A, axis=1)
+    if short[1]:
+        exp = np.insert(exp, sink, 1.0 / A, axis=1)
+    if short[2]:
+        g = np.insert(g, sink, 0.0, axis=1)
+    else:
+        g = g.copy()  # the caller's decisions stay untouched when the sink is zeroed
+    if short[3]:
+        initial_state = np.insert(np.asarray(initial_state, dtype=np.float64), sink, 0.0)
+    return tar, exp, g, initial_state, sink
+
+
+def _is_sink(P: np.ndarray, R: np.ndarray, state: int) -> bool:
+    """Whether ``state`` loops to itself under every action and step, with zero reward."""
+    return bool(np.allclose(P[:, state, :, state], 1.0, rtol=0, atol=1e-12) and not np.any(R[:, state, :]))
+
+
 def _permanent_value(
-    P: np.ndarray, R: np.ndarray, tar: np.ndarray, exp: np.ndarray, g: np.ndarray, d0: np.ndarray
+    P: np.ndarray,
+    R: np.ndarray,
+    tar: np.ndarray,
+    exp: np.ndarray,
+    g: np.ndarray,
+    d0: np.ndarray,
+    live: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """Value and deferral frequency of a permanent hand-over rule: a 2-mode DP.
 
@@ -309,7 +394,8 @@ def _permanent_value(
     stays 0. Backward: ``V1`` is the expert's value and
     ``V0_t = g * Q0_t + (1 - g) * Qtar_t`` with ``Q0_t`` the expert's one-step value
     into ``V1_{t+1}`` and ``Qtar_t`` the target's into ``V0_{t+1}``. Forward: the mass
-    of each mode, for the expected number of expert steps.
+    of each mode, for the expected number of expert steps (over the steps taken: the
+    ``live`` states, all of them when ``None``).
     """
     T, S, _ = R.shape
     _, V1 = policy_q_values(P, R, exp)
@@ -319,10 +405,15 @@ def _permanent_value(
         V0 = g[t] * V1[t] + (1 - g[t]) * q_tar
     m0, m1 = d0.copy(), np.zeros(S)
     expert_steps = 0.0
+    steps = 0.0
     for t in range(T):
         handing = m0 * g[t]
         m1 = m1 + handing  # the hand-over step is the expert's, and deferred
-        expert_steps += m1.sum()
+        if live is None:
+            expert_steps += m1.sum()
+        else:
+            expert_steps += m1[live].sum()
+            steps += m0[live].sum() + m1[live].sum()
         m0 = np.einsum("s,sa,sax->x", m0 - handing, tar[t], P[t])
         m1 = np.einsum("s,sa,sax->x", m1, exp[t], P[t])
-    return float(d0 @ V0), float(expert_steps / T)
+    return float(d0 @ V0), float(expert_steps / (T if live is None else steps))

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+from sltd_envs.core import tabular_model
 from sltd_envs.core.policies import Policy, TabularPolicy
 from sltd_envs.core.tabular import (
     mixture_table,
@@ -108,3 +110,97 @@ def test_predict_protocol_tracks_step():
         pol.predict(np.array([0]))
     acts, _ = pol.predict(np.array([0]), rng=np.random.default_rng(0))
     assert acts.tolist() == [0]
+
+
+# --- issue 13, item 2: exact models of toy-text envs (tabular_model) --------------------------
+
+
+class _ToyEnv(gym.Env):
+    """A 3-state toy-text-style env with a custom P, for the empirical start and the error cases."""
+
+    def __init__(self, P=None, observation_space=None, action_space=None):
+        self.observation_space = observation_space or gym.spaces.Discrete(3)
+        self.action_space = action_space or gym.spaces.Discrete(2)
+        default = {s: {a: [(0.5, (s + 1) % 3, 1.0, False), (0.5, 2, 0.0, s == 1)] for a in range(2)} for s in range(3)}
+        self.P = default if P is None else P
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.s = int(self.np_random.integers(2))  # starts in 0 or 1, uniformly: no initial_state_distrib
+        return self.s, {}
+
+    def step(self, a):
+        raise NotImplementedError
+
+
+def test_tabular_model_frozen_lake():
+    env = gym.make("FrozenLake-v1", is_slippery=True)
+    P, R, p0 = tabular_model(env, 100)
+    S = 16
+    assert P.shape == (100, S + 1, 4, S + 1) and R.shape == (100, S + 1, 4) and p0.shape == (S + 1,)
+    validate_model(P, R)  # row-stochastic, finite
+    np.testing.assert_array_equal(p0, np.eye(S + 1)[0])  # FrozenLake starts in state 0
+    # Every listed route, added up: terminated ones into the sink, each reward weighted by its probability.
+    want_P, want_R = np.zeros((S + 1, 4, S + 1)), np.zeros((S + 1, 4))
+    for s in range(S):
+        for a in range(4):
+            for prob, nxt, rew, done in env.unwrapped.P[s][a]:
+                want_P[s, a, S if done else nxt] += prob
+                want_R[s, a] += prob * rew
+    want_P[S, :, S] = 1.0
+    np.testing.assert_allclose(P, np.broadcast_to(want_P, P.shape), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(R, np.broadcast_to(want_R, R.shape), rtol=0, atol=1e-15)
+    # The goal (state 15) is reached only through the sink: reward 1/3 per slippery route into it.
+    np.testing.assert_allclose(R[0, 14, 2], 1 / 3)
+    np.testing.assert_allclose(P[:, S, :, S], 1.0)  # the sink is absorbing ...
+    assert not R[:, S].any()  # ... with zero reward
+    assert not P[:, :, :, 15].any()  # terminal cells are left through the sink, never entered
+    assert not P.flags.writeable and not R.flags.writeable  # read-only stationary views
+
+
+def test_tabular_model_taxi():
+    env = gym.make("Taxi-v4", is_rainy=True)
+    P, R, p0 = tabular_model(env, 10)
+    assert P.shape == (10, 501, 6, 501)
+    validate_model(P, R)
+    # Taxi starts uniformly over the 300 states with the passenger waiting elsewhere than the destination.
+    np.testing.assert_allclose(p0[:500], env.unwrapped.initial_state_distrib)
+    assert p0[500] == 0 and np.count_nonzero(p0) == 300
+    assert R.min() == -10 and R.max() == 20  # an illegal pick-up/drop-off, and the delivery
+    np.testing.assert_allclose(P[0, :500, :, 500][R[0, :500] == 20], 1.0)  # delivering terminates
+
+
+def test_tabular_model_empirical_start_and_an_id():
+    env = _ToyEnv()
+    P, R, p0 = tabular_model(env, 3, n_resets=2000, seed=0)
+    assert p0[2] == 0 and p0[3] == 0 and abs(p0[0] - 0.5) < 0.05 and np.isclose(p0.sum(), 1.0)
+    np.testing.assert_array_equal(p0, tabular_model(env, 3, n_resets=2000, seed=0)[2])  # seeded
+    np.testing.assert_allclose(P[0, 1, 0], [0, 0, 0.5, 0.5])  # state 1's second route terminates
+    np.testing.assert_allclose(R[0, :3, 0], 0.5)
+    P2, _, p02 = tabular_model("CliffWalking-v1", 5)
+    assert P2.shape == (5, 49, 4, 49) and p02[36] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("env", "kwargs", "error", "match"),
+    [
+        ("CartPole-v1", {}, TypeError, r"has no transition table env\.unwrapped\.P"),
+        (_ToyEnv(observation_space=gym.spaces.Box(0, 1)), {}, TypeError, "needs a Discrete observation_space, got Box"),
+        (_ToyEnv(action_space=gym.spaces.MultiBinary(2)), {}, TypeError, "Discrete action_space, got MultiBinary"),
+        (_ToyEnv(observation_space=gym.spaces.Discrete(3, start=1)), {}, ValueError, "starting at 0, got start=1"),
+        ("FrozenLake-v1", {"horizon": 0}, ValueError, "horizon must be >= 1, got 0"),
+        ("FrozenLake-v1", {"horizon": 10.0}, TypeError, "horizon must be an integer, got float"),
+        ("FrozenLake-v1", {"horizon": True}, TypeError, "horizon must be an integer, got bool"),
+        ("FrozenLake-v1", {"horizon": 101}, ValueError, "horizon 101 exceeds the env's max_episode_steps 100"),
+        ("FrozenLake-v1", {"n_resets": 0}, ValueError, "n_resets must be >= 1"),
+        (gym.make("Taxi-v4", fickle_passenger=True), {}, ValueError, "does not describe a fickle passenger"),
+        (_ToyEnv(P={s: {a: [(0.5, 0, 0.0, False)] for a in range(2)} for s in range(3)}), {}, ValueError, "sum to 0.5"),
+        (_ToyEnv(P={s: {a: [(1.0, 7, 0.0, False)] for a in range(2)} for s in range(3)}), {}, ValueError, "outside"),
+        (_ToyEnv(P={s: {a: [(1.0, 0)] for a in range(2)} for s in range(3)}), {}, ValueError, r"P\[0\]\[0\] must be"),
+        (_ToyEnv(P={0: {}}), {}, ValueError, r"P\[0\]\[0\] must be a list"),
+    ],
+)
+def test_tabular_model_bad_input(env, kwargs, error, match):
+    kwargs = {"horizon": 5, **kwargs}
+    with pytest.raises(error, match=match):
+        tabular_model(env, kwargs.pop("horizon"), **kwargs)
