@@ -9,6 +9,7 @@ import pytest
 from agents import SLTD, DeferralPolicy, collect, decompose_uncertainty, evaluate, evaluate_many, exact_value
 from agents.sltd import NumpySampler, TabularPosterior
 from agents.uncertainty import _reward_moments, exact_moments
+from sltd_envs.core import TabularPolicy, tabular_model
 from sltd_envs.core.tabular import mixture_table
 
 
@@ -195,3 +196,91 @@ def test_evaluate_many_bad_input(setup):
         evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8)], max_envs=0)
     with pytest.raises(TypeError, match=r"every deferral policy must have a defer\(obs, t\) method"):
         evaluate_many(env, tar, exp, [DeferralPolicy.never(10, 8), object()])
+
+
+# --- issue 13, item 2: exact figures on toy-text models agree with Monte-Carlo ----------------------
+
+
+def _expert_and_corrupted(P, R, n_corrupt, seed=1):
+    """A finite-horizon value-iteration expert over the env's S states, and a target that errs in some cells."""
+    T, S1, A, _ = P.shape
+    V, expert = np.zeros(S1), np.zeros((T, S1 - 1, A))
+    for t in range(T - 1, -1, -1):
+        Q = R[t] + P[t] @ V
+        expert[t, np.arange(S1 - 1), Q[:-1].argmax(axis=1)] = 1.0
+        V = Q.max(axis=1)
+    cells = np.random.default_rng(seed).choice(S1 - 1, n_corrupt, replace=False)
+    target = expert.copy()
+    target[:, cells] = np.roll(expert[:, cells], 1, axis=-1)  # a wrong action where it matters
+    g = np.zeros((T, S1 - 1), dtype=bool)
+    g[:, cells[: n_corrupt // 2]] = True  # defer in half of the corrupted cells
+    return TabularPolicy(target, "target"), TabularPolicy(expert, "expert"), g
+
+
+def _monte_carlo(env, tar, exp, rule, n_batches=16, n_episodes=250):
+    """Mean and standard error of the value and of Σ deferred / Σ steps, over independently seeded batches."""
+    res = [evaluate(env, tar, exp, rule, n_episodes=n_episodes, seed=b) for b in range(n_batches)]
+    value = np.array([r.value_mean for r in res])
+    freq = np.array([r.defer_frequency for r in res])
+    root_b = np.sqrt(n_batches)
+    return value.mean(), value.std(ddof=1) / root_b, freq.mean(), freq.std(ddof=1) / root_b
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs", "n_corrupt", "permanent"),
+    [
+        ("FrozenLake-v1", {"is_slippery": True}, 6, False),
+        ("FrozenLake-v1", {"is_slippery": True}, 6, True),
+        ("Taxi-v4", {"is_rainy": True, "max_episode_steps": 30}, 60, False),
+    ],
+)
+def test_exact_value_on_tabular_model_agrees_with_monte_carlo(env_id, kwargs, n_corrupt, permanent):
+    env = gym.make(env_id, **kwargs)
+    P, R, p0 = tabular_model(env, env.spec.max_episode_steps)
+    S = P.shape[1] - 1
+    tar, exp, g = _expert_and_corrupted(P, R, n_corrupt)
+    rule = DeferralPolicy(g.astype(float), permanent=permanent)
+    # Policies and rule over the env's S states: exact_value pads the sink and leaves its steps out.
+    exact = exact_value(P, R, tar, exp, rule, p0)
+    value, value_se, freq, freq_se = _monte_carlo(env, tar, exp, rule)
+    assert abs(exact.value_mean - value) < 3 * value_se
+    assert abs(exact.defer_frequency - freq) < 3 * freq_se
+    # (T, S + 1) tables naming the sink give the same figures ...
+    uniform = 1 / P.shape[2]
+    full = tuple(
+        np.insert(np.asarray(x, dtype=float), S, v, axis=1)
+        for x, v in ((tar.table, uniform), (exp.table, uniform), (g, 0.0))
+    )
+    same = exact_value(P, R, *full, p0, sink=S, permanent=permanent)
+    assert same.value_mean == pytest.approx(exact.value_mean, abs=1e-12)
+    assert same.defer_frequency == pytest.approx(exact.defer_frequency, abs=1e-12)
+    assert same.first_deferral == pytest.approx(exact.first_deferral, abs=1e-12)
+    # ... and without the sink they read E[deferred] / T, the figure that disagreed with evaluate (0.536 vs 0.693).
+    old = exact_value(P, R, *full, p0, permanent=permanent)
+    assert old.value_mean == pytest.approx(exact.value_mean, abs=1e-12)
+    assert abs(old.defer_frequency - freq) > 3 * freq_se
+
+
+def test_exact_value_sink_bad_input():
+    env = gym.make("FrozenLake-v1", is_slippery=True)
+    P, R, p0 = tabular_model(env, 100)
+    tar, exp, g = _expert_and_corrupted(P, R, 6)
+    with pytest.raises(ValueError, match="state 3 is not an absorbing zero-reward sink"):
+        exact_value(
+            P, R, np.insert(tar.table, 16, 0.25, axis=1), np.insert(exp.table, 16, 0.25, axis=1), 0 * p0, 0, sink=3
+        )
+    with pytest.raises(ValueError, match="tables over 16 states leave out state 16, but sink=2"):
+        exact_value(P, R, tar, exp, g, p0, sink=2)
+    with pytest.raises(ValueError, match=r"sink must be a state index in \[0, 17\), got 17"):
+        exact_value(P, R, tar, exp, g, p0, sink=17)
+    with pytest.raises(ValueError, match="sink must be a state index"):
+        exact_value(P, R, tar, exp, g, p0, sink=True)
+    with pytest.raises(ValueError, match="initial_state puts mass on the sink state 16"):
+        exact_value(P, R, tar, exp, g, 16)
+    # A start distribution over the env's 16 states is padded too.
+    assert exact_value(P, R, tar, exp, g, p0[:16]).value_mean == exact_value(P, R, tar, exp, g, p0).value_mean
+    # Tables one state short of a model whose last state is not a sink keep the plain shape error.
+    Q, Rq = np.array(P[:, :16, :, :16]), np.array(R[:, :16])
+    Q[:, :, :, 0] += 1 - Q.sum(axis=-1)  # the sink's mass back to state 0: no sink any more
+    with pytest.raises(ValueError, match=r"policy tables must have shape \(100, 16, 4\), got \(100, 15, 4\)"):
+        exact_value(Q, Rq, tar.table[:, :15], exp.table[:, :15], g[:, :15])
