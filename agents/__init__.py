@@ -1,10 +1,11 @@
 """Offline deferral agents, batch data and evaluation for sequential learning-to-defer."""
 
 from agents.base import DeferralAgent
-from agents.baselines import AugmentedMDP, MadrasDefer, MozannarDefer, OnlineDeferral
+from agents.baselines import AugmentedMDP, DisagreementDefer, MadrasDefer, MozannarDefer, OnlineDeferral
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
+from agents.identifiability import identifiability, identifiable_share
 from agents.sltd import SLTD
 from agents.uncertainty import UncertaintyDecomposition, decompose_uncertainty
 
@@ -15,6 +16,7 @@ __all__ = [
     "AugmentedMDP",
     "DeferralAgent",
     "DeferralPolicy",
+    "DisagreementDefer",
     "Episode",
     "EpisodeDataset",
     "EvalResult",
@@ -27,4 +29,6 @@ __all__ = [
     "evaluate",
     "evaluate_many",
     "exact_value",
+    "identifiability",
+    "identifiable_share",
 ]

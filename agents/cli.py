@@ -232,7 +232,7 @@ def _sweep_config(args: argparse.Namespace):
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from agents.experiments.backends import run_sweep
-    from agents.experiments.registry import METHODS, available_envs, check_requirements
+    from agents.experiments.registry import DEFAULT_METHODS, available_envs, check_requirements
     from agents.experiments.report import format_table, summarize
     from agents.experiments.reproduce import PROFILES
     from agents.experiments.tasks import make_tasks
@@ -242,7 +242,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     # Every env and the backend are checked before the first task is scheduled.
     check_requirements(envs, backend=args.backend)
     try:
-        tasks = make_tasks(envs, seeds, args.methods or list(METHODS), _sweep_config(args))
+        tasks = make_tasks(envs, seeds, args.methods or list(DEFAULT_METHODS), _sweep_config(args))
         rows = run_sweep(
             tasks,
             args.results,
@@ -364,7 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--method",
         default="SLTD",
         help="SLTD, SLTD-stationary, SLTD-one_step, their (K=1) ablations such as 'SLTD (K=1)', "
-        f"Augmented-MDP, Mozannar, Madras, target, expert, or {ONLINE} (needs stable-baselines3)",
+        f"Augmented-MDP, Mozannar, Madras, DisagreementDefer, target, expert, or {ONLINE} (needs stable-baselines3)",
     )
     p.add_argument("--cost", type=float, default=0.0, help="deferral cost c")
     p.add_argument("--threshold", type=float, default=0.5, help="SLTD's tau")
@@ -387,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("sweep", "sweep the paper's grids: one task per (env, seed, method), resumable")
     p.add_argument("--env", nargs="+", default=["synthetic"], help="short names, or 'all'")
-    p.add_argument("--methods", nargs="+", help="default: every registered method")
+    p.add_argument("--methods", nargs="+", help="default: every registered method except DisagreementDefer")
     p.add_argument("--results", default="results.jsonl", help="append-only JSON-lines results file")
     _add_sweep_options(p)
     p.set_defaults(func=cmd_sweep)

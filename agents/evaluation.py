@@ -234,6 +234,23 @@ def _supports_replicas(spec: Any) -> bool:
         envs.close()
 
 
+def initial_distribution(initial_state: int | np.ndarray, n_states: int) -> np.ndarray:
+    """The (S,) start distribution of a state index or of a distribution, checked.
+
+    Raises:
+        ValueError: for an index outside [0, S) or a vector that is no distribution over S states.
+    """
+    S = n_states
+    if np.ndim(initial_state) == 0:
+        if not 0 <= int(initial_state) < S:
+            raise ValueError(f"initial_state {initial_state} is outside [0, {S})")
+        return np.eye(S)[int(initial_state)]
+    d0 = np.asarray(initial_state, dtype=np.float64)
+    if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
+        raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
+    return d0
+
+
 def exact_value(
     P: np.ndarray,
     R: np.ndarray,
@@ -270,14 +287,7 @@ def exact_value(
     g = g.astype(np.float64)
     if g.shape != (T, S):
         raise ValueError(f"deferral decisions must have shape {(T, S)}, got {g.shape}")
-    if np.ndim(initial_state) == 0:
-        if not 0 <= int(initial_state) < S:
-            raise ValueError(f"initial_state {initial_state} is outside [0, {S})")
-        d0 = np.eye(S)[int(initial_state)]
-    else:
-        d0 = np.asarray(initial_state, dtype=np.float64)
-        if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
-            raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
+    d0 = initial_distribution(initial_state, S)
     if permanent is None:
         permanent = is_permanent(deferral_policy)
     if permanent:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from agents._rollout import is_permanent
+from agents.evaluation import initial_distribution
 from sltd_envs.core.checks import check_bool, check_int, check_real
 from sltd_envs.core.policies import check_fit_inputs, policy_table
 from sltd_envs.core.tabular import mixture_table, validate_model
@@ -124,14 +125,7 @@ def visit_occupancy(
     g = np.asarray(getattr(deferral_policy, "decisions", deferral_policy), dtype=np.float64)
     if g.shape != (T, S) or np.any(g < 0) or np.any(g > 1):
         raise ValueError(f"deferral decisions must have shape {(T, S)} and lie in [0, 1], got shape {g.shape}")
-    if np.ndim(initial_state) == 0:
-        if not 0 <= int(initial_state) < S:
-            raise ValueError(f"initial_state {initial_state} is outside [0, {S})")
-        d0 = np.eye(S)[int(initial_state)]
-    else:
-        d0 = np.asarray(initial_state, dtype=np.float64)
-        if d0.shape != (S,) or np.any(d0 < 0) or not np.isclose(d0.sum(), 1.0):
-            raise ValueError("initial_state must be a state index or a distribution of shape (S,)")
+    d0 = initial_distribution(initial_state, S)
     permanent = is_permanent(deferral_policy) if permanent is None else check_bool(permanent, "permanent")
     visits = np.zeros((T, S))
     if not permanent:

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from agents.experiments.backends import run_sweep
-from agents.experiments.registry import METHODS, available_envs
+from agents.experiments.registry import DEFAULT_METHODS, available_envs
 from agents.experiments.reproduce import PROFILES, STUDY
 from agents.experiments.tasks import make_tasks
 
@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     envs = args.env or available_envs()
-    methods = list(METHODS)
+    methods = list(DEFAULT_METHODS)
     print(f"envs {envs}; methods {methods}; {args.seeds} seeds; backend {args.backend} x {args.workers}")
     tasks = make_tasks(envs, range(args.seeds), methods, STUDY)
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,7 +1,8 @@
 """What a study runs: the envs, the paper's grids and the methods.
 
 Every method is an agent with a ``fit_grid`` (SLTD and its variants with K samples and
-the K = 1 ablation, the three batch baselines) or a fixed rule (``target`` never
+the K = 1 ablation, the three batch baselines, the data-free ``DisagreementDefer`` with no
+grid parameters) or a fixed rule (``target`` never
 defers, ``expert`` always does); :func:`fit_method_grid` fits one on its whole grid in
 one call, so each method shares its precomputation (SLTD: one set of posterior draws)
 over the grid. On envs with Box observations the SLTD methods are
@@ -23,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 
 import sltd_envs
-from agents.baselines import ALPHAS, AugmentedMDP, MadrasDefer, MozannarDefer
+from agents.baselines import ALPHAS, AugmentedMDP, DisagreementDefer, MadrasDefer, MozannarDefer
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd import SLTD, VARIANTS, ContinuousSLTD
@@ -203,9 +204,16 @@ METHODS: dict[str, Callable[..., Any]] = {
     "Augmented-MDP": _plain(AugmentedMDP),
     "Mozannar": _plain(MozannarDefer),
     "Madras": _plain(MadrasDefer),
+    "DisagreementDefer": _plain(DisagreementDefer),
     "target": _plain(lambda: FixedRule("target", always=False)),
     "expert": _plain(lambda: FixedRule("expert", always=True)),
 }
+
+#: Registered methods that a run without ``--methods`` leaves out: the published tables
+#: were measured without them (``DisagreementDefer`` is run by naming it).
+OPT_IN_METHODS = ("DisagreementDefer",)
+#: The methods of a sweep or reproduction that names none, in table order.
+DEFAULT_METHODS = tuple(m for m in METHODS if m not in OPT_IN_METHODS)
 
 
 def make_agent(method: str, *, n_samples: int = 200, n_bootstraps: int = 5, seed: int = 0, discretizer: Any = None):
@@ -235,8 +243,8 @@ def fit_method_grid(
 ) -> Fitted:
     """Fit ``agent`` on its whole grid in one ``fit_grid`` call (the one place that calls it).
 
-    SLTD sweeps (c, tau), Mozannar (c, alpha), Augmented-MDP and Madras c; a
-    :class:`FixedRule` has one point without parameters.
+    SLTD sweeps (c, tau), Mozannar (c, alpha), Augmented-MDP and Madras c;
+    ``DisagreementDefer`` and a :class:`FixedRule` have one point without parameters.
 
     Returns:
         ``[(params, policy)]`` in the grid's row-major order.

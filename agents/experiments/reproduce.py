@@ -13,7 +13,7 @@ from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.experiments import plots
 from agents.experiments.backends import run_sweep
-from agents.experiments.registry import ENVS, METHODS, available_envs, check_requirements, make_env
+from agents.experiments.registry import DEFAULT_METHODS, ENVS, available_envs, check_requirements, make_env
 from agents.experiments.report import format_table, summarize
 from agents.experiments.study import deferral_maps
 from agents.experiments.tasks import TaskConfig, make_tasks
@@ -69,7 +69,7 @@ def reproduce(
     say = echo or (lambda _: None)
     cfg = config or STUDY
     out = Path(out)
-    tasks = make_tasks(envs, range(seeds or PROFILES[profile]), methods or list(METHODS), cfg)
+    tasks = make_tasks(envs, range(seeds or PROFILES[profile]), methods or list(DEFAULT_METHODS), cfg)
     sweep = {"backend": backend, "workers": workers, "address": address, "progress": progress, "rerun": rerun}
     rows = run_sweep(tasks, out / "results.jsonl", **sweep)
     summary = summarize(rows)

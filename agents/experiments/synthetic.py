@@ -15,7 +15,7 @@ from agents.baselines import ALPHAS, OnlineDeferral
 from agents.data import collect
 from agents.experiments.paper import PAPER
 from agents.experiments.ranking import Ranking
-from agents.experiments.registry import BASELINES, COSTS, METHODS, THRESHOLDS
+from agents.experiments.registry import BASELINES, COSTS, DEFAULT_METHODS, THRESHOLDS
 from agents.experiments.study import Reproduction, deferral_maps, fit_methods, run_study
 
 ENV_ID = "sltd/Synthetic-v0"
@@ -56,7 +56,7 @@ def reproduce_synthetic(
     u = env.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     data = collect(env, exp, n_episodes=n_episodes, seed=seed)
-    methods = [m for m in METHODS if m not in BASELINES] + list(baselines)
+    methods = [m for m in DEFAULT_METHODS if m not in BASELINES] + list(baselines)
     budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": seed}
     fitted = fit_methods(methods, data, tar, exp, budget=budget, costs=costs, thresholds=thresholds, alphas=alphas)
     if online_timesteps:
