@@ -22,6 +22,7 @@ class Row:
     paper_defer: float | None
     seeds: int
     params: str
+    identifiable: float | None = None
 
 
 def _num(token: str) -> float | None:
@@ -35,10 +36,10 @@ def parse_table(text: str) -> dict[str, Row]:
     assert set(lines[start - 1]) == {"-"}, "the header is followed by a rule"
     rows: dict[str, Row] = {}
     for line in lines[start:]:
-        if not line.strip() or line.startswith("=="):
+        if not line.strip() or line.startswith(("==", "ident.:")):
             break
         name, rest = line[:NAME_WIDTH].strip(), line[NAME_WIDTH:].split()
-        value, pm, se2, score, defer, *rest = rest
+        value, pm, se2, score, defer, ident, *rest = rest
         assert pm == "±", line
         if rest[0] == "—":
             paper, rest = None, rest[1:]
@@ -47,7 +48,15 @@ def parse_table(text: str) -> dict[str, Row]:
             paper, rest = (float(rest[0]), float(rest[2])), rest[3:]
         paper_defer, seeds, *params = rest
         rows[name] = Row(
-            float(value), float(se2), _num(score), _num(defer), paper, _num(paper_defer), int(seeds), " ".join(params)
+            float(value),
+            float(se2),
+            _num(score),
+            _num(defer),
+            paper,
+            _num(paper_defer),
+            int(seeds),
+            " ".join(params),
+            _num(ident),
         )
     return rows
 

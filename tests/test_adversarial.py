@@ -453,7 +453,7 @@ NOT_ROWS = {
     "task only": ('{"task": 1}', "is not a result row: it has no 'format_version'"),
     "empty object": ("{}", "is not a result row: it has no 'format_version'"),
     "version only": ('{"format_version": 2}', "is not a result row: it has no 'task'"),
-    "format_version true": ({"format_version": True}, "has format version True; this sltd reads version 2 only"),
+    "format_version true": ({"format_version": True}, "has format version True; this sltd reads version 3 only"),
     "no value_mean": ({"value_mean": DROP}, "is not a result row: it has no 'value_mean'"),
     "task a number": ({"task": 1}, "is not a result row: 'task' is 1"),
     "bool seed": ({"seed": True}, "is not a result row: 'seed' is True"),

@@ -346,8 +346,11 @@ def test_reproduce_prints_its_table_before_drawing_figures(tmp_path, capsys):
     budget = "--episodes 40 --samples 4 --bootstraps 1 --eval-episodes 20 --screen-episodes 10 --quiet".split()
     assert main(["reproduce", "--env", "synthetic", "--out", str(out), "--seeds", "1", *budget]) == 0
     text = capsys.readouterr().out
-    table = (out / "table.md").read_text().strip().removeprefix("```\n").removesuffix("\n```")
+    blocks = (out / "table.md").read_text().split("```")[1::2]  # the fenced blocks: each env's tables, the claims
+    table, claims = blocks[0].strip(), blocks[-1].strip()
     assert table.startswith("== synthetic") and table in text  # the table file's, recomputed from the results
+    assert "at the paper's best parameters" in table
+    assert claims.startswith("== claims") and claims in text and "SLTD > expert" in claims
     drawing = text.index("drawing figures for synthetic")
     assert text.index(table) < drawing
     written = [m.start() for m in re.finditer(r"wrote .*\.png", text)]

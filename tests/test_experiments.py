@@ -108,7 +108,7 @@ def test_load_results_errors(local_rows, tmp_path):
     with pytest.raises(ValueError, match=r"bad.jsonl:2 is not valid JSON"):
         load_results(path)
     path.write_text('{"format_version": 99, "task": "a", "n_rows": 1}\n')
-    with pytest.raises(ValueError, match=r"bad.jsonl:1 has format version 99; this sltd reads version 2 only"):
+    with pytest.raises(ValueError, match=r"bad.jsonl:1 has format version 99; this sltd reads version 3 only"):
         load_results(path)
     path.write_text('{"format_version": 1, "task": "a", "n_rows": 1}\n')  # written by sltd 0.1
     with pytest.raises(ValueError, match=r"format version 1 \(rows without a configuration hash"):
@@ -194,9 +194,38 @@ def test_mle_screening_on_hiv_grid():
 
     cfg = TaskConfig(n_episodes=8, n_samples=4, n_bootstraps=1, n_eval=8, n_model=12, costs=(0.5,), thresholds=(0.4,))
     rows = run_task(Task("hiv1", 0, "SLTD", cfg))
-    assert [r["stage"] for r in rows] == ["screen", "final"]
+    # (0.5, 0.4) is also the paper's best point for SLTD on HIV Case I: a "paper" row.
+    assert [r["stage"] for r in rows] == ["screen", "paper", "final"]
     assert rows[0]["screen"] == "mle" and rows[0]["exact"] is None
-    assert rows[1]["n_episodes"] == 8
+    assert rows[-1]["n_episodes"] == 8 and len(rows[-1]["returns"]) == 8
+    assert rows[1]["params"] == {"c": 0.5, "tau": 0.4} and rows[1]["returns"] == rows[-1]["returns"]
+    assert "returns" not in rows[0]
+
+
+def test_selection_and_reporting_seeds_are_disjoint():
+    from agents.experiments.tasks import check_seeds, make_tasks, task_seeds
+
+    seeds = range(5)
+    screen = {task_seeds(s)["screen"] for s in seeds} | set(seeds)
+    assert screen.isdisjoint({task_seeds(s)["report"] for s in seeds})
+    with pytest.raises(ValueError, match=r"sweep seeds must lie in \[0, 10000\), got \[10000\]"):
+        check_seeds([0, 10_000])
+    with pytest.raises(ValueError, match="sweep seeds must lie"):
+        make_tasks(["synthetic"], [-1], ["target"], TaskConfig())
+
+
+def test_mc_ranking_refuses_one_seed_for_selection_and_report():
+    import gymnasium as gym
+
+    from agents.experiments.ranking import Ranking, select
+
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    from agents import DeferralPolicy
+
+    rule = DeferralPolicy.never(15, 8)
+    with pytest.raises(ValueError, match="distinct seeds, both are 3"):
+        select(env, u.target_policy, u.expert_policy, [rule], Ranking("mc", None, 10, 3, 1, 10, 3))
 
 
 def test_pick_best_breaks_ties_by_value_then_deferral_then_grid_order():

@@ -43,8 +43,8 @@ def _recomputed() -> dict[str, dict]:
             "expert": (DeferralPolicy.always(15, 8), {}),
         }
         for name, (g, params) in rules.items():
-            # A task evaluates its chosen point on seed + 10_001 (agents.experiments.tasks.run_task).
-            mc = evaluate(env, tar, exp, g, n_episodes=N_EVAL, seed=seed + 10_001)
+            # A task reports its chosen point on seed + 20_000 (agents.experiments.tasks.task_seeds).
+            mc = evaluate(env, tar, exp, g, n_episodes=N_EVAL, seed=seed + 20_000)
             runs[name].append((mc, exact_value(P, R, tar, exp, g).value_mean, params))
     out = {}
     for name, rs in runs.items():

@@ -75,3 +75,26 @@ _COLUMNS = {
 PAPER: dict[str, dict[str, tuple[float, float, float | None]]] = {
     env: {name: row for name, row in zip(_NAMES, col, strict=True) if row is not None} for env, col in _COLUMNS.items()
 }
+
+#: The paper's best parameters per env and SLTD method (Appendix tables
+#: "disc_best_params", "diabetes_best_params", "hiv1_best_params", "hiv2_best_params"); the
+#: paper gives none for the baselines. ``sltd reproduce`` reports each method at these
+#: points too, as a selection-free row.
+_BEST = {
+    "synthetic": [(0.01, 0.2), (5.0, 0.0), (0.02, 0.0), (5.0, 0.0), (0.05, 0.0), (0.05, 0.0)],
+    "diabetes": [(0.01, 0.4), (0.5, 0.0), (0.2, 0.4), (0.01, 0.4), (0.01, 0.0), (0.1, 0.4)],
+    "hiv1": [(0.5, 0.4), (0.5, 0.0), (0.2, 0.2), (0.5, 0.2), (0.5, 0.0), (0.2, 0.2)],
+    "hiv2": [(0.5, 0.2), (0.5, 0.0), (0.5, 0.2), (0.5, 0.2), (0.5, 0.0), (0.5, 0.2)],
+}
+PAPER_PARAMS: dict[str, dict[str, dict[str, float]]] = {
+    env: {name: {"c": c, "tau": tau} for name, (c, tau) in zip(_NAMES[:6], rows, strict=True)}
+    for env, rows in _BEST.items()
+}
+
+#: Envs whose reward scale differs from the paper's: their values are not comparable with
+#: the paper's numbers, only their order is (our HIV model and reward are ours; the paper's
+#: HIV study ran on EuResist records).
+SCALE_DIFFERS: dict[str, str] = {
+    "hiv1": "our simulated cohort and reward, not the paper's EuResist model",
+    "hiv2": "our simulated cohort and reward, not the paper's EuResist model",
+}

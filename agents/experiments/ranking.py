@@ -136,13 +136,23 @@ def select(
 ) -> tuple[list[EvalResult], int, EvalResult]:
     """Score a grid, pick the best point and evaluate it: ``(scores, best index, evaluation)``."""
     r = ranking
+    if r.how == "mc" and r.screen_seed == r.eval_seed:
+        # Reporting a figure measured on the episodes that chose it is a winner's curse.
+        raise ValueError(f"the screen and the reported evaluation must use distinct seeds, both are {r.eval_seed}")
     final = final or evaluator(env, target_policy, expert_policy, r.n_eval, r.eval_seed)
     scores = score(
         env, target_policy, expert_policy, policies, r.how, model=r.model, n_screen=r.n_screen, seed=r.screen_seed
     )
-    # Only a noisy (Monte-Carlo) score needs finalists.
-    best, mc = pick_best(scores, lambda i: final(policies[i]), r.n_finalists if r.how == "mc" else 1)
-    return scores, best, mc
+    # Only a noisy (Monte-Carlo) score needs finalists. They are compared on a larger
+    # *selection* sample (the screen's seed, n_eval episodes), never on the reporting one:
+    # the winner alone is then evaluated on the reporting episodes.
+    n_finalists = r.n_finalists if r.how == "mc" else 1
+    if n_finalists > 1:
+        selection = evaluator(env, target_policy, expert_policy, r.n_eval, r.screen_seed)
+        best, _ = pick_best(scores, lambda i: selection(policies[i]), n_finalists)
+    else:
+        best, _ = pick_best(scores, lambda i: scores[i], 1)
+    return scores, best, final(policies[best])
 
 
 @dataclass

@@ -30,6 +30,8 @@ class MethodResult:
         how: The ranking (:data:`agents.experiments.ranking.HOW`).
         policy: The chosen policy (``None`` in a sweep summary).
         n_seeds: Seeds behind the numbers.
+        identifiable: Share of the composed policy's visits in cells where the batch data
+            identify the target's behaviour (mean over seeds; ``None`` where not measured).
     """
 
     method: str
@@ -39,6 +41,7 @@ class MethodResult:
     how: str = "exact"
     policy: DeferralPolicy | None = None
     n_seeds: int = 1
+    identifiable: float | None = None
 
     @property
     def exact(self) -> EvalResult | None:
@@ -46,8 +49,10 @@ class MethodResult:
         return self.score if self.how == "exact" else None
 
 
-def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, MethodResult]]:
+def summarize(rows: list[dict[str, Any]], stage: str = "final") -> dict[str, dict[str, MethodResult]]:
     """Per env and method: the mean over seeds of each seed's best grid point.
+
+    With ``stage="paper"``, the same for the rows at the paper's own best parameters.
 
     Returns:
         ``{env: {method: MethodResult}}``; the two standard errors pool the seeds'
@@ -56,7 +61,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, MethodResult]]:
     """
     finals: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        if r["stage"] == "final":
+        if r["stage"] == stage:
             finals[(r["env"], r["method"])].append(r)
     out: dict[str, dict[str, MethodResult]] = defaultdict(dict)
     for (env, method), rs in finals.items():
@@ -69,7 +74,9 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, MethodResult]]:
             float(np.mean([r["defer_frequency"] for r in rs])),
         )
         score = EvalResult(float(np.mean(exact)), 0.0, float("nan")) if exact else None
-        out[env][method] = MethodResult(method, dict(params), mc, score, n_seeds=len(rs))
+        shares = [r["identifiable"] for r in rs if r.get("identifiable") is not None]
+        share = float(np.mean(shares)) if shares else None
+        out[env][method] = MethodResult(method, dict(params), mc, score, n_seeds=len(rs), identifiable=share)
     return dict(out)
 
 
@@ -91,8 +98,8 @@ def format_table(
     rows = results if isinstance(results, dict) else {r.method: r for r in results}
     paper = PAPER.get(paper_key, {})
     head = (
-        f"{'method':<24}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}   {'paper':>16}{'defer':>7}"
-        "  seeds  best params"
+        f"{'method':<24}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}{'ident.':>8}   {'paper':>16}"
+        f"{'defer':>7}  seeds  best params"
     )
     lines = [title or f"== {paper_key}", head, "-" * len(head)]
     for name in [m for m in METHODS if m in rows] + [m for m in rows if m not in METHODS]:
@@ -103,8 +110,13 @@ def format_table(
         ours_def = "N/A" if name in ("target", "expert") else f"{r.mc.defer_frequency:.3f}"
         score = f"{r.score.value_mean:.3f}" if r.score is not None else "—"
         params = ", ".join(f"{k}={v:g}" for k, v in r.params.items()) or "—"
+        ident = "—" if r.identifiable is None else f"{r.identifiable:.2f}"
         lines.append(
-            f"{name:<24}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}   {paper_s:>16}"
-            f"{pdef:>7}  {r.n_seeds:>5}  {params}"
+            f"{name:<24}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}{ident:>8}   "
+            f"{paper_s:>16}{pdef:>7}  {r.n_seeds:>5}  {params}"
         )
+    lines.append(
+        "ident.: share of the composed policy's visits in cells where the batch data identify the target "
+        "(95% of its probability logged)"
+    )
     return "\n".join(lines)

@@ -13,6 +13,8 @@ from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.experiments import plots
 from agents.experiments.backends import run_sweep
+from agents.experiments.claims import check_claims, format_claims
+from agents.experiments.paper import SCALE_DIFFERS
 from agents.experiments.registry import DEFAULT_METHODS, ENVS, available_envs, check_requirements, make_env
 from agents.experiments.report import format_table, summarize
 from agents.experiments.study import deferral_maps
@@ -73,7 +75,9 @@ def reproduce(
     sweep = {"backend": backend, "workers": workers, "address": address, "progress": progress, "rerun": rerun}
     rows = run_sweep(tasks, out / "results.jsonl", **sweep)
     summary = summarize(rows)
-    tables = {env: format_table(summary.get(env, {}), env) for env in envs}
+    at_paper = summarize(rows, stage="paper")
+    tables = {env: _tables(env, summary, at_paper) for env in envs}
+    tables["claims"] = format_claims(check_claims(rows, envs))
     (out / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")
     for table in tables.values():
         say(f"{table}\n")
@@ -84,6 +88,16 @@ def reproduce(
             say(f"drawing figures for {env} in {out / 'figures'} (each refits on the batch data)")
             paths += _figures(env, rows, summary, out / "figures", cfg, say)
     return {"summary": summary, "tables": tables, "figures": paths, "rows": rows}
+
+
+def _tables(env: str, summary: dict, at_paper: dict) -> str:
+    """The env's table, and under it the same methods at the paper's best parameters."""
+    main = format_table(summary.get(env, {}), env)
+    if env not in at_paper:
+        return main
+    scale = f" (scale differs: {SCALE_DIFFERS[env]})" if env in SCALE_DIFFERS else ""
+    title = f"== {env} at the paper's best parameters (Appendix tables; no selection){scale}"
+    return f"{main}\n\n{format_table(at_paper[env], env, title=title)}"
 
 
 def _figures(

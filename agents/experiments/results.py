@@ -17,8 +17,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-#: Version 2 added ``config_hash``, ``index`` and the final row's ``config``.
-RESULTS_FORMAT_VERSION = 2
+#: Version 2 added ``config_hash``, ``index`` and the final row's ``config``; version 3
+#: the reported rows' per-episode ``returns`` (paired differences) and ``"paper"`` rows
+#: (a method at the paper's own best parameters).
+RESULTS_FORMAT_VERSION = 3
 
 #: The fields every row has, with their JSON types (a JSON number may be an int or a float).
 ROW_FIELDS: dict[str, type | tuple[type, ...]] = {
@@ -134,8 +136,8 @@ def _check_row(row: Any, where: str) -> None:
         isinstance(exact, dict) and all(_number(exact.get(k)) for k in ("value", "defer_frequency"))
     ):
         raise ValueError(f"{where} is not a result row: 'exact' is {exact!r}, not null or a value and a frequency")
-    if row["stage"] not in ("screen", "final"):
-        raise ValueError(f"{where} is not a result row: 'stage' is {row['stage']!r}, not 'screen' or 'final'")
+    if row["stage"] not in ("screen", "paper", "final"):
+        raise ValueError(f"{where} is not a result row: 'stage' is {row['stage']!r}, not 'screen', 'paper' or 'final'")
     if not 0 <= row["index"] < row["n_rows"]:
         raise ValueError(f"{where} is not a result row: 'index' {row['index']} is outside 0..n_rows-1")
     if (row["stage"] == "final") != (row["index"] == row["n_rows"] - 1):  # a task's last row is its final one

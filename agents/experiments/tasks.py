@@ -19,11 +19,15 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
+from gymnasium import spaces
+
 import sltd_envs
 from agents.baselines import ALPHAS
 from agents.data import collect
 from agents.evaluation import EvalResult
-from agents.experiments.ranking import Ranking, mle_model, select
+from agents.experiments.paper import PAPER_PARAMS
+from agents.experiments.ranking import Ranking, evaluator, mle_model, select
 from agents.experiments.registry import (
     COSTS,
     ENV_KWARGS,
@@ -37,12 +41,19 @@ from agents.experiments.registry import (
     resolve_env,
 )
 from agents.experiments.results import RESULTS_FORMAT_VERSION, config_hash
+from agents.experiments.trajectories import rollouts
+from agents.identifiability import identifiability, identifiable_share
 from agents.sltd import set_threads
 
 #: Envs ranked on a maximum-likelihood model of the dynamics (as the paper ranks HIV).
 ENV_RANKING = {"hiv1": "mle", "hiv2": "mle"}
 MODEL_SEED = 987_654  #: seed of the MLE model, apart from every sweep seed
-LOGGING_POLICY = "expert"  #: the env policy that collects the batch data
+LOGGING_POLICY = "expert"  #: the policy that logs the batch data where an env declares none
+#: Seed offsets of a task's three samples (data seed ``s``, selection ``10000 + s``,
+#: reporting ``20000 + s``): disjoint for every ``0 <= s < 10000``, so that no figure is
+#: ever measured on the episodes that chose it.
+SCREEN_SEED_OFFSET = 10_000
+REPORT_SEED_OFFSET = 20_000
 
 
 @dataclass(frozen=True)
@@ -93,7 +104,7 @@ class Task:
             "method_args": asdict(agent) if isinstance(agent, FixedRule) else agent.params,
             "seed": self.seed,
             "n_episodes": _batch_episodes(self),
-            "logging_policy": LOGGING_POLICY,
+            "logging_policy": logging_policy_name(self.env),
             **{k: v for k, v in asdict(cfg).items() if k != "n_episodes"},
             "screen": screening(self.env),
             "version": sltd_envs.__version__,
@@ -108,9 +119,32 @@ class Task:
         return config_hash(self.identity)
 
 
+def task_seeds(seed: int) -> dict[str, int]:
+    """The seeds of a task's batch data, selection (screen) episodes and reported episodes."""
+    return {"data": seed, "screen": SCREEN_SEED_OFFSET + seed, "report": REPORT_SEED_OFFSET + seed}
+
+
+def check_seeds(seeds: Iterable[int]) -> None:
+    """Refuse seeds whose selection and reporting samples could overlap (see :func:`task_seeds`).
+
+    Raises:
+        ValueError: for a seed outside ``[0, 10000)``, or any overlap between the seeds of
+            the selection and the reporting samples of the sweep.
+    """
+    seeds = [int(s) for s in seeds]
+    bad = [s for s in seeds if not 0 <= s < SCREEN_SEED_OFFSET]
+    if bad:
+        raise ValueError(f"sweep seeds must lie in [0, {SCREEN_SEED_OFFSET}), got {bad}")
+    screen = {task_seeds(s)["screen"] for s in seeds} | set(seeds)
+    report = {task_seeds(s)["report"] for s in seeds}
+    if screen & report:  # unreachable with the offsets above; kept as the protocol's guard
+        raise ValueError(f"selection and reporting seeds overlap: {sorted(screen & report)}")
+
+
 def make_tasks(envs: Iterable[str], seeds: Iterable[int], methods: Iterable[str], config: TaskConfig) -> list[Task]:
-    """The Cartesian product, validated."""
+    """The Cartesian product, validated (seeds by :func:`check_seeds`)."""
     envs, seeds, methods = list(envs), list(seeds), list(methods)
+    check_seeds(seeds)
     for e in envs:
         resolve_env(e)
     for m in methods:
@@ -133,6 +167,24 @@ def _batch_episodes(task: Task) -> int:
     return task.config.n_episodes or ENVS.get(task.env, ("", 100))[1]
 
 
+def logging_policy(env: Any) -> Any:
+    """The policy that logs an env's batch data: its declared ``logging_policy``, else the expert's."""
+    u = env.unwrapped
+    declared = getattr(u, "logging_policy", None)
+    return declared if declared is not None else getattr(u, f"{LOGGING_POLICY}_policy")
+
+
+@functools.cache
+def logging_policy_name(env: str) -> str:
+    """The name of :func:`logging_policy` for a sweep env (part of a task's identity)."""
+    e = make_env(env)
+    try:
+        policy = logging_policy(e)
+        return str(getattr(policy, "name", None) or type(policy).__name__)
+    finally:
+        e.close()
+
+
 def _json_scalar(value: Any) -> Any:
     if hasattr(value, "item"):  # a numpy scalar
         return value.item()
@@ -148,26 +200,78 @@ def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     u = env.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     # The data depend on (env, seed) only, so every method of a seed sees the same D*.
-    data = collect(env, getattr(u, f"{LOGGING_POLICY}_policy"), n_episodes=_batch_episodes(task), seed=task.seed)
+    seeds = task_seeds(task.seed)
+    data = collect(env, logging_policy(env), n_episodes=_batch_episodes(task), seed=seeds["data"])
     agent = make_agent(task.method, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=task.seed)
     fitted = fit_method_grid(agent, data, tar, exp, costs=cfg.costs, thresholds=cfg.thresholds, alphas=cfg.alphas)
     how = task.identity["screen"]
     model = None
     if how == "mle":
         model = mle_model(resolve_env(task.env), cfg.n_model, MODEL_SEED, **ENV_KWARGS.get(task.env, {}))
-    eval_seed = task.seed + 10_000
-    ranking = Ranking(how, model, cfg.n_screen, eval_seed, cfg.n_finalists, cfg.n_eval, eval_seed + 1)
-    scores, best, mc = select(env, tar, exp, [g for _, g in fitted], ranking)
+    ranking = Ranking(how, model, cfg.n_screen, seeds["screen"], cfg.n_finalists, cfg.n_eval, seeds["report"])
+    final = evaluator(env, tar, exp, cfg.n_eval, seeds["report"])
+    scores, best, mc = select(env, tar, exp, [g for _, g in fitted], ranking, final)
     rows = []
     for (params, _), sc in zip(fitted, scores, strict=True):
         row = _row(
             task, "screen", params, sc, exact=sc if how == "exact" else None, n_episodes=cfg.n_screen * (how == "mc")
         )
         rows.append({**row, "screen": how})  # "exact" (true model), "mle" (fitted model) or "mc" (Monte-Carlo)
+    # The method at the paper's own best grid point (Appendix tables), on the same reported
+    # episodes: it needs no selection, so it is a second, selection-free row.
+    i = paper_point(task.env, task.method, [p for p, _ in fitted])
+    if i is not None:
+        exact = scores[i] if how == "exact" else None
+        rows.append(_row(task, "paper", fitted[i][0], final(fitted[i][1]), exact=exact, n_episodes=cfg.n_eval))
     params, policy = fitted[best]
-    final = _row(task, "final", params, mc, exact=scores[best] if how == "exact" else None, n_episodes=cfg.n_eval)
-    rows.append({**final, "probabilities": policy.probabilities.round(4).tolist(), "config": task.identity})
+    row = _row(task, "final", params, mc, exact=scores[best] if how == "exact" else None, n_episodes=cfg.n_eval)
+    share = visited_identifiable_share(env, how, model, data, policy, seeds["screen"])
+    rows.append(
+        {
+            **row,
+            "identifiable": share,
+            "probabilities": policy.probabilities.round(4).tolist(),
+            "config": task.identity,
+        }
+    )
     return [{**r, "index": i, "n_rows": len(rows)} for i, r in enumerate(rows)]
+
+
+def visited_identifiable_share(
+    env: Any, how: str, model: tuple | None, data: Any, policy: Any, seed: int, n_episodes: int = 200
+) -> float | None:
+    """The share of the composed policy's visits that fall in cells the batch data identify.
+
+    A cell (t, s) is identifiable where the logged actions cover 95% of the target's
+    probability (:func:`agents.identifiability`); elsewhere any learned estimate of the
+    target's value is the prior's. The visits are exact on the ranking's model (the true
+    one, or the MLE model) and otherwise counted over ``n_episodes`` Monte-Carlo episodes of
+    the *selection* seed. ``None`` for data without Discrete states.
+    """
+    u = env.unwrapped
+    if not isinstance(data.observation_space, spaces.Discrete):
+        return None
+    tar, exp = u.target_policy, u.expert_policy
+    mask = identifiability(data, tar)
+    if how in ("exact", "mle"):
+        P, d0 = (u.transition_model()[0], 0) if how == "exact" else (model[0], model[2])
+        return float(identifiable_share(P, tar, exp, policy, mask, d0))
+    run = rollouts(env, tar, exp, policy, n_episodes=n_episodes, seed=seed)
+    alive = run["alive"].astype(bool)
+    obs = run["observations"][:, :-1] - int(data.observation_space.start)
+    t = np.broadcast_to(np.arange(alive.shape[1]), alive.shape)
+    return float(mask[t[alive], obs[alive]].mean())
+
+
+def paper_point(env: str, method: str, grid: list[dict[str, float]]) -> int | None:
+    """The index in ``grid`` of the paper's best parameters for (env, method), if it has them."""
+    want = PAPER_PARAMS.get(env, {}).get(method)
+    if want is None:
+        return None
+    for i, params in enumerate(grid):
+        if all(abs(params.get(k, float("nan")) - v) < 1e-12 for k, v in want.items()):
+            return i
+    return None
 
 
 def _row(task: Task, stage: str, params: dict, res: EvalResult, *, exact: EvalResult | None, n_episodes: int) -> dict:
@@ -186,4 +290,7 @@ def _row(task: Task, stage: str, params: dict, res: EvalResult, *, exact: EvalRe
         "first_deferral": None if res.first_deferral is None else float(res.first_deferral),
         "n_episodes": n_episodes,
         "exact": None if exact is None else {"value": exact.value_mean, "defer_frequency": exact.defer_frequency},
+        # Per-episode returns of reported rows, on the task's reporting episodes (the same
+        # for every method of a seed): what the paired differences of the claims need.
+        **({"returns": np.round(res.returns, 6).tolist()} if stage != "screen" else {}),
     }
