@@ -283,8 +283,18 @@ def _say(text: str) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from agents.experiments.reproduce import reproduce
+    from agents.experiments.registry import available_envs, check_requirements
+    from agents.experiments.reproduce import reproduce, sensitivity
 
+    if args.sensitivity:
+        envs = available_envs() if args.env == "all" else [args.env]
+        try:
+            check_requirements(envs, backend=args.backend)
+            sweep = {"backend": args.backend, "workers": args.workers, "address": args.address}
+            sensitivity(envs, out=args.out, echo=_say, config=_sweep_config(args), progress=not args.quiet, **sweep)
+        except ValueError as err:
+            raise SystemExit(f"sltd reproduce: {err}") from err
+        return 0
     try:
         res = reproduce(
             [args.env],
@@ -402,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="sltd-results", help="folder for results.jsonl, table.md, figures/")
     p.add_argument("--full", action="store_true", help="the paper's protocol: the same as --profile full")
     p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument(
+        "--sensitivity", action="store_true", help="the declared sensitivity grid (batch size, logging ε), 1 seed"
+    )
     _add_sweep_options(p)
     p.set_defaults(func=cmd_reproduce)
     return parser

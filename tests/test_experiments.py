@@ -440,3 +440,34 @@ def test_killed_process_sweep_leaves_no_workers_or_resource_tracker(tmp_path):
         for p, s in children.items():  # the test's own processes only, each by pid
             if _alive(p, s):
                 os.kill(p, signal.SIGKILL)
+
+
+def test_sensitivity_runs_the_declared_grid(tmp_path):
+    from agents.experiments.reproduce import sensitivity, sensitivity_settings
+
+    assert sensitivity_settings("diabetes") == [
+        ("batch x0.25", 3, 0.0),
+        ("batch x1", 10, 0.0),
+        ("batch x4", 40, 0.0),
+        ("epsilon 0.1", 10, 0.1),
+        ("epsilon 0.3", 10, 0.3),
+    ]
+    cfg = TaskConfig(n_samples=3, n_bootstraps=1, n_eval=30, costs=(0.0, 1.0), thresholds=(0.0,))
+    methods = ("SLTD", "DisagreementDefer", "expert")
+    tables = sensitivity(["synthetic"], out=tmp_path, config=cfg, methods=methods, progress=False)
+    lines = tables["synthetic"].splitlines()
+    assert [line.split()[0] + " " + line.split()[1] for line in lines[3:]] == [
+        "batch x0.25",
+        "batch x1",
+        "batch x4",
+        "epsilon 0.1",
+        "epsilon 0.3",
+    ]
+    assert [int(line.split()[2]) for line in lines[3:]] == [250, 1000, 4000, 1000, 1000]
+    assert len(list((tmp_path / "sensitivity").glob("synthetic_*.jsonl"))) == 5
+    # The epsilon settings log with a mixed policy, recorded in the task's identity.
+    from agents.experiments.results import load_results
+
+    rows = load_results(tmp_path / "sensitivity" / "synthetic_epsilon_0p3.jsonl")
+    final = next(r for r in rows if r["stage"] == "final")
+    assert final["config"]["logging_epsilon"] == 0.3

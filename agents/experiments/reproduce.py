@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -13,12 +14,12 @@ from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.experiments import plots
 from agents.experiments.backends import run_sweep
-from agents.experiments.claims import check_claims, format_claims
+from agents.experiments.claims import check_claims, format_claims, paired_difference, reported_returns
 from agents.experiments.paper import SCALE_DIFFERS
 from agents.experiments.registry import DEFAULT_METHODS, ENVS, available_envs, check_requirements, make_env
 from agents.experiments.report import format_table, summarize
 from agents.experiments.study import deferral_maps
-from agents.experiments.tasks import TaskConfig, make_tasks
+from agents.experiments.tasks import TaskConfig, logging_policy, make_tasks
 from agents.experiments.trajectories import rollouts
 from agents.sltd import SLTD
 from agents.uncertainty import decompose_uncertainty
@@ -90,6 +91,72 @@ def reproduce(
     return {"summary": summary, "tables": tables, "figures": paths, "rows": rows}
 
 
+#: The sensitivity grid, declared in the CHANGELOG before any run: one factor at a time
+#: around the declared setting, at one seed. ``batch`` multiplies the env's declared batch
+#: size; ``epsilon`` mixes the logging policy with the uniform one.
+SENSITIVITY_BATCH = (0.25, 1.0, 4.0)
+SENSITIVITY_EPSILON = (0.0, 0.1, 0.3)
+SENSITIVITY_METHODS = ("SLTD", "SLTD-one_step", "DisagreementDefer", "expert", "target")
+SENSITIVITY_SEED = 0
+
+
+def sensitivity_settings(env: str) -> list[tuple[str, int, float]]:
+    """``(label, batch episodes, logging epsilon)`` of the declared sensitivity grid for ``env``."""
+    base = ENVS[env][1]
+    out = [(f"batch x{m:g}", max(1, int(m * base + 0.5)), 0.0) for m in SENSITIVITY_BATCH]
+    out += [(f"epsilon {e:g}", base, e) for e in SENSITIVITY_EPSILON if e > 0]
+    return out
+
+
+def sensitivity(
+    envs: list[str],
+    *,
+    out: str | os.PathLike = "sltd-results",
+    echo: Callable[[str], None] | None = None,
+    config: TaskConfig | None = None,
+    methods: tuple[str, ...] = SENSITIVITY_METHODS,
+    **sweep: Any,
+) -> dict[str, str]:
+    """The declared sensitivity study: the main rows at each setting of the grid, one seed.
+
+    Each setting is its own sweep (its own results file under ``out/sensitivity``, so it
+    resumes and refuses foreign results like any sweep). The table shows each method's
+    value and the paired difference SLTD − DisagreementDefer on the same reported episodes.
+
+    Returns:
+        ``{env: table}``.
+    """
+    say = echo or (lambda _: None)
+    cfg = config or STUDY
+    folder = Path(out) / "sensitivity"
+    tables = {}
+    for env in envs:
+        lines = [f"== {env}: sensitivity (seed {SENSITIVITY_SEED}; declared grid)"]
+        head = f"{'setting':<14}{'episodes':>9}" + "".join(f"{m:>20}" for m in methods) + f"{'SLTD − Disagr.':>22}"
+        lines += [head, "-" * len(head)]
+        for label, n, eps in sensitivity_settings(env):
+            c = replace(cfg, n_episodes=n, logging_epsilon=eps)
+            tasks = make_tasks([env], [SENSITIVITY_SEED], list(methods), c)
+            name = label.replace(" ", "_").replace(".", "p")
+            rows = run_sweep(tasks, folder / f"{env}_{name}.jsonl", **sweep)
+            summary = summarize(rows).get(env, {})
+            cells = "".join(
+                f"{summary[m].mc.value_mean:>11.3f} ± {summary[m].mc.value_se2:<6.3f}" if m in summary else f"{'—':>20}"
+                for m in methods
+            )
+            ret = reported_returns(rows)
+            d = None
+            if (env, "SLTD") in ret and (env, "DisagreementDefer") in ret:
+                d = paired_difference(ret[(env, "SLTD")], ret[(env, "DisagreementDefer")])
+            diff = f"{d.mean:>+13.3f} ± {2 * d.se_episode:<6.3f}" if d else f"{'—':>22}"
+            lines.append(f"{label:<14}{n:>9}{cells}{diff}")
+        tables[env] = "\n".join(lines)
+        say(tables[env] + "\n")
+    if tables:
+        (folder / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")
+    return tables
+
+
 def _tables(env: str, summary: dict, at_paper: dict) -> str:
     """The env's table, and under it the same methods at the paper's best parameters."""
     main = format_table(summary.get(env, {}), env)
@@ -112,7 +179,7 @@ def _figures(
     tar, exp = u.target_policy, u.expert_policy
     paths = [wrote(plots.plot_tradeoff(rows, env, folder / f"{env}_tradeoff.png"))]
     say("  deferral maps: fitting every SLTD variant at c = 0")
-    data = collect(e, exp, n_episodes=cfg.n_episodes or ENVS[env][1], seed=0)
+    data = collect(e, logging_policy(e), n_episodes=cfg.n_episodes or ENVS[env][1], seed=0)
     maps = deferral_maps(data, tar, exp, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=0)
     paths.append(wrote(plots.plot_deferral_maps(maps, folder / f"{env}_deferral_maps.png", title=f"{env}, c = 0")))
     best = summary[env].get("SLTD")

@@ -44,6 +44,8 @@ from agents.experiments.results import RESULTS_FORMAT_VERSION, config_hash
 from agents.experiments.trajectories import rollouts
 from agents.identifiability import identifiability, identifiable_share
 from agents.sltd import set_threads
+from sltd_envs.core.checks import check_real
+from sltd_envs.core.policies import TabularPolicy
 
 #: Envs ranked on a maximum-likelihood model of the dynamics (as the paper ranks HIV).
 ENV_RANKING = {"hiv1": "mle", "hiv2": "mle"}
@@ -67,6 +69,9 @@ class TaskConfig:
     n_screen: int = 200  #: Monte-Carlo episodes per grid point where no exact value exists
     n_model: int = 1000  #: rollouts of the MLE model (ENV_RANKING envs)
     n_finalists: int = 1  #: best-screened points evaluated with n_eval episodes (Monte-Carlo ranking)
+    #: Extra clinicians' variability of the batch data: logged by (1 - ε)·pi_b + ε·uniform
+    #: (the sensitivity study; 0 in the main tables).
+    logging_epsilon: float = 0.0
     costs: tuple[float, ...] = COSTS
     thresholds: tuple[float, ...] = THRESHOLDS
     alphas: tuple[float, ...] = ALPHAS
@@ -167,11 +172,27 @@ def _batch_episodes(task: Task) -> int:
     return task.config.n_episodes or ENVS.get(task.env, ("", 100))[1]
 
 
-def logging_policy(env: Any) -> Any:
-    """The policy that logs an env's batch data: its declared ``logging_policy``, else the expert's."""
+def logging_policy(env: Any, epsilon: float = 0.0) -> Any:
+    """The policy that logs an env's batch data: its declared ``logging_policy``, else the expert's.
+
+    With ``epsilon > 0`` it is mixed with the uniform policy, ``(1 - ε)·pi_b + ε/A``: more
+    variable clinicians (the sensitivity study); that needs a tabular ``pi_b``.
+
+    Raises:
+        ValueError: for ``epsilon`` outside [0, 1], or ``epsilon > 0`` with a policy without a table.
+    """
     u = env.unwrapped
     declared = getattr(u, "logging_policy", None)
-    return declared if declared is not None else getattr(u, f"{LOGGING_POLICY}_policy")
+    policy = declared if declared is not None else getattr(u, f"{LOGGING_POLICY}_policy")
+    if check_real(epsilon, "logging_epsilon", minimum=0.0) > 1:
+        raise ValueError(f"logging_epsilon must lie in [0, 1], got {epsilon}")
+    if epsilon == 0:
+        return policy
+    table = getattr(policy, "table", None)
+    if table is None:
+        raise ValueError(f"logging_epsilon > 0 needs a tabular logging policy, got {type(policy).__name__}")
+    name = f"{getattr(policy, 'name', 'policy')}+uniform({epsilon:g})"
+    return TabularPolicy((1.0 - epsilon) * table + epsilon / table.shape[-1], name=name)
 
 
 @functools.cache
@@ -201,7 +222,8 @@ def run_task(task: Task, threads: int | None = None) -> list[dict[str, Any]]:
     tar, exp = u.target_policy, u.expert_policy
     # The data depend on (env, seed) only, so every method of a seed sees the same D*.
     seeds = task_seeds(task.seed)
-    data = collect(env, logging_policy(env), n_episodes=_batch_episodes(task), seed=seeds["data"])
+    pi_b = logging_policy(env, cfg.logging_epsilon)
+    data = collect(env, pi_b, n_episodes=_batch_episodes(task), seed=seeds["data"])
     agent = make_agent(task.method, n_samples=cfg.n_samples, n_bootstraps=cfg.n_bootstraps, seed=task.seed)
     fitted = fit_method_grid(agent, data, tar, exp, costs=cfg.costs, thresholds=cfg.thresholds, alphas=cfg.alphas)
     how = task.identity["screen"]
