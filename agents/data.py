@@ -22,6 +22,7 @@ from gymnasium import spaces
 from agents._rollout import env_horizon, rollout_batches, sample_action, vector_spec
 from sltd_envs.core.checks import check_count
 from sltd_envs.core.io import load_npz, save_npz
+from sltd_envs.core.policies import as_policy, check_policy_horizon
 
 #: Version of the on-disk layout written by :meth:`EpisodeDataset.save`.
 DATASET_FORMAT_VERSION = 1
@@ -834,8 +835,11 @@ def collect(
 
     Args:
         env: An env (Discrete actions) or a registered env id.
-        policy: The behaviour policy ``pi_0``: an object with ``action_probs(obs, t)``
-            (preferred; sampled with our generator) or an SB3-style ``predict``.
+        policy: The behaviour policy ``pi_0``, in any form of
+            :data:`sltd_envs.core.policies.POLICY_FORMS` (an (S, A) table is tiled over
+            the episode length; an SB3 model gives its action distribution, or a greedy
+            one-hot for DQN); sampled with our generator. Other objects with an SB3-style
+            ``predict`` are sampled through it.
         n_episodes: Number of episodes, >= 1.
         seed: Seed for the env and the action draws.
         max_steps: Safety cap on an episode's length; defaults to the env's horizon.
@@ -870,6 +874,10 @@ def collect(
     cap = max_steps if max_steps is not None else horizon
     if cap is None:
         raise ValueError("the env has no horizon or max_episode_steps; pass max_steps=")
+    # Any policy form: (S, A) tables are tiled over the episode length, callables and SB3
+    # models wrapped; a table too short for the env's episodes is refused up front.
+    policy = as_policy(policy, horizon=cap, n_actions=int(env.action_space.n), name="policy")
+    check_policy_horizon(policy, cap)
     spec = vector_spec(env, vectorized)
     n = int(n_episodes)
     if spec is not None:

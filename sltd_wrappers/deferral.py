@@ -10,7 +10,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from sltd_envs.core.checks import check_int
-from sltd_envs.core.policies import Policy
+from sltd_envs.core.policies import Policy, as_policy, check_policy_horizon, env_horizon
 from sltd_envs.core.sampling import categorical_one
 
 #: The actions of :class:`TargetOrDeferWrapper`.
@@ -35,8 +35,10 @@ class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Args:
         env: Env with a ``Discrete`` action space.
-        expert_policy: Object with ``action_probs(obs, t)``, or ``None`` (the default)
-            to use ``env.unwrapped.expert_policy``. Passing ``None`` keeps the env spec
+        expert_policy: Any policy form (:data:`sltd_envs.core.policies.POLICY_FORMS`:
+            an (S, A) or (T, S, A) table, a ``TabularPolicy``, a callable, an SB3 model),
+            or ``None`` (the default) to use ``env.unwrapped.expert_policy``. A table
+            shorter than the env's episodes (``max_episode_steps``) is refused. Passing ``None`` keeps the env spec
             free of callables.
         cost: Non-negative price of one deferral, subtracted from the reward the agent
             sees.
@@ -71,8 +73,12 @@ class DeferralWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             expert_policy = getattr(env.unwrapped, "expert_policy", None)
             if expert_policy is None:
                 raise TypeError("env.unwrapped has no expert_policy; pass expert_policy=")
+        expert_policy = as_policy(
+            expert_policy, horizon=env_horizon(env), n_actions=int(env.action_space.n), name="expert_policy"
+        )
         if not callable(getattr(expert_policy, "action_probs", None)):
             raise TypeError("expert_policy must have an action_probs(obs, t) method")
+        check_policy_horizon(expert_policy, env_horizon(env), "expert_policy")
         self.expert_policy = expert_policy
         self.cost = float(cost)
         self._n = int(env.action_space.n)
@@ -130,10 +136,10 @@ class TargetOrDeferWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Args:
         env: Env with Discrete observations and actions, and ``info["t"]``.
-        target_policy, expert_policy: Policies with ``action_probs(obs, t)``; ``None``
-            uses ``env.unwrapped.target_policy`` / ``expert_policy``.
+        target_policy, expert_policy: Any policy form, as for :class:`DeferralWrapper`;
+            ``None`` uses ``env.unwrapped.target_policy`` / ``expert_policy``.
         cost: Deferral cost, charged in the reward the agent sees.
-        horizon: T; ``None`` reads ``env.unwrapped.horizon``.
+        horizon: T; ``None`` reads ``env.unwrapped.horizon``, else the spec's ``max_episode_steps``.
 
     Raises:
         TypeError: for non-Discrete observations or missing policies.
@@ -163,15 +169,20 @@ class TargetOrDeferWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         inner = DeferralWrapper(env, expert_policy, cost)
         gym.Wrapper.__init__(self, inner)
+        horizon = env_horizon(env) if horizon is None else horizon
+        if horizon is None:
+            raise ValueError("horizon is unknown: pass horizon= or use an env with .horizon or max_episode_steps")
+        self.horizon = check_int(horizon, "horizon")
         if target_policy is None:
             target_policy = getattr(env.unwrapped, "target_policy", None)
+        if target_policy is not None:
+            target_policy = as_policy(
+                target_policy, horizon=self.horizon, n_actions=int(env.action_space.n), name="target_policy"
+            )
         if not callable(getattr(target_policy, "action_probs", None)):
             raise TypeError("target_policy must have an action_probs(obs, t) method (or pass an env that has one)")
+        check_policy_horizon(target_policy, self.horizon, "target_policy")
         self.target_policy = target_policy
-        horizon = getattr(env.unwrapped, "horizon", None) if horizon is None else horizon
-        if horizon is None:
-            raise ValueError("horizon is unknown: pass horizon= or use an env whose unwrapped has .horizon")
-        self.horizon = check_int(horizon, "horizon")
         self.n_states = int(env.observation_space.n)
         self._s0 = int(env.observation_space.start)
         self._a0 = int(env.action_space.start)

@@ -66,7 +66,7 @@ def test_wrapper_is_seeded():
 def test_wrapper_bad_input():
     with pytest.raises(TypeError, match="Discrete observations"):
         TargetOrDeferWrapper(gym.make("CartPole-v1"))
-    with pytest.raises(TypeError, match="target_policy must have an action_probs"):
+    with pytest.raises(TypeError, match="target_policy must be a tabular policy .*; got object"):
         TargetOrDeferWrapper(gym.make("sltd/Synthetic-v0"), target_policy=object())
     with pytest.raises(ValueError, match="cost must be finite and >= 0"):
         TargetOrDeferWrapper(gym.make("sltd/Synthetic-v0"), cost=-1.0)

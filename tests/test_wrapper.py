@@ -96,7 +96,7 @@ def test_bad_inputs():
         DeferralWrapper(base, cost=float("nan"))
     with pytest.raises(TypeError, match="cost must be a real number, got str"):
         DeferralWrapper(base, cost="1")
-    with pytest.raises(TypeError, match=r"expert_policy must have an action_probs\(obs, t\) method"):
+    with pytest.raises(TypeError, match=r"expert_policy must be a tabular policy .*; got object"):
         DeferralWrapper(base, expert_policy=object())
     env = DeferralWrapper(base)
     env.reset(seed=0)

@@ -241,12 +241,212 @@ def check_same_env(dataset: Any, *named: tuple[str, Any]) -> None:
             raise ValueError(f"the dataset was collected on env {data_env!r} but the {name} belongs to {env_id!r}")
 
 
-def policy_table(policy: Any, name: str) -> np.ndarray:
-    """The (T, S, A) table of a tabular policy object (or of an array), validated."""
+class CallablePolicy:
+    """A policy given as a function ``f(obs, t) -> probabilities`` of shape (A,).
+
+    Every call's output is checked (shape, finite, non-negative, sums to one), so that a
+    wrong function fails where it is called, naming the observation and the step.
+
+    Args:
+        fn: The function.
+        n_actions: A, the number of actions.
+        name: Short name used in reprs and saved metadata.
+    """
+
+    def __init__(self, fn: Any, n_actions: int, name: str = "policy") -> None:
+        if not callable(fn):
+            raise TypeError(f"{name} must be callable, got {type(fn).__name__}")
+        self.fn, self.n_actions, self.name = fn, check_count(n_actions, "n_actions"), name
+
+    def action_probs(self, obs: Any, t: int) -> np.ndarray:
+        """``fn(obs, t)``, validated."""
+        p = np.asarray(self.fn(obs, t), dtype=np.float64)
+        if p.shape != (self.n_actions,):
+            raise ValueError(f"{self.name}(obs={obs!r}, t={t}) returned shape {p.shape}, expected ({self.n_actions},)")
+        if not np.all(np.isfinite(p)) or np.any(p < 0) or abs(p.sum() - 1.0) > 1e-6:
+            raise ValueError(f"{self.name}(obs={obs!r}, t={t}) returned {p}, not probabilities that sum to 1")
+        return p
+
+    def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
+        """Draw one action with the caller's generator."""
+        return categorical_one(self.action_probs(obs, t), rng.random(), check=False)
+
+    def __repr__(self) -> str:
+        return f"CallablePolicy({self.name!r}, A={self.n_actions})"
+
+
+class SB3Policy:
+    """A stable-baselines3 model as a policy (``action_probs``), for Discrete actions.
+
+    * Actor-critic models (PPO, A2C, ...: their ``policy`` has ``get_distribution``) give
+      the probabilities of their action distribution, ``pi(a | obs)``.
+    * Value-based models (DQN, QR-DQN, ...) have no distribution: they give the greedy
+      one-hot of ``predict(obs, deterministic=True)``, i.e. the action they would take.
+
+    SB3 policies are stationary: ``t`` is ignored. Draws use the caller's generator, not
+    torch's, so a seeded rollout is reproducible.
+
+    Args:
+        model: A stable-baselines3 model (``BaseAlgorithm``) with a Discrete action space.
+        name: Short name (default: the model's class name).
+
+    Raises:
+        TypeError: for a model whose action space is not Discrete.
+    """
+
+    def __init__(self, model: Any, name: str | None = None) -> None:
+        if not isinstance(getattr(model, "action_space", None), spaces.Discrete):
+            raise TypeError(f"an SB3 model needs a Discrete action space, got {getattr(model, 'action_space', None)}")
+        self.model = model
+        self.n_actions = int(model.action_space.n)
+        self.name = name or type(model).__name__
+        self.distributional = hasattr(model.policy, "get_distribution")
+
+    def batch_probs(self, observations: np.ndarray) -> np.ndarray:
+        """Action probabilities (N, A) for a batch of observations (one forward pass)."""
+        obs = np.asarray(observations)
+        if self.distributional:
+            import torch as th
+
+            policy = self.model.policy
+            tensor, _ = policy.obs_to_tensor(obs)
+            with th.no_grad():
+                probs = policy.get_distribution(tensor).distribution.probs.cpu().numpy().astype(np.float64)
+            return probs / probs.sum(axis=-1, keepdims=True)
+        actions, _ = self.model.predict(obs, deterministic=True)
+        actions = np.asarray(actions, dtype=np.int64).reshape(-1) - int(self.model.action_space.start)
+        return np.eye(self.n_actions)[actions]
+
+    def action_probs(self, obs: Any, t: int) -> np.ndarray:
+        """``pi(. | obs)``, shape (A,)."""
+        return self.batch_probs(np.asarray([obs]))[0]
+
+    def sample(self, obs: Any, t: int, rng: np.random.Generator) -> int:
+        """Draw one action with the caller's generator."""
+        return categorical_one(self.action_probs(obs, t), rng.random(), check=False)
+
+    def __repr__(self) -> str:
+        kind = "distribution" if self.distributional else "greedy one-hot"
+        return f"SB3Policy({self.name!r}, {kind}, A={self.n_actions})"
+
+
+#: The policy forms :func:`as_policy` accepts, for error messages.
+POLICY_FORMS = (
+    "a tabular policy (TabularPolicy), an (S, A) stationary or (T, S, A) table, any object with "
+    "action_probs(obs, t), a callable f(obs, t) -> probabilities, or a stable-baselines3 model"
+)
+
+
+def _is_sb3_model(obj: Any) -> bool:
+    return all(hasattr(obj, k) for k in ("predict", "policy", "action_space", "learn"))
+
+
+def as_policy(policy: Any, *, horizon: int | None = None, n_actions: int | None = None, name: str = "policy") -> Any:
+    """Any accepted policy form as an object with ``action_probs(obs, t)``.
+
+    Args:
+        policy: One of :data:`POLICY_FORMS`. An (S, A) table is tiled over ``horizon``
+            steps (:meth:`TabularPolicy.stationary`); objects with ``action_probs`` are
+            returned as they are.
+        horizon: T, needed for an (S, A) table.
+        n_actions: A, needed for a callable.
+        name: The policy's role, for messages and the name of a new policy object.
+
+    Raises:
+        TypeError: for anything else, listing the accepted forms.
+        ValueError: for an (S, A) table without ``horizon``, a table of another rank, or
+            a callable without ``n_actions``.
+    """
+    if isinstance(policy, (np.ndarray, list, tuple)):
+        table = np.asarray(policy, dtype=np.float64)
+        if table.ndim == 3:
+            return TabularPolicy(table, name=name)
+        if table.ndim == 2:
+            if horizon is None:
+                raise ValueError(f"the stationary (S, A) {name} table needs the horizon T: pass horizon=")
+            return TabularPolicy.stationary(table, horizon, name=name)
+        raise ValueError(f"a {name} table must have shape (S, A) or (T, S, A), got {table.shape}")
+    if _is_sb3_model(policy):
+        return SB3Policy(policy)
+    if callable(getattr(policy, "action_probs", None)) or callable(getattr(policy, "predict", None)):
+        return policy  # ours, or another SB3-style PolicyPredictor (sampled through its predict)
+    if callable(policy):
+        if n_actions is None:
+            raise ValueError(f"the callable {name} needs the action count: pass n_actions=")
+        return CallablePolicy(policy, n_actions, name=getattr(policy, "__name__", name))
+    raise TypeError(f"{name} must be {POLICY_FORMS}; got {type(policy).__name__}")
+
+
+def env_horizon(env: Any) -> int | None:
+    """An env's decision horizon T: ``unwrapped.horizon``, else the spec's ``max_episode_steps``."""
+    horizon = getattr(getattr(env, "unwrapped", env), "horizon", None)
+    if horizon is None:
+        spec = getattr(env, "spec", None)
+        horizon = getattr(spec, "max_episode_steps", None)
+    return None if horizon is None else int(horizon)
+
+
+def check_policy_horizon(policy: Any, steps: int | None, name: str = "policy") -> None:
+    """Refuse a tabular policy shorter than the episodes it must act in.
+
+    A Gymnasium env may run up to its ``max_episode_steps`` (FrozenLake-v1: 100, Taxi-v3:
+    200); a table with fewer steps would fail mid-episode, so it is refused up front.
+
+    Raises:
+        ValueError: naming both horizons and how to build a long enough policy.
+    """
+    T = getattr(policy, "horizon", None)
+    if steps is not None and isinstance(T, (int, np.integer)) and T < steps:
+        raise ValueError(
+            f"the {name} covers {T} steps but the env runs up to {steps} (its horizon or max_episode_steps); "
+            f"pass TabularPolicy.stationary(table, horizon={steps}), an (S, A) table, or a ({steps}, S, A) table"
+        )
+
+
+def tabulate(policy: Any, horizon: int, n_states: int, *, start: int = 0, name: str = "policy") -> TabularPolicy:
+    """The (T, S, A) :class:`TabularPolicy` of any policy on Discrete states ``start .. start + S - 1``.
+
+    An SB3 model is queried once, in one batch (it is stationary); other policies once per
+    (t, s). The table is validated like any other.
+    """
+    horizon, n_states = check_count(horizon, "horizon"), check_count(n_states, "n_states")
+    if isinstance(policy, SB3Policy) or _is_sb3_model(policy):
+        pol = policy if isinstance(policy, SB3Policy) else SB3Policy(policy)
+        probs = pol.batch_probs(np.arange(start, start + n_states))
+        return TabularPolicy(np.tile(probs, (horizon, 1, 1)), name=pol.name)
+    pol = as_policy(policy, horizon=horizon, name=name)
+    if getattr(pol, "table", None) is not None:
+        return pol
+    rows = [
+        [np.asarray(pol.action_probs(start + s, t), dtype=np.float64) for s in range(n_states)] for t in range(horizon)
+    ]
+    return TabularPolicy(np.array(rows), name=getattr(pol, "name", name))
+
+
+def policy_table(
+    policy: Any,
+    name: str,
+    *,
+    horizon: int | None = None,
+    n_states: int | None = None,
+    n_actions: int | None = None,
+    start: int = 0,
+) -> np.ndarray:
+    """The (T, S, A) table of any policy form (:data:`POLICY_FORMS`), validated.
+
+    Tabular policies and (T, S, A) arrays are read as they are; an (S, A) table needs
+    ``horizon``; callables and SB3 models are tabulated (:func:`tabulate`) and need
+    ``horizon`` and ``n_states`` (and a callable ``n_actions``).
+    """
     table = getattr(policy, "table", policy)
-    if not isinstance(table, np.ndarray):
-        raise TypeError(f"{name} must be a tabular policy with a .table of shape (T, S, A) or an array")
-    return validate_policy_table(table, name)
+    if isinstance(table, np.ndarray) and table.ndim == 2 and horizon is not None:
+        return TabularPolicy.stationary(table, horizon, name=name).table
+    if isinstance(table, np.ndarray):
+        return validate_policy_table(table, name)
+    if horizon is not None and n_states is not None and (callable(policy) or _is_sb3_model(policy)):
+        pol = as_policy(policy, horizon=horizon, n_actions=n_actions, name=name)
+        return tabulate(pol, horizon, n_states, start=start, name=name).table
+    raise TypeError(f"{name} must be {POLICY_FORMS}; got {type(policy).__name__}")
 
 
 def epsilon_soft(greedy: np.ndarray, epsilon: float, n_actions: int) -> np.ndarray:
@@ -270,7 +470,8 @@ def check_fit_inputs(
 
     Args:
         dataset: An :class:`agents.EpisodeDataset`, duck-typed (envs do not depend on agents).
-        target_policy, expert_policy: Tabular policies or (T, S, A) arrays.
+        target_policy, expert_policy: Any policy form (:data:`POLICY_FORMS`); (S, A)
+            tables are tiled over the dataset's horizon, callables and SB3 models tabulated.
         n_states: The state count the agent models (e.g. a discretizer's); ``None``
             reads it from the dataset, whose observations must then be Discrete.
         who: The agent's name, for the Discrete-observations message.
@@ -285,8 +486,11 @@ def check_fit_inputs(
         raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
     if n_states is None and not isinstance(dataset.observation_space, spaces.Discrete):
         raise ValueError(f"{who} needs Discrete observations; discretize continuous states first")
-    target = policy_table(target_policy, "target_policy")
-    expert = policy_table(expert_policy, "expert_policy")
+    S = int(dataset.observation_space.n) if n_states is None else n_states
+    start = int(getattr(dataset.observation_space, "start", 0)) if n_states is None else 0
+    forms = {"horizon": dataset.horizon, "n_states": S, "n_actions": dataset.n_actions, "start": start}
+    target = policy_table(target_policy, "target_policy", **forms)
+    expert = policy_table(expert_policy, "expert_policy", **forms)
     check_same_env(dataset, ("target_policy", target_policy), ("expert_policy", expert_policy))
     if target.shape != expert.shape:
         raise ValueError(f"target {target.shape} and expert {expert.shape} policy tables differ in shape")
