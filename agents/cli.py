@@ -72,13 +72,78 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
 
 
 def _env_arg(name: str) -> str:
+    """A short name, an sltd id, or any registered Gymnasium id (with Discrete spaces)."""
+    from gymnasium.envs.registration import registry
+
     from agents.experiments.registry import resolve_env
 
     try:
         resolve_env(name)
     except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from err
+        if name not in registry:
+            raise argparse.ArgumentTypeError(f"{err}, or any registered Gymnasium id") from err
     return name  # kept as given: a short name gets the sweep's env arguments
+
+
+def _is_sltd(name: str) -> bool:
+    from agents.experiments.registry import resolve_env
+
+    try:
+        resolve_env(name)
+    except ValueError:
+        return False
+    return True
+
+
+def _make_env(name: str, observation: str | None = None) -> Any:
+    """The sweep's env for sltd names; any other Gymnasium id as ``gym.make`` builds it."""
+    import gymnasium as gym
+
+    from agents.experiments.registry import make_env
+
+    if _is_sltd(name):
+        return make_env(name, observation)
+    if observation is not None:
+        raise ValueError(f"--observation applies to the sltd envs only, not to {name}")
+    env = gym.make(name)
+    for what in ("observation_space", "action_space"):
+        if not isinstance(getattr(env, what), spaces.Discrete):
+            raise ValueError(f"{name} has a {type(getattr(env, what)).__name__} {what[:-6]} space; sltd needs Discrete")
+    return env
+
+
+def load_policy_table(path: str, role: str) -> Any:
+    """A policy table from an ``.npz``: its ``table`` array ((S, A) or (T, S, A)), or its only array.
+
+    Raises:
+        ValueError: for a file without a ``table`` and with several or no arrays.
+    """
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as f:
+        names = list(f.files)
+        if "table" in names:
+            return np.array(f["table"])
+        if len(names) == 1:
+            return np.array(f[names[0]])
+    raise ValueError(f"--{role} {path}: expected an array named 'table' (or a single array), found {names}")
+
+
+def _policies(args: argparse.Namespace, env: Any) -> tuple[Any, Any]:
+    """The target and expert: ``--target``/``--expert`` files, else the env's own."""
+    from sltd_envs.core.policies import as_policy, env_horizon
+
+    out = []
+    for role in ("target", "expert"):
+        path = getattr(args, role, None)
+        if path:
+            pol = as_policy(load_policy_table(path, role), horizon=env_horizon(env), name=f"{role}_policy")
+        else:
+            pol = getattr(env.unwrapped, f"{role}_policy", None)
+            if pol is None:
+                raise ValueError(f"{args.env} ships no {role} policy: pass --{role} table.npz ((S, A) or (T, S, A))")
+        out.append(pol)
+    return out[0], out[1]
 
 
 def _positive(kind: type):
@@ -118,11 +183,13 @@ def _on_cells(policy: Any, discretizer: Any) -> Any:
 
 def cmd_collect(args: argparse.Namespace) -> int:
     from agents import collect
-    from agents.experiments.registry import check_requirements, make_env
+    from agents.experiments.registry import check_requirements
 
-    check_requirements([args.env])
-    env = make_env(args.env, args.observation)
-    policy = getattr(env.unwrapped, f"{args.policy}_policy")
+    if _is_sltd(args.env):
+        check_requirements([args.env])
+    env = _make_env(args.env, args.observation)
+    tar, exp = _policies(args, env)
+    policy = {"target": tar, "expert": exp}[args.policy]
     data = collect(env, policy, n_episodes=args.episodes, seed=args.seed)
     path = data.save(args.out)
     print(f"wrote {data} ({_kind(env.observation_space)} observations) to {path}")
@@ -154,21 +221,24 @@ def _fit_agent(args: argparse.Namespace, env: Any, box: bool) -> Any:
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from agents import EpisodeDataset
-    from agents.experiments.registry import check_requirements, fit_method_grid, make_env, resolve_env
+    from agents.experiments.registry import check_requirements, fit_method_grid, resolve_env
 
-    check_requirements([args.env], [args.method])
+    sltd = _is_sltd(args.env)
+    check_requirements([args.env] if sltd else [], [args.method])
     data = EpisodeDataset.load(args.data)
     kind = _kind(data.observation_space)
     if args.observation not in (None, kind):
         raise ValueError(f"{args.data} holds {kind} observations, not {args.observation}")
     collected_on = data.metadata.get("env_id")
-    if collected_on is not None and collected_on != resolve_env(args.env):
-        raise ValueError(f"{args.data} was collected on {collected_on}, not on {resolve_env(args.env)}")
-    env = make_env(args.env, kind)
+    env_id = resolve_env(args.env) if sltd else args.env
+    if collected_on is not None and collected_on != env_id:
+        raise ValueError(f"{args.data} was collected on {collected_on}, not on {env_id}")
+    env = _make_env(args.env, kind if sltd else None)
     u = env.unwrapped
     box = kind == "box"
-    # ContinuousSLTD plans over the grid's cells: the env's policies as tables over them.
-    tar, exp = (u.target_policy.tabular, u.expert_policy.tabular) if box else (u.target_policy, u.expert_policy)
+    tar, exp = _policies(args, env)
+    if box:  # ContinuousSLTD plans over the grid's cells: the env's policies as tables over them.
+        tar, exp = tar.tabular, exp.tabular
     agent = _fit_agent(args, env, box)
     grid = {"costs": [args.cost], "thresholds": [args.threshold], "alphas": [args.alpha]}
     [(params, policy)] = fit_method_grid(agent, data, tar, exp, **grid)
@@ -192,16 +262,18 @@ def _load_policy(path: str) -> Any:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from agents import evaluate, exact_value
-    from agents.experiments.registry import check_requirements, make_env
+    from agents.experiments.registry import check_requirements
     from agents.sltd import DiscretizedDeferralPolicy
 
-    check_requirements([args.env])
+    sltd = _is_sltd(args.env)
+    if sltd:
+        check_requirements([args.env])
     policy = _load_policy(args.policy)
     # By default a policy fitted on Box data is evaluated on Box observations, others on the sweep's.
-    observation = args.observation or ("box" if isinstance(policy, DiscretizedDeferralPolicy) else None)
-    env = make_env(args.env, observation)
+    observation = args.observation or ("box" if isinstance(policy, DiscretizedDeferralPolicy) and sltd else None)
+    env = _make_env(args.env, observation)
     u = env.unwrapped
-    tar, exp = u.target_policy, u.expert_policy
+    tar, exp = _policies(args, env)
     if isinstance(env.observation_space, spaces.Box):
         if not hasattr(u, "discretizer"):
             raise ValueError(f"{args.env} has Box observations and no discretizer for a policy over states")
@@ -211,8 +283,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"Monte-Carlo ({args.episodes} episodes): value {res.value_mean:.3f} ± {res.value_se2:.3f} (2 s.e.), "
         f"deferral frequency {res.defer_frequency:.3f}"
     )
-    if hasattr(env.unwrapped, "transition_model"):
-        ex = exact_value(*env.unwrapped.transition_model(), tar, exp, policy)
+    if hasattr(u, "transition_model"):
+        ex = exact_value(*u.transition_model(), tar, exp, policy)
+        print(f"exact: value {ex.value_mean:.3f}, deferral frequency {ex.defer_frequency:.3f}")
+    elif hasattr(u, "P") and isinstance(env.observation_space, spaces.Discrete):
+        # A toy-text env (FrozenLake, Taxi, CliffWalking): its exact model, with the sink.
+        from sltd_envs.core import tabular_model
+        from sltd_envs.core.policies import env_horizon
+
+        P, R, p0 = tabular_model(env, env_horizon(env))
+        ex = exact_value(P, R, tar, exp, policy, p0)
         print(f"exact: value {ex.value_mean:.3f}, deferral frequency {ex.defer_frequency:.3f}")
     return 0
 
@@ -337,6 +417,15 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun", action="store_true", help="recompute tasks the results hold under another configuration")
 
 
+def _policy_options(p: argparse.ArgumentParser) -> None:
+    for role in ("target", "expert"):
+        p.add_argument(
+            f"--{role}",
+            help=f"the {role} policy as an .npz table, (S, A) or (T, S, A) (default: the env's own; "
+            "needed for envs outside sltd)",
+        )
+
+
 def _observation_option(p: argparse.ArgumentParser, default_text: str) -> None:
     p.add_argument("--observation", choices=["grid", "box"], help=f"grid states or Box observations ({default_text})")
 
@@ -358,9 +447,15 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     p = add("collect", "collect batch data with an env's expert or target policy")
-    p.add_argument("--env", type=_env_arg, required=True, help="short name (synthetic, diabetes, hiv1, hiv2) or env id")
+    p.add_argument(
+        "--env",
+        type=_env_arg,
+        required=True,
+        help="short name (synthetic, diabetes, hiv1, hiv2), sltd id or Gymnasium id",
+    )
     _observation_option(p, "default: the sweep's, grid for hiv1 and hiv2")
     p.add_argument("--policy", choices=["expert", "target"], default="expert", help="the behaviour policy")
+    _policy_options(p)
     p.add_argument("--episodes", type=_positive(int), default=1000, help="episodes to collect")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.add_argument("--out", required=True, help="output .npz (JSON metadata inside)")
@@ -370,6 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="an EpisodeDataset .npz")
     p.add_argument("--env", type=_env_arg, required=True, help="env whose target and expert policies to use")
     _observation_option(p, "default: the data's; on box data SLTD runs as ContinuousSLTD")
+    _policy_options(p)
     p.add_argument(
         "--method",
         default="SLTD",
@@ -391,6 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", type=_env_arg, required=True, help="short name or env id")
     _observation_option(p, "default: box for a policy fitted on box data, else the sweep's")
     p.add_argument("--policy", required=True, help="a DeferralPolicy .npz")
+    _policy_options(p)
     p.add_argument("--episodes", type=_positive(int), default=1000, help="Monte-Carlo episodes")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.set_defaults(func=cmd_evaluate)

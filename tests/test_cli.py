@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from gymnasium import spaces
 
@@ -360,3 +361,27 @@ def test_reproduce_prints_its_table_before_drawing_figures(tmp_path, capsys):
     assert sorted(p.name for p in (out / "figures").iterdir()) == [
         f"synthetic_{n}.png" for n in ("deferral_maps", "tradeoff", "trajectories", "uncertainty")
     ]
+
+
+def test_cli_on_a_gymnasium_env_with_policy_files(tmp_path, capsys):
+    """collect, fit and evaluate on FrozenLake-v1, with the policies given as .npz tables."""
+    rng = np.random.default_rng(0)
+    expert = rng.dirichlet(np.ones(4), size=16)
+    np.savez(tmp_path / "expert.npz", table=expert)
+    np.savez(tmp_path / "target.npz", np.roll(expert, 1, axis=1))  # a single unnamed array
+    pol = ["--target", str(tmp_path / "target.npz"), "--expert", str(tmp_path / "expert.npz")]
+    data, rule = str(tmp_path / "d.npz"), str(tmp_path / "g.npz")
+    assert main(["collect", "--env", "FrozenLake-v1", "--episodes", "50", "--out", data, *pol]) == 0
+    fit = ["fit", "--data", data, "--env", "FrozenLake-v1", "--method", "SLTD-stationary", "--samples", "3"]
+    assert main([*fit, "--bootstraps", "1", "--out", rule, *pol]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--env", "FrozenLake-v1", "--policy", rule, "--episodes", "30", *pol]) == 0
+    out = capsys.readouterr().out
+    assert "Monte-Carlo (30 episodes)" in out and "exact: value" in out
+    with pytest.raises(SystemExit, match="FrozenLake-v1 ships no target policy: pass --target"):
+        main(["collect", "--env", "FrozenLake-v1", "--episodes", "5", "--out", data])
+    np.savez(tmp_path / "two.npz", a=expert, b=expert)
+    with pytest.raises(SystemExit, match=r"expected an array named 'table' \(or a single array\), found \['a', 'b'\]"):
+        main(["collect", "--env", "FrozenLake-v1", "--out", data, "--target", str(tmp_path / "two.npz")])
+    with pytest.raises(SystemExit, match="CartPole-v1 has a Box observation space; sltd needs Discrete"):
+        main(["collect", "--env", "CartPole-v1", "--out", data])
