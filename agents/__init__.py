@@ -7,7 +7,7 @@ from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.identifiability import identifiability, identifiable_share
 from agents.sltd import SLTD
-from agents.uncertainty import UncertaintyDecomposition, decompose_uncertainty
+from agents.uncertainty import ExactDecomposition, UncertaintyDecomposition, decompose_uncertainty, exact_decomposition
 
 __all__ = [
     "DATASET_FORMAT_VERSION",
@@ -20,6 +20,7 @@ __all__ = [
     "Episode",
     "EpisodeDataset",
     "EvalResult",
+    "ExactDecomposition",
     "MadrasDefer",
     "MozannarDefer",
     "OnlineDeferral",
@@ -28,6 +29,7 @@ __all__ = [
     "decompose_uncertainty",
     "evaluate",
     "evaluate_many",
+    "exact_decomposition",
     "exact_value",
     "identifiability",
     "identifiable_share",

@@ -19,10 +19,17 @@ reward noise is part of the outcome.
 
 :func:`exact_moments` computes the same conditional means and variances exactly, by a
 second-moment recursion, and serves as the oracle in the tests.
+
+:func:`exact_decomposition` is the exact, noise-free decomposition (issue 12, item 10):
+it conditions on the *whole* sampled MDP (every step's transitions and reward
+distributions, the joint draws SLTD plans on) and computes both parts by first- and
+second-moment dynamic programs on each draw, with no trajectories simulated. Prefer it for
+tables; :func:`decompose_uncertainty` keeps the paper's literal Monte-Carlo estimator.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,7 +46,8 @@ from agents.sltd.posterior import (
     TabularPosterior,
     dirichlet_from_gammas,
 )
-from sltd_envs.core.policies import check_fit_inputs, policy_env_ids
+from sltd_envs.core.checks import check_int, check_seed
+from sltd_envs.core.policies import check_fit_inputs, policy_env_ids, policy_table
 from sltd_envs.core.sampling import categorical, categorical_one
 from sltd_envs.core.tabular import mixture_table
 
@@ -83,9 +91,13 @@ def first_deferral(
 ) -> tuple[int, int]:
     """Roll the composed policy out until it first defers; return ``(t_d, s_d)``.
 
+    Until it defers, the rule's ``acting_policy`` acts (the target when it has none).
+
     Raises:
         ValueError: if no deferral happens within ``max_episodes`` episodes.
     """
+    acting = getattr(deferral_policy, "acting_policy", None)
+    actor = target_policy if acting is None else acting
     env_seq, act_seq = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act_seq)
     for ep in range(max_episodes):
@@ -94,7 +106,7 @@ def first_deferral(
         while not done:
             if deferral_policy.defer(obs, t):
                 return t, int(obs)
-            a = categorical_one(target_policy.action_probs(obs, t), rng.random())
+            a = categorical_one(actor.action_probs(obs, t), rng.random())
             obs, _, terminated, truncated, info = env.step(int(env.action_space.start) + a)
             t = int(info["t"]) if "t" in info else t + 1
             done = terminated or truncated
@@ -174,7 +186,12 @@ def decompose_uncertainty(
     start: tuple[int, int] | None = None,
     seed: int = 0,
 ) -> UncertaintyDecomposition:
-    """Total, epistemic and aleatoric variance of the outcome at the first deferral.
+    """Total, epistemic and aleatoric variance of the outcome at the first deferral (Monte-Carlo).
+
+    The paper's estimator, conditioned on the deferral step's model only (see the module
+    docstring); where the rule does not defer, its ``acting_policy`` acts (the target when
+    it has none). :func:`exact_decomposition` is the exact, noise-free alternative that
+    conditions on the whole sampled MDP; use it for tables.
 
     Args:
         env: The env (or its id) to roll out in until the first deferral.
@@ -204,6 +221,7 @@ def decompose_uncertainty(
         raise ValueError(
             f"deferral_policy.decisions has shape {rule_shape} but the policies' (T, S) is {tar.shape[:2]}"
         )
+    acting_table(deferral_policy, tar)  # a bad acting policy is refused before any rollout
     if n_models < 2 or n_trajectories < 2:
         raise ValueError("n_models and n_trajectories must both be >= 2")
     if getattr(deferral_policy, "permanent", False):
@@ -228,7 +246,7 @@ def decompose_uncertainty(
         reward_model=agent.reward_model,
         stationary=agent.variant == "stationary",
     )
-    mix = mixture_table(tar, exp, deferral_policy.decisions)
+    mix = mixture_table(acting_table(deferral_policy, tar), exp, deferral_policy.decisions)
     M, J = n_models, n_trajectories
     sampler = NumpySampler(posterior, M, model_seq)
     P_d = sampler.transitions(t_d)  # (M, S, A, S_next)
@@ -303,3 +321,424 @@ def _check_env(env: gym.Env, dataset: EpisodeDataset, shape: tuple[int, ...], *p
 def _draw(rng: np.random.Generator, probs: np.ndarray) -> np.ndarray:
     """One categorical draw per leading index of ``probs`` (..., n)."""
     return categorical(probs, rng.random(probs.shape[:-1]))
+
+
+# --- the exact decomposition (issue 12, item 10) ------------------------------------------
+#: Returns a step's ``(P, r_mean, r_var)`` for every drawn MDP: (K, S, A, J), (K, S, A), (K, S, A).
+StepModel = Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class ExactDecomposition:
+    """Exact conditional moments of the return from the first deferral, one per sampled MDP.
+
+    Conditioned on: the step ``t`` and the state ``s`` of the deferral, the expert acting
+    at ``t``, and from ``t + 1`` on the composed policy (the deferral rule's decisions,
+    with the rule's acting policy, or the target, where it does not defer). For each of
+    the K posterior MDPs ``mu_k`` (all steps' transitions and reward distributions, drawn
+    jointly), ``means[k] = E[Y | s, t, mu_k]`` and ``variances[k] = Var(Y | s, t, mu_k)``
+    are exact, with ``Y`` the realized return ``r_t + ... + r_{T-1}``.
+
+    The parts are estimates over the K draws (the draws are a sample of the posterior):
+
+    * ``epistemic = Var_k(means[k])`` with ``ddof=1`` (unbiased for the posterior variance
+      of the conditional mean);
+    * ``aleatoric = mean_k(variances[k])``;
+    * ``total = epistemic + aleatoric``, which equals the unbiased estimate of
+      ``Var(Y | s, t, D)`` from the raw second moments, ``mean_k(E[Y^2 | mu_k]) -
+      mean_k(means)^2 + epistemic / K`` (:attr:`total_from_second_moments`, a second,
+      independent recursion; the tests check the two agree to rounding).
+
+    Attributes:
+        t, state: Where the deferral happens.
+        means, variances, second_moments: (K,) per drawn MDP.
+        n_bootstraps: Bootstrap resamples the K draws were pooled over (1: the posterior of
+            the data itself).
+        n_episodes: Episodes of batch data behind the posterior.
+    """
+
+    t: int
+    state: int
+    means: np.ndarray = field(repr=False)
+    variances: np.ndarray = field(repr=False)
+    second_moments: np.ndarray = field(repr=False)
+    n_bootstraps: int = 1
+    n_episodes: int = 0
+
+    @property
+    def n_models(self) -> int:
+        """K, the number of sampled MDPs."""
+        return len(self.means)
+
+    @property
+    def mean(self) -> float:
+        """``E[Y | s, t, D]`` estimated over the draws."""
+        return float(self.means.mean())
+
+    @property
+    def epistemic(self) -> float:
+        """Variance over the draws of the conditional mean (``ddof=1``)."""
+        return float(self.means.var(ddof=1))
+
+    @property
+    def aleatoric(self) -> float:
+        """Mean over the draws of the conditional variance."""
+        return float(self.variances.mean())
+
+    @property
+    def total(self) -> float:
+        """``epistemic + aleatoric`` (the law of total variance)."""
+        return self.epistemic + self.aleatoric
+
+    @property
+    def total_from_second_moments(self) -> float:
+        """The same total from the raw second-moment recursion (a consistency check)."""
+        m = self.means.mean()
+        return float(self.second_moments.mean() - m**2 + self.epistemic / self.n_models)
+
+    @property
+    def epistemic_fraction(self) -> float:
+        """Share of the total variance due to modeling uncertainty."""
+        return self.epistemic / self.total if self.total > 0 else 0.0
+
+    def standard_errors(self) -> dict[str, float]:
+        """Jackknife standard errors over the K draws of each reported quantity.
+
+        The K draws are i.i.d. posterior samples, so the estimates above carry Monte-Carlo
+        error from the finite K alone (the moments of each draw are exact). Leave-one-out
+        estimates are formed in closed form; for the two means (``mean``, ``aleatoric``)
+        the jackknife equals ``sd / sqrt(K)`` exactly.
+
+        Returns:
+            ``{"mean", "epistemic", "aleatoric", "total", "epistemic_fraction"}`` to s.e.
+        """
+        K = self.n_models
+        x = self.means - self.means.mean()  # the variance is shift-invariant; centring avoids cancellation
+        v = self.variances
+        loo_mean = (x.sum() - x) / (K - 1)
+        loo_epi = ((x**2).sum() - x**2 - (K - 1) * loo_mean**2) / (K - 2)
+        loo_ale = (v.sum() - v) / (K - 1)
+        loo_tot = loo_epi + loo_ale
+        loo_share = np.divide(loo_epi, loo_tot, out=np.zeros(K), where=loo_tot > 0)
+        out = {}
+        for name, loo in (
+            ("mean", loo_mean),
+            ("epistemic", loo_epi),
+            ("aleatoric", loo_ale),
+            ("total", loo_tot),
+            ("epistemic_fraction", loo_share),
+        ):
+            out[name] = float(np.sqrt((K - 1) / K * np.sum((loo - loo.mean()) ** 2)))
+        return out
+
+
+def return_moments(
+    transitions: np.ndarray,
+    reward_mean: np.ndarray,
+    reward_var: np.ndarray,
+    policy: np.ndarray,
+    t: int,
+    state: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact mean, variance and second moment of the return from ``(t, state)`` in given MDPs.
+
+    The return is ``Y = r_t + ... + r_{T-1}`` with ``a_u ~ policy[u, s_u]``, ``r_u`` drawn
+    with mean ``reward_mean[u, s_u, a_u]`` and variance ``reward_var[u, s_u, a_u]``
+    independently of ``s_{u+1} ~ transitions[u, s_u, a_u]`` (the model's assumption).
+    Next-state indices ``>= S`` are absorbing and pay nothing (the terminal state).
+
+    Two backward recursions run side by side, per MDP ``k``:
+
+    * central: ``V_u(s) = sum_a pi(a|s) [ Var(r|s,a) + sum_j P(j|s,a) (V_{u+1}(j)
+      + (r̄(s,a) + M_{u+1}(j) - M_u(s))^2) ]``, the law of total variance over (a, j),
+      a sum of non-negative terms (no cancellation);
+    * raw: ``Q_u(s) = sum_a pi(a|s) [ E[r^2|s,a] + 2 r̄ E_j M_{u+1} + E_j Q_{u+1} ]``.
+
+    Args:
+        transitions: (K, T, S, A, J) transition rows, ``J >= S``.
+        reward_mean, reward_var: (K, T, S, A) the reward's mean and variance.
+        policy: (T, S, A) action probabilities (only steps ``>= t`` are used).
+        t, state: The start.
+
+    Returns:
+        ``(mean, variance, second_moment)``, each of shape (K,).
+
+    Raises:
+        ValueError: for shapes that disagree, rows that are not distributions, negative or
+            non-finite variances, or a start outside the MDP.
+    """
+    P = np.asarray(transitions, dtype=np.float64)
+    r1 = np.asarray(reward_mean, dtype=np.float64)
+    rv = np.asarray(reward_var, dtype=np.float64)
+    pi = np.asarray(policy, dtype=np.float64)
+    if P.ndim != 5:
+        raise ValueError(f"transitions must have shape (K, T, S, A, J), got {P.shape}")
+    K, T, S, A, J = P.shape
+    if J < S:
+        raise ValueError(f"transitions must reach at least the S = {S} states, got J = {J}")
+    for name, arr in (("reward_mean", r1), ("reward_var", rv)):
+        if arr.shape != (K, T, S, A):
+            raise ValueError(f"{name} must have shape {(K, T, S, A)}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite")
+    if np.any(rv < 0):
+        raise ValueError("reward_var must be >= 0")
+    if pi.shape != (T, S, A):
+        raise ValueError(f"policy must have shape {(T, S, A)}, got {pi.shape}")
+    for name, arr in (("transitions", P), ("policy", pi)):
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0) or not np.allclose(arr.sum(axis=-1), 1.0, atol=1e-9):
+            raise ValueError(f"{name} rows must be probability distributions")
+    t, state = _check_start(t, state, T, S)
+    return _backward(lambda u: (P[:, u], r1[:, u], rv[:, u]), pi, t, state, K, J)
+
+
+def _check_start(t: Any, state: Any, T: int, S: int) -> tuple[int, int]:
+    """``(t, state)`` as ints inside the horizon and the state space."""
+    for name, v in (("t", t), ("state", state)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"{name} must be an integer, got {type(v).__name__}")
+    if not (0 <= t < T and 0 <= state < S):
+        raise ValueError(f"start (t={t}, state={state}) is outside the horizon T={T} / state space S={S}")
+    return int(t), int(state)
+
+
+def _backward(
+    step_model: StepModel, policy: np.ndarray, t_d: int, s_d: int, K: int, J: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The two recursions of :func:`return_moments`, from step ``T - 1`` down to ``t_d``."""
+    T, S, _ = policy.shape
+    m1 = np.zeros((K, J))  # E[Y_{u+1} | s_{u+1} = j]; 0 beyond the horizon and in absorbing states
+    var = np.zeros((K, J))
+    m2 = np.zeros((K, J))
+    for u in range(T - 1, t_d - 1, -1):
+        P, r1, rv = step_model(u)
+        pi = policy[u]
+        e1 = np.einsum("ksaj,kj->ksa", P, m1)
+        q1 = r1 + e1  # E[Y_u | s, a]
+        mean = np.einsum("sa,ksa->ks", pi, q1)
+        spread = np.einsum("ksaj,ksaj->ksa", P, (m1[:, None, None, :] - e1[..., None]) ** 2)  # Var_j M_{u+1}
+        q_var = rv + np.einsum("ksaj,kj->ksa", P, var) + spread  # Var(Y_u | s, a)
+        new_var = np.einsum("sa,ksa->ks", pi, q_var + (q1 - mean[..., None]) ** 2)
+        new_m2 = np.einsum("sa,ksa->ks", pi, rv + r1**2 + 2 * r1 * e1 + np.einsum("ksaj,kj->ksa", P, m2))
+        m1, var, m2 = (np.pad(x, ((0, 0), (0, J - S))) for x in (mean, new_var, new_m2))
+    return m1[:, s_d], var[:, s_d], m2[:, s_d]
+
+
+def acting_table(deferral_policy: Any, target: np.ndarray) -> np.ndarray:
+    """The table that acts where ``deferral_policy`` does not defer: its ``acting_policy``, or the target.
+
+    Raises:
+        ValueError: for an acting policy of another shape than the target's table.
+        TypeError: for an acting policy without a (T, S, A) table.
+    """
+    acting = getattr(deferral_policy, "acting_policy", None)
+    if acting is None:
+        return target
+    table = policy_table(acting, "deferral_policy.acting_policy")
+    if table.shape != target.shape:
+        raise ValueError(f"deferral_policy.acting_policy has shape {table.shape} but the target's is {target.shape}")
+    return table
+
+
+def continuation_policy(
+    target: np.ndarray, expert: np.ndarray, deferral_policy: DeferralPolicy, t_d: int
+) -> np.ndarray:
+    """The (T, S, A) policy the outcome follows: the expert at ``t_d``, the composed policy later.
+
+    After ``t_d`` the expert acts where the rule defers, the rule's acting policy (or the
+    target) elsewhere; for a :attr:`~agents.DeferralPolicy.permanent` rule the hand-over
+    at ``t_d`` is for good, so the expert acts at every later step. Rows before ``t_d``
+    are the composed policy too, but no recursion from ``t_d`` reads them.
+    """
+    pol = mixture_table(acting_table(deferral_policy, target), expert, deferral_policy.decisions)
+    pol[t_d] = expert[t_d]
+    if getattr(deferral_policy, "permanent", False):
+        pol[t_d:] = expert[t_d:]
+    return pol
+
+
+def _drawn_mdps(samplers: list[NumpySampler]) -> tuple[StepModel, int, int]:
+    """The step models of SLTD's posterior draws, pooled over ``samplers`` (bootstraps).
+
+    Transitions are each sampler's own (:meth:`NumpySampler.transitions`). Reward
+    distributions are redrawn from the very streams :meth:`NumpySampler.rewards` uses, so
+    their means are the draws SLTD plans on, bit for bit, and their spread (the realized
+    reward's variance within each drawn MDP) comes with them: for categorical rewards the
+    drawn weights ``w`` give ``Var = w . (v - w . v)^2``; for Normal-Gamma rewards the
+    drawn precision ``tau`` gives ``Var = 1 / tau``.
+    """
+
+    def step(t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        Ps, r1s, rvs = [], [], []
+        for smp in samplers:
+            post = smp.posterior
+            m = post.model_step(t)
+            rw = post.rewards
+            K = smp.n_samples
+            if isinstance(rw, CategoricalRewards):
+                alpha = np.broadcast_to(rw.alpha[m], (K, *rw.alpha[m].shape))
+                w = dirichlet_from_gammas(smp._rng(1, m).standard_gamma(alpha), alpha, smp._rng(4, m))
+                r1 = w @ rw.values
+                rv = np.einsum("ksav,ksav->ksa", w, (rw.values - r1[..., None]) ** 2)
+            else:
+                rng = smp._rng(1, m)
+                tau = rng.standard_gamma(np.broadcast_to(rw.shape[m], (K, *rw.shape[m].shape))) / rw.rate[m]
+                tau = np.maximum(tau, 1e-300)
+                r1 = rw.mu[m] + rng.standard_normal(tau.shape) / np.sqrt(rw.kappa[m] * tau)
+                rv = 1.0 / tau
+            Ps.append(smp.transitions(t))
+            r1s.append(r1)
+            rvs.append(rv)
+        return np.concatenate(Ps), np.concatenate(r1s), np.concatenate(rvs)
+
+    return step, sum(s.n_samples for s in samplers), samplers[0].posterior.n_next
+
+
+def posterior_samplers(
+    dataset: EpisodeDataset,
+    target_policy: Any,
+    expert_policy: Any,
+    *,
+    agent: SLTD | None = None,
+    n_models: int = 200,
+    n_bootstraps: int = 1,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, list[NumpySampler]]:
+    """SLTD's posteriors and numpy samplers, built exactly as :meth:`SLTD.fit` builds them.
+
+    An ``SLTD`` with ``agent``'s posterior settings (variant, priors, reward model),
+    ``n_samples=n_models``, ``n_bootstraps``, ``sampler="numpy"`` and ``seed`` forms the
+    same bootstrap resamples, posteriors and sampler streams its ``fit`` would.
+
+    Returns:
+        ``(target, expert, samplers)``: the (T, S, A) tables and one sampler per bootstrap.
+    """
+    agent = SLTD() if agent is None else agent
+    if not isinstance(agent, SLTD) or type(agent)._posterior is not SLTD._posterior:
+        raise TypeError(f"agent must be a tabular SLTD (its posterior settings are used), got {type(agent).__name__}")
+    clone = SLTD(
+        n_samples=n_models,
+        n_bootstraps=n_bootstraps,
+        variant=agent.variant,
+        prior=agent.prior,
+        reward_prior=agent.reward_prior,
+        reward_model=agent.reward_model,
+        sampler="numpy",
+        seed=seed,
+    )
+    target, expert, posteriors, seeds = clone._prepare(dataset, target_policy, expert_policy)
+    return target, expert, [clone._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
+
+
+def exact_decomposition(
+    dataset: EpisodeDataset,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policy: DeferralPolicy,
+    *,
+    start: tuple[int, int] | None = None,
+    env: gym.Env | str | None = None,
+    agent: SLTD | None = None,
+    n_models: int = 200,
+    n_bootstraps: int = 1,
+    seed: int = 0,
+) -> ExactDecomposition:
+    """Epistemic and aleatoric variance of the return from a deferral, by exact DPs on sampled MDPs.
+
+    The outcome is the return ``Y`` from the deferral step ``t`` to the end of the
+    episode. We draw K MDPs ``mu_k`` from SLTD's posterior (every step's transitions and
+    reward distributions jointly, as SLTD plans on them) and, on each, compute
+    ``E[Y | s, t, mu_k]`` and ``Var(Y | s, t, mu_k)`` exactly by first- and second-moment
+    dynamic programs (:func:`return_moments`). Conditioned on: the state ``s`` at ``t``,
+    the expert acting at ``t`` (a deferral), and from ``t + 1`` on the composed policy of
+    ``deferral_policy`` (the expert where it defers; elsewhere its ``acting_policy``, or
+    the target when it has none; a permanent rule keeps the expert). Then, by the law of
+    total variance over the draws,
+
+        Var(Y | s, t, D) = E_k[ Var(Y | mu_k) ]  +  Var_k( E[Y | mu_k] )
+                           aleatoric                epistemic
+
+    with no simulated trajectory anywhere: the only Monte-Carlo error is that of the K
+    draws, reported by :meth:`ExactDecomposition.standard_errors`.
+
+    Choices, where the paper is vague:
+
+    * **Which model is conditioned on.** The paper's eq. (unc_decom_app) conditions on
+      ``mu_{t_d}``, the model of the deferral step, and counts the future models'
+      uncertainty as aleatoric (:func:`decompose_uncertainty` keeps that). We condition
+      on the whole MDP, so that everything more data would resolve is epistemic and the
+      aleatoric part is the environment's own noise (transitions, rewards and the
+      policies' own randomness) under a known MDP. For the stationary variant the two
+      coincide: ``mu_{t_d}`` is the MDP.
+    * **Bootstraps.** ``n_bootstraps=1`` (the default) draws from the posterior of the
+      data itself, as the paper's "one estimate of theta". SLTD's own ensemble pools B
+      bootstrap resamples; that bagged posterior adds the resamples' spread to the
+      posterior's and roughly doubles the epistemic part (``../shared/notes/fidelity.md``
+      §8 measured 2.14 on one cell). Pass ``n_bootstraps=B`` to decompose that ensemble:
+      then ``n_models`` draws per resample are pooled.
+    * **Reward noise** is part of the outcome: each drawn MDP's reward distribution
+      (categorical weights, or Normal-Gamma mean and precision) gives the realized
+      reward's variance, independent of the next state given (s, a), as the model assumes.
+    * **The start need not be a deferral of the rule**: the expert acts at ``t`` regardless
+      (a "what if we deferred here"); pass the rule's own first deferral to decompose it.
+
+    With ``agent``'s settings, ``n_models=agent.n_samples``, ``n_bootstraps=agent.n_bootstraps``,
+    ``seed=agent.seed`` and an agent built with ``sampler="numpy"``, the draws are exactly
+    those its ``fit`` planned on.
+
+    Args:
+        dataset: The batch data the posterior is built from.
+        target_policy, expert_policy: Tabular policies (or (T, S, A) arrays).
+        deferral_policy: The deferral rule (its ``decisions``; ``acting_policy`` honoured).
+        start: ``(t, s)`` of the deferral; ``None`` rolls ``env`` out to the rule's first
+            deferral (:func:`first_deferral`, with ``seed``).
+        env: The env (or its id) to roll out in when ``start`` is ``None``.
+        agent: The SLTD whose posterior settings to use (default ``SLTD()``).
+        n_models: K, the MDPs drawn per bootstrap (>= 3, for the jackknife).
+        n_bootstraps: Bootstrap resamples pooled (1: none).
+        seed: Seed of the resamples, the draws and the rollout.
+
+    Returns:
+        An :class:`ExactDecomposition`.
+
+    Raises:
+        ValueError: for neither ``start`` nor ``env``, a start outside the MDP, ``n_models < 3``,
+            a rule or acting policy of another shape, or arguments of another env.
+        TypeError: for an agent that is not a tabular SLTD.
+    """
+    n_models = check_int(n_models, "n_models")
+    n_bootstraps = check_int(n_bootstraps, "n_bootstraps")
+    if n_models * n_bootstraps < 3:
+        raise ValueError(f"exact_decomposition needs at least 3 drawn MDPs, got {n_models * n_bootstraps}")
+    seed = check_seed(seed)
+    tar, exp, samplers = posterior_samplers(
+        dataset, target_policy, expert_policy, agent=agent, n_models=n_models, n_bootstraps=n_bootstraps, seed=seed
+    )
+    rule_shape = np.shape(getattr(deferral_policy, "decisions", None))
+    if rule_shape != tar.shape[:2]:
+        raise ValueError(
+            f"deferral_policy.decisions has shape {rule_shape} but the policies' (T, S) is {tar.shape[:2]}"
+        )
+    acting_table(deferral_policy, tar)  # refuse a bad acting policy before any rollout
+    T, S, _ = tar.shape
+    if start is None:
+        if env is None:
+            raise ValueError("exact_decomposition needs a start (t, s) or an env to roll out to the first deferral")
+        env = gym.make(env) if isinstance(env, str) else env
+        _check_env(env, dataset, tar.shape, target_policy, expert_policy)
+        start = first_deferral(env, target_policy, expert_policy, deferral_policy, seed=seed)
+    if not isinstance(start, (tuple, list)) or len(start) != 2:
+        raise ValueError(f"start must be a pair (t, s), got {start!r}")
+    t_d, s_d = _check_start(start[0], start[1], T, S)
+    policy = continuation_policy(tar, exp, deferral_policy, t_d)
+    step, K, J = _drawn_mdps(samplers)
+    mean, var, second = _backward(step, policy, t_d, s_d, K, J)
+    return ExactDecomposition(
+        t=t_d,
+        state=s_d,
+        means=mean,
+        variances=var,
+        second_moments=second,
+        n_bootstraps=n_bootstraps,
+        n_episodes=int(dataset.n_episodes),
+    )
