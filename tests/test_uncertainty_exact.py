@@ -317,6 +317,8 @@ def test_bad_input(synthetic):
 def _parse(table: str) -> list[list[float]]:
     rows = []
     for line in table.splitlines()[4:]:
+        if "true MDP" in line:
+            continue
         rows.append([float(x) for x in re.findall(r"-?\d+\.\d+", line)])
     return rows
 
@@ -332,6 +334,8 @@ def test_data_size_study_fast():
     for _mean, _, epi, _, ale, _, tot, _, share, _ in _parse(table):
         assert abs(epi + ale - tot) <= 0.0015
         assert share == pytest.approx(100 * epi / tot, abs=0.01)
+    assert study.truth is not None and study.truth[1] > 0
+    assert "the true MDP" in table
     recs = study.records()
     assert recs[0]["n_episodes"] == 15 and recs[0]["epistemic_se"] > 0
     with pytest.raises(ValueError, match="batch_sizes must be distinct"):

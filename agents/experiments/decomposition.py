@@ -32,7 +32,13 @@ import numpy as np
 import sltd_envs  # noqa: F401  (registers the envs)
 from agents.data import collect
 from agents.sltd import SLTD
-from agents.uncertainty import ExactDecomposition, exact_decomposition, first_deferral
+from agents.uncertainty import (
+    ExactDecomposition,
+    continuation_policy,
+    exact_decomposition,
+    first_deferral,
+    return_moments,
+)
 from sltd_envs.core.checks import check_int, check_seed
 
 ENV_ID = "sltd/Synthetic-v0"
@@ -54,6 +60,10 @@ class DataSizeStudy:
         t, state: The largest batch's first deferral.
         rows: ``{n_episodes: ExactDecomposition}``, in increasing size.
         params: The declared settings (for the table's header and the record).
+        truth: ``(mean, variance)`` of the same return under the env's true model and the
+            largest batch's rule, where the env has ``transition_model()`` (its rewards
+            are expectations, so reward noise is left out: Synthetic's rewards have none);
+            else ``None``. A reference for the aleatoric part, not part of the study.
     """
 
     env_id: str
@@ -61,6 +71,7 @@ class DataSizeStudy:
     state: int
     rows: dict[int, ExactDecomposition] = field(repr=False)
     params: dict[str, Any] = field(default_factory=dict)
+    truth: tuple[float, float] | None = None
 
     def table(self) -> str:
         """The study as printed (:func:`format_decomposition_table`)."""
@@ -147,6 +158,15 @@ def data_size_study(
             n_bootstraps=decomposition_bootstraps,
             seed=seed,
         )
+    truth = None
+    if hasattr(env.unwrapped, "transition_model"):
+        P, R = env.unwrapped.transition_model()
+        T, S, A = tar.table.shape
+        P = np.broadcast_to(P, (T, *P.shape[-3:]))
+        R = np.broadcast_to(R, (T, S, A))
+        pol = continuation_policy(tar.table, exp.table, largest, t)
+        m, v, _ = return_moments(P[None], R[None], np.zeros((1, T, S, A)), pol, t, s)
+        truth = (float(m[0]), float(v[0]))
     params = {
         "cost": cost,
         "threshold": threshold,
@@ -157,7 +177,7 @@ def data_size_study(
         "rule": rule,
         "seed": seed,
     }
-    return DataSizeStudy(env_id=env_id, t=t, state=s, rows=rows, params=params)
+    return DataSizeStudy(env_id=env_id, t=t, state=s, rows=rows, params=params, truth=truth)
 
 
 def format_decomposition_table(study: DataSizeStudy) -> str:
@@ -172,8 +192,10 @@ def format_decomposition_table(study: DataSizeStudy) -> str:
         f"== uncertainty at SLTD's first deferral: {study.env_id}, t = {study.t}, s = {study.state}"
         f" (the {largest}-episode fit's; c = {p.get('cost', 'unknown')}, tau = {p.get('threshold', 'unknown')})"
     )
+    first = next(iter(study.rows.values()))
+    pooled = f", {first.n_bootstraps} bootstrap resamples pooled" if first.n_bootstraps > 1 else ""
     note = (
-        f"   K = {p.get('n_models', '?')} sampled MDPs per row, exact moments on each; (s.e.) over the K draws;"
+        f"   K = {first.n_models} sampled MDPs per row{pooled}, exact moments on each; (s.e.) over the K draws;"
         f" rule after t: {p.get('rule', '?')}"
     )
     head = f"{'episodes':>8}{'mean return':>18}{'epistemic':>18}{'aleatoric':>20}{'total':>20}{'epistemic share':>20}"
@@ -188,4 +210,7 @@ def format_decomposition_table(study: DataSizeStudy) -> str:
             f"{100 * d.epistemic_fraction:.2f}% ({100 * se['epistemic_fraction']:.2f})",
         ]
         lines.append(f"{n:>8}{cells[0]:>18}{cells[1]:>18}{cells[2]:>20}{cells[3]:>20}{cells[4]:>20}")
+    if study.truth is not None:
+        m, v = study.truth
+        lines.append(f"   the true MDP (reference, not a row of the study): mean return {m:.3f}, variance {v:.3f}")
     return "\n".join(lines)
