@@ -29,6 +29,7 @@ tables; :func:`decompose_uncertainty` keeps the paper's literal Monte-Carlo esti
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -326,6 +327,8 @@ def _draw(rng: np.random.Generator, probs: np.ndarray) -> np.ndarray:
 # --- the exact decomposition (issue 12, item 10) ------------------------------------------
 #: Returns a step's ``(P, r_mean, r_var)`` for every drawn MDP: (K, S, A, J), (K, S, A), (K, S, A).
 StepModel = Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]
+#: What :func:`exact_decomposition` conditions the epistemic part on.
+CONDITIONS = ("mdp", "step")
 
 
 @dataclass(frozen=True)
@@ -337,7 +340,9 @@ class ExactDecomposition:
     with the rule's acting policy, or the target, where it does not defer). For each of
     the K posterior MDPs ``mu_k`` (all steps' transitions and reward distributions, drawn
     jointly), ``means[k] = E[Y | s, t, mu_k]`` and ``variances[k] = Var(Y | s, t, mu_k)``
-    are exact, with ``Y`` the realized return ``r_t + ... + r_{T-1}``.
+    are exact, with ``Y`` the realized return ``r_t + ... + r_{T-1}``. (With
+    ``condition="step"``, ``mu_k`` is the deferral step's model only, and the later steps
+    are marginalized through the posterior predictive.)
 
     The parts are estimates over the K draws (the draws are a sample of the posterior):
 
@@ -355,6 +360,9 @@ class ExactDecomposition:
         n_bootstraps: Bootstrap resamples the K draws were pooled over (1: the posterior of
             the data itself).
         n_episodes: Episodes of batch data behind the posterior.
+        condition: ``"mdp"`` (the whole sampled MDP) or ``"step"`` (the deferral step's model).
+        heavy_tailed_cells: Cells the continuation uses whose Normal-Gamma reward posterior
+            has shape <= 1 (infinite expected reward variance; see :func:`exact_decomposition`).
     """
 
     t: int
@@ -364,6 +372,8 @@ class ExactDecomposition:
     second_moments: np.ndarray = field(repr=False)
     n_bootstraps: int = 1
     n_episodes: int = 0
+    condition: str = "mdp"
+    heavy_tailed_cells: int = 0
 
     @property
     def n_models(self) -> int:
@@ -594,6 +604,55 @@ def _drawn_mdps(samplers: list[NumpySampler]) -> tuple[StepModel, int, int]:
     return step, sum(s.n_samples for s in samplers), samplers[0].posterior.n_next
 
 
+def _predictive_steps(posterior: TabularPosterior, K: int) -> StepModel:
+    """The posterior-predictive model of each step, repeated for the K draws.
+
+    With per-step posteriors that are independent across steps, and a trajectory that
+    meets each step once, the steps after ``t_d`` marginalize exactly to the posterior-mean
+    transitions and the predictive reward (categorical: the mean weights; Normal-Gamma:
+    Student-t with variance ``rate (kappa + 1) / (kappa (shape - 1))``, infinite for
+    ``shape <= 1``).
+    """
+    rw = posterior.rewards
+
+    def step(t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = posterior.model_step(t)
+        P = posterior.mean_transitions(t)
+        if isinstance(rw, CategoricalRewards):
+            w = rw.alpha[m] / rw.alpha[m].sum(axis=-1, keepdims=True)
+            r1 = w @ rw.values
+            rv = np.einsum("sav,sav->sa", w, (rw.values - r1[..., None]) ** 2)
+        else:
+            r1 = rw.mu[m]
+            df = np.maximum(rw.shape[m] - 1, 1e-300)
+            rv = np.where(rw.shape[m] > 1, rw.rate[m] * (rw.kappa[m] + 1) / (rw.kappa[m] * df), np.inf)
+        return tuple(np.broadcast_to(x, (K, *x.shape)) for x in (P, r1, rv))
+
+    return step
+
+
+def _heavy_cells(posteriors: list[TabularPosterior], policy: np.ndarray, t_d: int, s_d: int) -> np.ndarray:
+    """(T, S, A) cells the continuation can use where a Normal-Gamma reward has ``shape <= 1``.
+
+    Every state is reachable (the Dirichlet prior gives every next state mass), so these are
+    the cells with policy weight at a step ``> t_d``, or at ``(t_d, s_d)``. There the
+    reward's variance ``1 / tau`` has infinite posterior expectation (``E[1 / tau] =
+    rate / (shape - 1)``).
+    """
+    T, S, A = policy.shape
+    heavy = np.zeros((T, S, A), dtype=bool)
+    for post in posteriors:
+        rw = post.rewards
+        if isinstance(rw, CategoricalRewards):
+            continue
+        for t in range(t_d, T):
+            cells = (rw.shape[post.model_step(t)] <= 1) & (policy[t] > 0)
+            if t == t_d:
+                cells[np.arange(S) != s_d] = False
+            heavy[t] |= cells
+    return heavy
+
+
 def posterior_samplers(
     dataset: EpisodeDataset,
     target_policy: Any,
@@ -641,6 +700,7 @@ def exact_decomposition(
     agent: SLTD | None = None,
     n_models: int = 200,
     n_bootstraps: int = 1,
+    condition: str = "mdp",
     seed: int = 0,
 ) -> ExactDecomposition:
     """Epistemic and aleatoric variance of the return from a deferral, by exact DPs on sampled MDPs.
@@ -663,13 +723,17 @@ def exact_decomposition(
 
     Choices, where the paper is vague:
 
-    * **Which model is conditioned on.** The paper's eq. (unc_decom_app) conditions on
-      ``mu_{t_d}``, the model of the deferral step, and counts the future models'
-      uncertainty as aleatoric (:func:`decompose_uncertainty` keeps that). We condition
-      on the whole MDP, so that everything more data would resolve is epistemic and the
+    * **Which model is conditioned on.** ``condition="mdp"`` (the default) conditions on
+      the whole MDP, so that everything more data would resolve is epistemic and the
       aleatoric part is the environment's own noise (transitions, rewards and the
-      policies' own randomness) under a known MDP. For the stationary variant the two
-      coincide: ``mu_{t_d}`` is the MDP.
+      policies' own randomness) under a known MDP. The paper's eq. (unc_decom_app)
+      conditions on ``mu_{t_d}``, the model of the deferral step only, and so counts the
+      later models' uncertainty as aleatoric: ``condition="step"`` does that, exactly,
+      drawing ``mu_{t_d}`` and marginalizing every later step through the posterior
+      predictive (exact because the per-step posteriors are independent and a trajectory
+      meets each step once; it needs ``n_bootstraps=1``). :func:`decompose_uncertainty`
+      estimates the same by Monte-Carlo. For the stationary variant the two coincide:
+      ``mu_{t_d}`` is the MDP.
     * **Bootstraps.** ``n_bootstraps=1`` (the default) draws from the posterior of the
       data itself, as the paper's "one estimate of theta". SLTD's own ensemble pools B
       bootstrap resamples; that bagged posterior adds the resamples' spread to the
@@ -679,6 +743,12 @@ def exact_decomposition(
     * **Reward noise** is part of the outcome: each drawn MDP's reward distribution
       (categorical weights, or Normal-Gamma mean and precision) gives the realized
       reward's variance, independent of the next state given (s, a), as the model assumes.
+    * **Normal-Gamma rewards** with shape <= 1 (every unvisited cell under the empirical
+      prior) have ``E[1 / tau] = inf``: where the continuation uses such cells the
+      aleatoric part has no finite posterior expectation. ``condition="mdp"`` still
+      reports the K-draw estimate (finite, heavy-tailed) with a ``RuntimeWarning`` and
+      :attr:`ExactDecomposition.heavy_tailed_cells`; ``condition="step"``, whose predictive
+      variance is then infinite, refuses with a ValueError. Categorical rewards are bounded.
     * **The start need not be a deferral of the rule**: the expert acts at ``t`` regardless
       (a "what if we deferred here"); pass the rule's own first deferral to decompose it.
 
@@ -696,6 +766,7 @@ def exact_decomposition(
         agent: The SLTD whose posterior settings to use (default ``SLTD()``).
         n_models: K, the MDPs drawn per bootstrap (>= 3, for the jackknife).
         n_bootstraps: Bootstrap resamples pooled (1: none).
+        condition: ``"mdp"`` or ``"step"`` (see above).
         seed: Seed of the resamples, the draws and the rollout.
 
     Returns:
@@ -703,11 +774,14 @@ def exact_decomposition(
 
     Raises:
         ValueError: for neither ``start`` nor ``env``, a start outside the MDP, ``n_models < 3``,
-            a rule or acting policy of another shape, or arguments of another env.
+            a rule or acting policy of another shape, arguments of another env, an unknown
+            ``condition``, or ``condition="step"`` with bootstraps or an infinite predictive variance.
         TypeError: for an agent that is not a tabular SLTD.
     """
     n_models = check_int(n_models, "n_models")
     n_bootstraps = check_int(n_bootstraps, "n_bootstraps")
+    if condition not in CONDITIONS:
+        raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
     if n_models * n_bootstraps < 3:
         raise ValueError(f"exact_decomposition needs at least 3 drawn MDPs, got {n_models * n_bootstraps}")
     seed = check_seed(seed)
@@ -731,7 +805,37 @@ def exact_decomposition(
         raise ValueError(f"start must be a pair (t, s), got {start!r}")
     t_d, s_d = _check_start(start[0], start[1], T, S)
     policy = continuation_policy(tar, exp, deferral_policy, t_d)
-    step, K, J = _drawn_mdps(samplers)
+    posteriors = [smp.posterior for smp in samplers]
+    drawn, K, J = _drawn_mdps(samplers)
+    step = drawn
+    if condition == "step" and not posteriors[0].stationary:  # stationary: mu_{t_d} is the whole MDP
+        if n_bootstraps != 1:
+            raise ValueError(
+                "condition='step' needs n_bootstraps=1: in a bagged posterior the later steps' models "
+                "depend on the deferral step's through the shared resample"
+            )
+        future = _predictive_steps(posteriors[0], K)
+        heavy_future = _heavy_cells(posteriors, policy, t_d + 1, 0) if t_d + 1 < T else np.zeros(0, dtype=bool)
+        if np.any(heavy_future):
+            t_h, s_h, a_h = np.argwhere(heavy_future)[0]
+            raise ValueError(
+                f"condition='step': the predictive reward variance is infinite (Normal-Gamma shape <= 1) in "
+                f"{int(heavy_future.sum())} cells the continuation uses, e.g. (t={t_h}, s={s_h}, a={a_h}); "
+                "use condition='mdp'"
+            )
+
+        def step(t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return drawn(t) if t == t_d else future(t)
+
+    heavy = _heavy_cells(posteriors, policy, t_d, s_d)
+    if np.any(heavy):
+        warnings.warn(
+            f"{int(heavy.sum())} cells the continuation uses have a Normal-Gamma reward posterior with shape <= 1 "
+            "(unvisited cells under the empirical prior): the aleatoric part's posterior expectation is infinite "
+            "there (E[1/tau] = inf), so its K-draw estimate and s.e. are heavy-tailed",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     mean, var, second = _backward(step, policy, t_d, s_d, K, J)
     return ExactDecomposition(
         t=t_d,
@@ -741,4 +845,6 @@ def exact_decomposition(
         second_moments=second,
         n_bootstraps=n_bootstraps,
         n_episodes=int(dataset.n_episodes),
+        condition=condition,
+        heavy_tailed_cells=int(heavy.sum()),
     )

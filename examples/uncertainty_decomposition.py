@@ -37,6 +37,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="bootstrap resamples the decomposition pools (1: the batch's own posterior)",
     )
     p.add_argument("--rule", choices=("largest", "own"), default="largest", help="the rule followed after t")
+    p.add_argument(
+        "--condition",
+        choices=("mdp", "step"),
+        default="mdp",
+        help="the epistemic part conditions on the whole sampled MDP, or (the paper's) the deferral step's model",
+    )
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import re
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -27,10 +28,12 @@ from agents.uncertainty import (
     _drawn_mdps,
     continuation_policy,
     exact_decomposition,
+    exact_moments,
     posterior_samplers,
     return_moments,
 )
 from sltd_envs.core.policies import TabularPolicy
+from sltd_envs.core.tabular import mixture_table
 
 
 def _random_mdp(rng, K, T, S, A, J, V):
@@ -185,6 +188,7 @@ def test_draws_are_sltds_own(synthetic, variant, reward_model, bootstraps):
     )
     rule = agent.fit(data, tar, exp)
     _, _, samplers = posterior_samplers(data, tar, exp, agent=agent, n_models=12, n_bootstraps=bootstraps, seed=5)
+    heavy = reward_model == "normal_gamma"  # unvisited cells have shape 1: warned, see below
     step, K, _ = _drawn_mdps(samplers)
     assert K == 12 * bootstraps
     for t in (0, 7, 14):
@@ -197,9 +201,11 @@ def test_draws_are_sltds_own(synthetic, variant, reward_model, bootstraps):
     # At a deferred cell with c = 0, E_k[Y | mu_k] is the planner's V_mix,k, so the
     # decomposition's mean and (ddof=0) spread are the fit's value_mean and value_std.
     t, s = _deferred_cell(rule)
-    dec = exact_decomposition(
-        data, tar, exp, rule, start=(t, s), agent=agent, n_models=12, n_bootstraps=bootstraps, seed=5
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore" if heavy else "error", RuntimeWarning)
+        dec = exact_decomposition(
+            data, tar, exp, rule, start=(t, s), agent=agent, n_models=12, n_bootstraps=bootstraps, seed=5
+        )
     assert dec.mean == pytest.approx(rule.arrays["value_mean"][t, s], rel=1e-9, abs=1e-9)
     assert np.sqrt(dec.epistemic * (K - 1) / K) == pytest.approx(rule.arrays["value_std"][t, s], rel=1e-6)
 
@@ -220,6 +226,48 @@ def test_normal_gamma_reward_variance_is_the_drawn_precisions_inverse(synthetic)
     # And the mean's spread given tau: Var(mu) = E[1 / (kappa tau)].
     var_mu = r1[:, cells].var(axis=0)
     np.testing.assert_allclose(var_mu, want / rw.kappa[2][cells], rtol=0.15)
+
+
+def test_step_conditioning_matches_the_old_recursion_and_the_stationary_mdp(synthetic):
+    """condition="step" (the paper's mu_{t_d}) against exact_moments, an independent raw-moment code."""
+    env, tar, exp, data, agent, rule = synthetic
+    t, s = _deferred_cell(rule)
+    dec = exact_decomposition(data, tar, exp, rule, start=(t, s), agent=agent, n_models=30, condition="step", seed=3)
+    _, _, samplers = posterior_samplers(data, tar, exp, agent=agent, n_models=30, seed=3)
+    drawn, _, _ = _drawn_mdps(samplers)
+    P_d, r1, rv = drawn(t)
+    post = samplers[0].posterior
+    mix = mixture_table(tar.table, exp.table, rule.decisions)
+    mean, var = exact_moments(post, P_d, r1, rv + r1**2, exp.table, mix, t, s)
+    np.testing.assert_allclose(dec.means, mean, rtol=1e-10)
+    np.testing.assert_allclose(dec.variances, var, rtol=1e-8)
+    assert dec.condition == "step"
+    # Conditioning on less moves variance from the epistemic part to the aleatoric one.
+    full = exact_decomposition(data, tar, exp, rule, start=(t, s), agent=agent, n_models=30, seed=3)
+    assert dec.epistemic < full.epistemic
+    assert dec.total == pytest.approx(full.total, rel=0.1)
+    # Stationary: mu_{t_d} is the whole MDP, so the two conditionings coincide.
+    stat = SLTD(variant="stationary", n_samples=8, sampler="numpy", seed=0)
+    a = exact_decomposition(data, tar, exp, rule, start=(t, s), agent=stat, n_models=8, condition="step")
+    b = exact_decomposition(data, tar, exp, rule, start=(t, s), agent=stat, n_models=8, condition="mdp")
+    np.testing.assert_array_equal(a.means, b.means)
+    with pytest.raises(ValueError, match="condition='step' needs n_bootstraps=1"):
+        exact_decomposition(data, tar, exp, rule, start=(t, s), n_models=5, n_bootstraps=2, condition="step")
+    with pytest.raises(ValueError, match="condition must be one of"):
+        exact_decomposition(data, tar, exp, rule, start=(t, s), n_models=5, condition="posterior")
+
+
+def test_normal_gamma_unvisited_cells_are_flagged(synthetic):
+    """Shape <= 1 (the empirical prior's unvisited cells): E[1/tau] is infinite; warn (mdp) or refuse (step)."""
+    env, tar, exp, data, _, rule = synthetic
+    ng = SLTD(reward_model="normal_gamma", n_samples=5, sampler="numpy", seed=0)
+    with pytest.warns(RuntimeWarning, match=r"shape <= 1 .* heavy-tailed"):
+        dec = exact_decomposition(data, tar, exp, rule, start=(0, 0), agent=ng, n_models=5)
+    assert dec.heavy_tailed_cells > 0 and np.isfinite(dec.aleatoric)
+    with pytest.raises(ValueError, match="the predictive reward variance is infinite"):
+        exact_decomposition(data, tar, exp, rule, start=(0, 0), agent=ng, n_models=5, condition="step")
+    cat = exact_decomposition(data, tar, exp, rule, start=(0, 0), n_models=5)
+    assert cat.heavy_tailed_cells == 0
 
 
 def test_standard_errors_are_the_jackknife(synthetic):

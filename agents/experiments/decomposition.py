@@ -107,6 +107,7 @@ def data_size_study(
     n_bootstraps: int = 5,
     decomposition_bootstraps: int = 1,
     rule: str = "largest",
+    condition: str = "mdp",
     seed: int = 0,
 ) -> DataSizeStudy:
     """Epistemic, aleatoric and total variance at one fixed deferral, for several batch sizes.
@@ -121,6 +122,8 @@ def data_size_study(
             posterior of the batch itself; see :func:`agents.uncertainty.exact_decomposition`).
         rule: ``"largest"`` (every batch follows the largest batch's rule after ``t``) or
             ``"own"`` (each batch its own SLTD fit).
+        condition: What the epistemic part conditions on: ``"mdp"`` (the whole sampled
+            MDP) or ``"step"`` (the paper's deferral-step model only).
         seed: Seed of the data, the fits, the rollout and the draws.
 
     Returns:
@@ -156,6 +159,7 @@ def data_size_study(
             agent=agent,
             n_models=n_models,
             n_bootstraps=decomposition_bootstraps,
+            condition=condition,
             seed=seed,
         )
     truth = None
@@ -175,6 +179,7 @@ def data_size_study(
         "n_bootstraps": n_bootstraps,
         "decomposition_bootstraps": decomposition_bootstraps,
         "rule": rule,
+        "condition": condition,
         "seed": seed,
     }
     return DataSizeStudy(env_id=env_id, t=t, state=s, rows=rows, params=params, truth=truth)
@@ -196,7 +201,7 @@ def format_decomposition_table(study: DataSizeStudy) -> str:
     pooled = f", {first.n_bootstraps} bootstrap resamples pooled" if first.n_bootstraps > 1 else ""
     note = (
         f"   K = {first.n_models} sampled MDPs per row{pooled}, exact moments on each; (s.e.) over the K draws;"
-        f" rule after t: {p.get('rule', '?')}"
+        f" rule after t: {p.get('rule', '?')}; conditioned on: {first.condition}"
     )
     head = f"{'episodes':>8}{'mean return':>18}{'epistemic':>18}{'aleatoric':>20}{'total':>20}{'epistemic share':>20}"
     lines = [title, note, head, "-" * len(head)]
