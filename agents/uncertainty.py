@@ -417,7 +417,9 @@ class ExactDecomposition:
         The K draws are i.i.d. posterior samples, so the estimates above carry Monte-Carlo
         error from the finite K alone (the moments of each draw are exact). Leave-one-out
         estimates are formed in closed form; for the two means (``mean``, ``aleatoric``)
-        the jackknife equals ``sd / sqrt(K)`` exactly.
+        the jackknife equals ``sd / sqrt(K)`` exactly. With ``n_bootstraps > 1`` the draws
+        are grouped by resample; the s.e. still treats them as i.i.d., so it leaves out the
+        randomness of the B resamples themselves.
 
         Returns:
             ``{"mean", "epistemic", "aleatoric", "total", "epistemic_fraction"}`` to s.e.
