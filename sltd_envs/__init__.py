@@ -10,6 +10,7 @@ Importing this package registers every env under the ``sltd/`` namespace::
 
 from __future__ import annotations
 
+import warnings
 from importlib.metadata import PackageNotFoundError, version
 
 from gymnasium.envs.registration import register, registry
@@ -42,6 +43,11 @@ def _register(env_id: str, family: str, name: str, max_episode_steps: int, **kwa
 
 
 _register("sltd/Synthetic-v0", "synthetic", "Synthetic", 15)
+# v1: delayed harm through a rewarded state (issue 12, item 4); the same horizon. It is a
+# second design beside v0, not its successor: v0 stays the paper's env. Gymnasium calls
+# every lower version "out of date" on gym.make, so that one message is silenced for v0.
+_register("sltd/Synthetic-v1", "synthetic.v1", "SyntheticV1", 15)
+warnings.filterwarnings("ignore", message=r".*sltd/Synthetic-v0 is out of date", category=DeprecationWarning)
 # The glucose entry points load lazily: importing sltd_envs never needs simglucose.
 # The paper's study fixes the original patient (the one the target policy is learned on)
 # and drifts it into another adolescent drawn per episode.

@@ -88,7 +88,7 @@ def test_public_attributes(env_id):
 
 
 #: Envs whose docstring says "Termination: never": every episode must run the full horizon.
-NEVER_TERMINATE = {"sltd/Synthetic-v0", "sltd/HIV-CaseI-v0", "sltd/HIV-CaseII-v0"}
+NEVER_TERMINATE = {"sltd/Synthetic-v0", "sltd/Synthetic-v1", "sltd/HIV-CaseI-v0", "sltd/HIV-CaseII-v0"}
 
 
 def test_full_episode_truncates_at_horizon(env_id):
