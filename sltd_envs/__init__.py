@@ -47,7 +47,10 @@ _register("sltd/Synthetic-v0", "synthetic", "Synthetic", 15)
 # second design beside v0, not its successor: v0 stays the paper's env. Gymnasium calls
 # every lower version "out of date" on gym.make, so that one message is silenced for v0.
 _register("sltd/Synthetic-v1", "synthetic.v1", "SyntheticV1", 15)
-warnings.filterwarnings("ignore", message=r".*sltd/Synthetic-v0 is out of date", category=DeprecationWarning)
+#: The message Gymnasium's ``gym.make("sltd/Synthetic-v0")`` would warn with (a regex for
+#: ``warnings.filterwarnings``); code that turns warnings into errors can ignore it by name.
+V0_NOT_OUT_OF_DATE = r".*sltd/Synthetic-v0 is out of date"
+warnings.filterwarnings("ignore", message=V0_NOT_OUT_OF_DATE, category=DeprecationWarning)
 # The glucose entry points load lazily: importing sltd_envs never needs simglucose.
 # The paper's study fixes the original patient (the one the target policy is learned on)
 # and drifts it into another adolescent drawn per episode.
@@ -56,4 +59,4 @@ _register("sltd/DiabetesDrift-v0", "glucose", "DiabetesDrift", 96, original_pati
 _register("sltd/HIV-CaseI-v0", "hiv", "HIV", 28, case="I")
 _register("sltd/HIV-CaseII-v0", "hiv", "HIV", 28, case="II")
 
-__all__ = ["ENV_IDS", "Policy", "TabularPolicy", "__version__"]
+__all__ = ["ENV_IDS", "V0_NOT_OUT_OF_DATE", "Policy", "TabularPolicy", "__version__"]

@@ -289,3 +289,59 @@ def test_monte_carlo_agrees_with_exact_values(vectorized):
         res = evaluate(ENV_ID, u.target_policy, u.expert_policy, rule, n_episodes=1000, seed=5, vectorized=vectorized)
         assert abs(res.value_mean - v[key]) < 1.5 * res.value_se2, (name, res)  # 3 s.e.
         assert res.defer_frequency == pytest.approx(v[key + "_defer"], abs=0.03)
+
+
+# --- learned methods, after the parameters were committed ---------------------------------------
+#: Expert episodes of batch data (issue 12, item 4) and the seeds of the over-seeds check.
+N_EPISODES = 1000
+SEEDS = (0, 1, 2)
+#: The methods that look no further than the first reward an action affects, as they exist
+#: today (their reward labels are the immediate reward; see the report for the labels to add).
+MYOPIC = ("SLTD-one_step", "Madras", "Mozannar", "DisagreementDefer")
+_LEARNED: dict[int, dict[str, float]] = {}
+
+
+def learned_best(seed: int) -> dict[str, float]:
+    """Best exact value over the declared grids (registry's COSTS x THRESHOLDS, ALPHAS) per method, K=200, B=5."""
+    if seed in _LEARNED:
+        return _LEARNED[seed]
+    from agents import SLTD, DisagreementDefer, MadrasDefer, MozannarDefer, collect, exact_value
+    from agents.experiments.registry import fit_method_grid
+
+    env = gym.make(ENV_ID)
+    u = env.unwrapped
+    P, R = u.transition_model()
+    tar, exp = u.target_policy, u.expert_policy
+    data = collect(env, u.logging_policy, n_episodes=N_EPISODES, seed=seed)
+    agents = {
+        "SLTD": SLTD(n_samples=200, n_bootstraps=5, seed=seed),
+        "SLTD-one_step": SLTD(n_samples=200, n_bootstraps=5, variant="one_step", seed=seed),
+        "Madras": MadrasDefer(),
+        "Mozannar": MozannarDefer(),
+        "DisagreementDefer": DisagreementDefer(),
+    }
+    best = {}
+    for name, agent in agents.items():
+        fitted = fit_method_grid(agent, data, tar, exp)
+        best[name] = max(exact_value(P, R, tar, exp, g).value_mean for _, g in fitted)
+    _LEARNED[seed] = best
+    return best
+
+
+def test_learned_sltd_beats_every_myopic_method_one_seed():
+    best = learned_best(SEEDS[0])
+    v = m.exact_values()
+    assert best["SLTD"] <= v["full"] + 1e-9  # nothing beats the optimal rule
+    assert best["SLTD"] > v["expert"] and best["SLTD"] > v["target"]
+    for name in MYOPIC:
+        assert best["SLTD"] - best[name] >= 0.5, (name, best)
+
+
+@pytest.mark.slow
+def test_learned_sltd_beats_every_myopic_method_over_seeds():
+    """By >= 0.5 on every seed, and by more than the spread of any method's best over the seeds."""
+    per_seed = [learned_best(s) for s in SEEDS]
+    spread = max(max(b[k] for b in per_seed) - min(b[k] for b in per_seed) for k in per_seed[0])
+    gaps = [b["SLTD"] - max(b[k] for k in MYOPIC) for b in per_seed]
+    assert min(gaps) >= 0.5, gaps
+    assert min(gaps) > spread, (gaps, spread)
