@@ -139,6 +139,28 @@ def test_exact_values_match_docstring_and_agents_exact_value(true_model):
         assert ev.defer_frequency == pytest.approx(v[key + "_defer"], abs=1e-10)
 
 
+def test_env_and_module_docstrings_print_the_exact_values():
+    """The tables users read are the numbers :func:`exact_values` computes (3 decimals)."""
+    import re
+
+    from sltd_envs.synthetic.v1.env import SyntheticV1Env
+
+    v = m.exact_values()
+    rows = {
+        "target": ("target", "target (never defer)"),
+        "expert": ("expert", "expert (always defer)"),
+        "full": ("true-model full rule (optimal deferral)", "true-model full rule (optimal, c = 0)"),
+        "one_step": ("true-model one-step rule", "true-model one-step rule"),
+        "disagreement": ("`DisagreementDefer`", "``DisagreementDefer`` (greedy actions differ)"),
+    }
+    for key, (env_label, module_label) in rows.items():
+        want = (round(v[key], 3), round(v[key + "_defer"], 3))
+        env_row = re.search(rf"\| {re.escape(env_label)} \| (\S+) \| (\S+) \|", SyntheticV1Env.__doc__)
+        assert env_row and tuple(map(float, env_row.groups())) == want, (key, env_row and env_row.groups())
+        module_row = re.search(rf"{re.escape(module_label)}\s+(\S+)\s+(\S+)\n", m.__doc__)
+        assert module_row and tuple(map(float, module_row.groups())) == want, (key, module_row and module_row.groups())
+
+
 def test_true_model_criteria():
     """Issue 12 item 4: the full rule beats the one-step rule and DisagreementDefer by >= 0.5; expert > target."""
     v = m.exact_values()
