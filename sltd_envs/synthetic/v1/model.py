@@ -122,7 +122,8 @@ class SyntheticV1Params:
         target_window_a0: P(target takes a0) in 2, 3, 4 inside the window ("mostly a0").
         target_sensible: P(target takes the good action a0) outside 2, 3, 4.
         expert_risky_safe: P(expert takes the safe action) in 2, 3, 4.
-        expert_careless: P(expert takes the bad action a1) in 0, 1, 6 and 8.
+        expert_careless: P(expert takes a1) in the other states (0, 1, 6, 7, 8; in 7 and 8
+            the action does nothing).
         expert_lapse: P(expert takes a1) in state 5; above 1/2 its greedy action there is
             the bad one.
     """
