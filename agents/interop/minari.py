@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from agents.data import Episode, EpisodeDataset
-from sltd_envs import __version__
+from sltd_envs import V0_NOT_OUT_OF_DATE, __version__
 from sltd_envs.core.checks import check_bool
 
 #: Minari's notices when a dataset has no env: with our spaces passed explicitly, nothing is missing.
@@ -103,6 +103,8 @@ def to_minari(
         target.rename(backup)
     try:
         with warnings.catch_warnings():
+            # Minari re-makes the env; Gymnasium calls v0 "out of date" beside v1, wrongly here.
+            warnings.filterwarnings("ignore", message=V0_NOT_OUT_OF_DATE, category=DeprecationWarning)
             if env is None:
                 for notice in _NO_ENV_NOTICES:
                     warnings.filterwarnings("ignore", message=notice, category=UserWarning)
