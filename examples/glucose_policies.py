@@ -44,7 +44,7 @@ from agents import DeferralPolicy, evaluate
 from sltd_envs.core.policies import TabularPolicy, epsilon_soft
 from sltd_envs.glucose import policies
 from sltd_envs.glucose.learn import learn_q, rollout
-from sltd_envs.glucose.task import N_ACTIONS
+from sltd_envs.glucose.task import N_ACTIONS, REWARDS
 
 DATA_DIR = Path(policies.__file__).resolve().parent / "data"
 
@@ -59,6 +59,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--epsilon", type=float, default=policies.EXPERT_EPSILON, help="the expert's epsilon")
     p.add_argument("--eval-episodes", type=int, default=1000, help="episodes for the printed values (0: skip)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--reward",
+        choices=REWARDS,
+        default="risk_diff",
+        help="env reward learned on and evaluated with (files: risk_diff unsuffixed, others suffixed _REWARD)",
+    )
     p.add_argument("--out", type=Path, default=DATA_DIR, help="folder of the two policy files")
     return p.parse_args(argv)
 
@@ -68,7 +74,7 @@ def learn(args: argparse.Namespace) -> dict[str, tuple[np.ndarray, dict]]:
     # Distinct children for the two learners: never one integer for two streams.
     target_seed, expert_seed = (int(s) for s in np.random.SeedSequence(args.seed).generate_state(2))
     common = {"n_step": args.n_step, "window": args.window, "n_episodes": args.episodes}
-    common |= {"rounds": args.rounds, "explore": args.explore}
+    common |= {"rounds": args.rounds, "explore": args.explore, "reward": args.reward}
     g_tar, m_tar = learn_q(drift=False, seed=target_seed, **common)
     g_exp, m_exp = learn_q(drift=True, seed=expert_seed, **common)
     return {
@@ -78,6 +84,11 @@ def learn(args: argparse.Namespace) -> dict[str, tuple[np.ndarray, dict]]:
             {"name": "expert", "epsilon": args.epsilon, **m_exp},
         ),
     }
+
+
+def file_name(name: str, reward: str) -> str:
+    """``name.npz`` for ``risk_diff`` (0.1.0's files), ``name_REWARD.npz`` otherwise (see ``policies.POLICY_FILES``)."""
+    return f"{name}.npz" if reward == "risk_diff" else f"{name}_{reward}.npz"
 
 
 def severe_fraction(table: np.ndarray, n_episodes: int, seed: int, *, drift: bool) -> float:
@@ -94,14 +105,14 @@ def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
     args = parse_args(argv)
     learned = learn(args)
     for name, (table, meta) in learned.items():
-        path = policies.save_policy(args.out / f"{name}.npz", table, {**meta, "script_seed": args.seed})
+        path = policies.save_policy(args.out / file_name(name, args.reward), table, {**meta, "script_seed": args.seed})
         print(f"wrote {path}")
     if args.eval_episodes >= 2:
         never = DeferralPolicy.never(96, 13)
         for name, (table, _) in learned.items():
             pol = TabularPolicy(table, name=name)
             for drift in (True, False):
-                env = gym.make("sltd/DiabetesDrift-v0", drift=drift)
+                env = gym.make("sltd/DiabetesDrift-v0", drift=drift, reward=args.reward)
                 res = evaluate(env, pol, pol, never, n_episodes=args.eval_episodes, seed=args.seed + 1)
                 patients = "drifting" if drift else "stationary"  # stationary: the original patient
                 severe = severe_fraction(table, args.eval_episodes, args.seed + 1, drift=drift)

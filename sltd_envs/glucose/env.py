@@ -101,8 +101,12 @@ class DiabetesTask(StampsEnvId):
         self.patients = check_pool(patients)
         self.drift = check_bool(drift, "drift")
         self.horizon = task.HORIZON
-        self.target_policy = policies.target_policy()
-        self.expert_policy = policies.expert_policy()
+        self.reward_inputs = task.REWARD_INPUTS[reward]
+        self.target_policy = policies.target_policy(reward)
+        self.expert_policy = policies.expert_policy(reward)
+        # Who logs the batch data: the clinicians, i.e. the epsilon-greedy expert pi_0
+        # (the paper's "epsilon-greedy version" of the drift-learned policy).
+        self.logging_policy = self.expert_policy
         self.original_patient = original_patient
         self._original_row, self._b_rows = check_original(original_patient, self.patients)
         self._pool_rows = patient_indices(self.patients)
@@ -150,11 +154,29 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
 
     ## Rewards
 
-    `reward="risk_diff"` (default, the paper's choice): simglucose's `risk_diff`,
-    `risk(CGM_t) - risk(CGM_{t+1})`, with Kovatchev's risk index
-    `10 * (1.509 * (ln(BG)**1.084 - 5.381))**2` of the step-mean CGM (CGM_0 is the
-    reading at reset). It telescopes: an episode's return is `risk(CGM_0) - risk(CGM_end)`.
-    `reward="risk"`: `-risk(CGM_{t+1})` at every step.
+    Kovatchev's risk index `risk(BG) = 10 * (1.509 * (ln(BG)**1.084 - 5.381))**2` of the
+    step-mean CGM (CGM_0 is the reading at reset, CGM_{t+1} the one after step t):
+
+    * `reward="risk_diff"` (default; 0.1.0's reward): simglucose's `risk_diff`,
+      `risk(CGM_t) - risk(CGM_{t+1})`. It telescopes: a day's return is
+      `risk(CGM_0) - risk(CGM_end)`, the start risk minus the end-of-day risk (at most
+      the start risk, 1.7-4.1 for adolescent#001), whatever happened in between.
+    * `reward="normalized_risk"` (the reward of the paper table,
+      `agents.experiments.diabetes`): `2 * (26.5 - risk(CGM_{t+1})) / 96`, so a full day
+      sums to `2 * (26.5 - mean risk)`, the daily score of the simulator the paper's is
+      "modified from" (Chandak et al. 2020; `sltd_envs.glucose.task.NORMALIZED_RISK_OFFSET`
+      cites the line). A severe termination at step `t` (0-based: `t + 1` steps taken)
+      pays `2 * (26.5 - risk_last) * (96 - t) / 96` on that step: the last risk is held
+      for the rest of the day, so the return is still `2 * (26.5 - mean risk)` over 96
+      risks. On this scale the paper's 36.9 and 13.2 mean daily risks of 8.05 and 19.9.
+    * `reward="risk"`: `-risk(CGM_{t+1})` at every step, with no lump sum.
+
+    `unwrapped.reward_inputs` declares what the reward depends on (for the agents):
+    `"next_state"` for `normalized_risk` and `risk` (CGM_{t+1}), `"state_action"` for
+    `risk_diff` (it depends on both CGM_t and CGM_{t+1}); see `task.REWARD_INPUTS`.
+    The env's `target_policy` and `expert_policy` are the ones learned under its reward
+    (`sltd_envs.glucose.policies`; `risk` uses the `risk_diff` ones), and
+    `unwrapped.logging_policy`, who logs the batch data, is the epsilon-greedy expert.
 
     ## Starting State
 
@@ -216,6 +238,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
     import gymnasium as gym
     import sltd_envs
     env = gym.make("sltd/DiabetesDrift-v0")
+    env = gym.make("sltd/DiabetesDrift-v0", reward="normalized_risk")  # the paper table's scale
     env = gym.make("sltd/DiabetesDrift-v0", speed=10.0, reward="risk", render_mode="rgb_array")
     env = gym.make("sltd/DiabetesDrift-v0", original_patient="adolescent#004")
     obs, info = env.reset(seed=0, options={"patients": ("adolescent#001", "adolescent#007")})
@@ -224,7 +247,7 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
     ```
 
     * `speed` (default 5): drift speed, finite and >= 0.
-    * `reward`: `"risk_diff"` (default) or `"risk"`.
+    * `reward`: `"risk_diff"` (default), `"normalized_risk"` or `"risk"`.
     * `patients`: the names pairs are drawn from (default the ten adolescents).
     * `original_patient`: patient a of every episode, one of the ten adolescents, or
       None to draw a from `patients` too. The bare class defaults to None; the
@@ -241,7 +264,8 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
 
     ## Version History
 
-    * v0: initial release.
+    * v0: initial release; `reward="normalized_risk"`, `reward_inputs` and
+      `logging_policy` added later (the default reward is unchanged).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -305,7 +329,8 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
         bolus, basal = task.action_doses(int(action))
         trace = self._sim.advance(bolus[None], basal[None], task.STEP_MINUTES)
         cgm, bg = float(trace.cgm[:, 0].mean()), float(trace.bg[:, 0].mean())
-        reward = float(task.reward(self.reward_kind, self._cgm, cgm))
+        terminated = self._terminated = bool(task.severe(bg))
+        reward = float(task.step_reward(self.reward_kind, self._cgm, cgm, self._t, terminated))
         self._cgm = cgm
         self._t += 1
         k = self._hist_len
@@ -314,7 +339,6 @@ class DiabetesDriftEnv(DiabetesTask, gym.Env):
             [trace.bg[:, 0], trace.cgm[:, 0], trace.insulin[:, 0], trace.cho[:, 0], trace.weight[:, 0]]
         )
         self._hist_len = k + n
-        terminated = self._terminated = bool(task.severe(bg))
         info = self._info(bg=bg, insulin=float(trace.insulin[:, 0].mean()), cho=float(trace.cho[:, 0].sum()))
         return int(task.glucose_bin(cgm)), reward, terminated, False, info
 

@@ -24,6 +24,13 @@ n-step Q-learning, n = 48) on the registered env, whose original patient a is
 How they are learned, and why n = 48, is in :mod:`sltd_envs.glucose.learn` (build-time
 code: nothing here imports it).
 
+One pair per reward: the policies are learned under the reward they are evaluated on.
+``target_policy.npz`` and ``expert_policy.npz`` were learned under ``"risk_diff"`` (and
+serve ``"risk"`` too, as in 0.1.0: no policies were learned under it);
+``target_policy_normalized_risk.npz`` and ``expert_policy_normalized_risk.npz`` under
+``"normalized_risk"``, with the same recipe and seed (:data:`POLICY_FILES`). Each file
+records its reward in its metadata, and loading checks it.
+
 Fallback: when the files are absent, :func:`target_policy` and :func:`expert_policy`
 return :func:`baseline_greedy` (``BASELINE_ACTION`` everywhere except no insulin at or
 below 87.8 mg/dL), greedy and epsilon-greedy. It is also where learning starts, so the
@@ -51,6 +58,12 @@ POLICY_KIND = "sltd.glucose.TabularPolicy"
 EXPERT_EPSILON = 0.05
 BASELINE_ACTION = 6  #: bolus 0.02 + basal 0.005 U/min (0.025 U/min, 36 U/day): the best constant dose
 LOW_BINS = 3  #: bins 0-2 (<= 87.8 mg/dL): the baseline gives no insulin there
+#: Reward kind -> (suffix of the shipped file names, the reward the files were learned under).
+POLICY_FILES = {
+    "risk_diff": ("", "risk_diff"),
+    "risk": ("", "risk_diff"),
+    "normalized_risk": ("_normalized_risk", "normalized_risk"),
+}
 
 
 # --- tables ------------------------------------------------------------------------
@@ -62,9 +75,16 @@ def baseline_greedy() -> np.ndarray:
 
 
 # --- shipped files -----------------------------------------------------------------
-def _load_shipped(name: str) -> TabularPolicy | None:
-    """The learned policy shipped as package data, or None when it is not there."""
-    path = resources.files("sltd_envs.glucose") / "data" / f"{name}.npz"
+def policy_file(name: str, reward: str = "risk_diff") -> str:
+    """File name of the shipped ``name`` (``"target_policy"`` or ``"expert_policy"``) for a reward."""
+    if reward not in POLICY_FILES:
+        raise ValueError(f"reward must be one of {tuple(POLICY_FILES)}, got {reward!r}")
+    return f"{name}{POLICY_FILES[reward][0]}.npz"
+
+
+def _load_shipped(name: str, reward: str) -> TabularPolicy | None:
+    """The learned policy shipped as package data for ``reward``, or None when it is not there."""
+    path = resources.files("sltd_envs.glucose") / "data" / policy_file(name, reward)
     if not path.is_file():
         return None
     with resources.as_file(path) as real:
@@ -72,6 +92,9 @@ def _load_shipped(name: str) -> TabularPolicy | None:
     table = arrays.get("table")
     if table is None or table.shape != (HORIZON, N_BINS, N_ACTIONS):
         raise ValueError(f"{path}: expected a 'table' of shape {(HORIZON, N_BINS, N_ACTIONS)}")
+    learned_on = POLICY_FILES[reward][1]
+    if meta.get("reward", "risk_diff") != learned_on:
+        raise ValueError(f"{path}: learned under reward {meta.get('reward')!r}, expected {learned_on!r}")
     return TabularPolicy(table, name=meta.get("name", name))
 
 
@@ -82,13 +105,13 @@ def save_policy(path: Any, table: np.ndarray, metadata: dict[str, Any]) -> Any:
     )
 
 
-def target_policy() -> TabularPolicy:
-    """The shipped learned target policy, or the greedy baseline."""
-    shipped = _load_shipped("target_policy")
+def target_policy(reward: str = "risk_diff") -> TabularPolicy:
+    """The shipped target policy learned under ``reward`` (:data:`POLICY_FILES`), or the greedy baseline."""
+    shipped = _load_shipped("target_policy", reward)
     return shipped or TabularPolicy(epsilon_soft(baseline_greedy(), 0.0, N_ACTIONS), name="target")
 
 
-def expert_policy() -> TabularPolicy:
-    """The shipped epsilon-greedy learned expert, or the epsilon-greedy baseline."""
-    shipped = _load_shipped("expert_policy")
+def expert_policy(reward: str = "risk_diff") -> TabularPolicy:
+    """The shipped epsilon-greedy expert learned under ``reward``, or the epsilon-greedy baseline."""
+    shipped = _load_shipped("expert_policy", reward)
     return shipped or TabularPolicy(epsilon_soft(baseline_greedy(), EXPERT_EPSILON, N_ACTIONS), name="expert")

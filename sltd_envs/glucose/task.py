@@ -32,7 +32,30 @@ N_ACTIONS = len(BOLUS_LEVELS) * len(BASAL_LEVELS)  #: 25 actions, ``5 * bolus_in
 #: BG leaves [BG_MIN, BG_MAX] (``T1DSimEnv.step``: ``done = BG < 10 or BG > 600``).
 BG_MIN, BG_MAX = 10.0, 600.0
 
-REWARDS = ("risk_diff", "risk")
+REWARDS = ("risk_diff", "risk", "normalized_risk")
+
+#: Offset and scale of ``reward="normalized_risk"``: a day scores ``2 * (26.5 - mean risk)``,
+#: the daily return of Chandak et al. (2020)'s non-stationary simglucose env, which the
+#: paper's simulator is "modified from": ``NS_T1DSimEnv.step`` in
+#: ``Environments/SimGlucose/simglucose/envs/simglucose_gym_env.py``, line 197, of
+#: github.com/yashchandak/OptFuture_NSMDP (commit 2c30d94):
+#: ``reward = (total_r/ctr + 26.5) * 2  # makes the return roughly normalized to [-10, 10]``,
+#: where ``total_r / ctr`` is the day's mean of ``neg_risk`` (minus the risk index).
+NORMALIZED_RISK_OFFSET = 26.5
+NORMALIZED_RISK_SCALE = 2.0
+
+#: What each reward kind is a function of, as the agents read ``env.unwrapped.reward_inputs``:
+#:
+#: * ``"normalized_risk"`` and ``"risk"``: ``"next_state"``. The reward is a function of
+#:   CGM_{t+1}, the reading behind the next observation s_{t+1}; the action acts only
+#:   through it. (Two caveats: it is the raw CGM, not its bin, so within a bin it still
+#:   varies; and a severe termination pays ``normalized_risk``'s lump sum, which also
+#:   depends on t.)
+#: * ``"risk_diff"``: ``"state_action"``. ``risk(CGM_t) - risk(CGM_{t+1})`` depends on
+#:   both the current and the next reading, so it is a function of neither s_t alone nor
+#:   s_{t+1} alone; its expectation given (t, s_t, a_t) is the most a per-step reward model
+#:   can use, so it declares the general, unpooled ``"state_action"``.
+REWARD_INPUTS = {"risk_diff": "state_action", "risk": "next_state", "normalized_risk": "next_state"}
 
 
 def glucose_bin(cgm: np.ndarray | float) -> np.ndarray:
@@ -51,13 +74,47 @@ def reward(kind: str, prev_cgm: np.ndarray, cgm: np.ndarray) -> np.ndarray:
 
     ``"risk_diff"`` is simglucose's ``risk_diff``, ``risk(prev) - risk(now)`` (it
     telescopes: an episode's return is the first risk minus the last); ``"risk"`` is
-    ``-risk(now)``.
+    ``-risk(now)``; ``"normalized_risk"`` is ``2 * (26.5 - risk(now)) / 96``, so that a
+    full day sums to ``2 * (26.5 - mean risk)``. This is the reward of a step that does
+    not end the episode; :func:`step_reward` adds the severe-termination lump sum.
     """
     if kind == "risk_diff":
         return risk(prev_cgm) - risk(cgm)
     if kind == "risk":
         return -risk(cgm)
+    if kind == "normalized_risk":
+        return NORMALIZED_RISK_SCALE * (NORMALIZED_RISK_OFFSET - risk(cgm)) / HORIZON
     raise ValueError(f"reward must be one of {REWARDS}, got {kind!r}")
+
+
+def step_reward(
+    kind: str, prev_cgm: np.ndarray, cgm: np.ndarray, t: np.ndarray | int, terminated: np.ndarray | bool
+) -> np.ndarray:
+    """Reward the envs pay for step ``t``, the severe-termination lump sum included.
+
+    Args:
+        kind: One of :data:`REWARDS`.
+        prev_cgm, cgm: Step-mean CGM before and after the step [mg/dL].
+        t: 0-based index of the step (the ``info["t"]`` of the observation it was taken
+            from), so that ``t + 1`` steps have been taken when it ends.
+        terminated: Whether the step ends the episode in severe glucose.
+
+    Returns:
+        :func:`reward`, except that with ``"normalized_risk"`` a terminating step ``t``
+        pays ``2 * (26.5 - risk_last) * (96 - t) / 96``, with ``risk_last`` the risk of
+        its CGM. That is the per-step reward with the last risk *held* for the step itself
+        and the ``96 - t - 1`` steps the day had left, so the day's return is still
+        ``2 * (26.5 - mean risk)`` over 96 risks, the last one repeated: dying early
+        must not look like escaping risk. (Chandak et al.'s env has no severe
+        termination: its day always runs to 24 h.) ``"risk_diff"`` and ``"risk"`` pay no
+        lump sum, as before.
+    """
+    r = reward(kind, prev_cgm, cgm)
+    if kind != "normalized_risk":
+        return r
+    # Holding the last risk for the 96 - t entries from the terminating step on.
+    hold = np.where(np.asarray(terminated, dtype=bool), HORIZON - np.asarray(t, dtype=np.float64), 1.0)
+    return r * hold
 
 
 def severe(bg: np.ndarray) -> np.ndarray:
