@@ -18,8 +18,15 @@ Protocol (paper, Section "Real-world simulator: Diabetes Data" and the Appendix)
    every method (the reported figure would not be measured apart from the selection).
 4. Report value ± 2 s.e. over ``n_eval`` episodes (1000 in the paper) and the deferral
    frequency, beside the paper's numbers. Target and expert are the never- and
-   always-deferring rules. Our reward scale differs from the paper's, so compare
-   orderings, not values.
+   always-deferring rules.
+
+Reward: ``reward="normalized_risk"`` by default, ``2 * (26.5 - risk(CGM_{t+1})) / 96``
+per step, so a day scores ``2 * (26.5 - mean risk)``: the daily score of Chandak et
+al.'s simulator, which the paper's is modified from, and the scale the paper's numbers
+fit (36.9, 34.2, 13.2 are mean risks of 8.05, 9.4 and 19.9). The env's own default,
+``"risk_diff"`` (0.1.0's table), telescopes to the start risk minus the end-of-day risk;
+``reward="risk_diff"`` reproduces that table. The env picks the target and expert
+learned under the reward it pays (:mod:`sltd_envs.glucose.policies`).
 
 The env is the registered one: every day starts as the original patient
 (adolescent#001), on which the target was learned without drift, and drifts into
@@ -38,12 +45,16 @@ import numpy as np
 
 from agents.baselines import ALPHAS
 from agents.data import collect
+from agents.deferral import DeferralPolicy
+from agents.evaluation import EvalResult, evaluate_many
 from agents.experiments.ranking import Ranking
 from agents.experiments.registry import BASELINES, COSTS, THRESHOLDS, sltd_method
 from agents.experiments.study import Reproduction, fit_methods, run_study
 from agents.sltd import VARIANTS
 
 ENV_ID = "sltd/DiabetesDrift-v0"
+REWARD = "normalized_risk"  #: the reward of the paper table (see the module docstring)
+PREMISE_SEED = 1000  #: evaluation seed of the declared premise test (fixed before it was run)
 
 
 def reproduce_diabetes(
@@ -61,6 +72,7 @@ def reproduce_diabetes(
     n_finalists: int = 1,
     n_eval: int = 1000,
     seed: int = 0,
+    reward: str = REWARD,
 ) -> Reproduction:
     """Collect expert batch data, sweep SLTD (and baselines), rank by evaluation, report.
 
@@ -77,10 +89,12 @@ def reproduce_diabetes(
         n_finalists: Grid points per method re-evaluated with ``n_eval`` episodes.
         n_eval: Episodes of the reported evaluation (paper: 1000).
         seed: Seeds the data, the fits and the evaluations (through distinct children).
+        reward: The env's reward kind (default ``"normalized_risk"``, the paper's scale;
+            ``"risk_diff"`` gives 0.1.0's table).
     """
     data_seed, fit_seed, eval_seed = (int(s) for s in np.random.SeedSequence(seed).generate_state(3))
     screen_seed, final_seed = (int(s) for s in np.random.SeedSequence(eval_seed).generate_state(2))
-    env = gym.make(ENV_ID)
+    env = gym.make(ENV_ID, reward=reward)
     u = env.unwrapped
     tar, exp = u.target_policy, u.expert_policy
     data = collect(env, exp, n_episodes=n_episodes, seed=data_seed)
@@ -90,3 +104,34 @@ def reproduce_diabetes(
     fitted = fit_methods(methods, data, tar, exp, budget=budget, costs=costs, thresholds=thresholds, alphas=alphas)
     ranking = Ranking("mc", None, n_screen, screen_seed, n_finalists, n_eval, final_seed)
     return run_study(env, data, tar, exp, fitted, ranking, paper_key="diabetes", title=f"== diabetes ({ENV_ID})")
+
+
+def premise_test(
+    n_episodes: int = 1000, seed: int = PREMISE_SEED, reward: str = REWARD
+) -> tuple[float, float, EvalResult, EvalResult]:
+    """The paper's premise on the registered env: on drifting days the expert beats the target.
+
+    Both policies (the env's own, learned under ``reward``) live the same days: one
+    :func:`~agents.evaluation.evaluate_many` call with the never- and always-deferring
+    rules, so patients, meals, sensor noise and action draws are common random numbers
+    and the comparison is the paired day-by-day difference. The premise holds when
+    ``diff > se2``.
+
+    Args:
+        n_episodes: Paired days (at most 1000, one batch).
+        seed: Evaluation seed (:data:`PREMISE_SEED` is the declared test's).
+        reward: The env's reward kind.
+
+    Returns:
+        ``(diff, se2, target, expert)``: the mean of expert − target over the paired days,
+        two standard errors of that mean, and the two evaluations.
+    """
+    env = gym.make(ENV_ID, reward=reward)
+    u = env.unwrapped
+    rules = [
+        DeferralPolicy.never(u.horizon, u.observation_space.n),
+        DeferralPolicy.always(u.horizon, u.observation_space.n),
+    ]
+    tar, exp = evaluate_many(env, u.target_policy, u.expert_policy, rules, n_episodes, seed)
+    d = np.asarray(exp.returns, dtype=np.float64) - np.asarray(tar.returns, dtype=np.float64)
+    return float(d.mean()), float(2.0 * d.std(ddof=1) / np.sqrt(d.size)), tar, exp
