@@ -27,20 +27,45 @@ def script():
     return glucose_policies
 
 
+@pytest.mark.parametrize("reward", ["risk_diff", "normalized_risk"])
 @pytest.mark.parametrize("name", ["target_policy", "expert_policy"])
-def test_shipped_files_load_and_are_used(name):
-    arrays, meta = load_npz(DATA / f"{name}.npz", kind=policies.POLICY_KIND, version=policies.POLICY_FORMAT_VERSION)
+def test_shipped_files_load_and_are_used(name, reward):
+    path = DATA / policies.policy_file(name, reward)
+    arrays, meta = load_npz(path, kind=policies.POLICY_KIND, version=policies.POLICY_FORMAT_VERSION)
     table = arrays["table"]
     assert table.shape == (HORIZON, N_BINS, N_ACTIONS)
     np.testing.assert_allclose(table.sum(axis=2), 1.0)
-    loaded = getattr(policies, name)()
+    loaded = getattr(policies, name)(reward)
     np.testing.assert_array_equal(loaded.table, table)
     assert meta["drift"] is (name == "expert_policy")
     assert meta["original_patient"] == "adolescent#001"  # the registered env's original patient
+    assert meta["reward"] == reward
 
 
-def test_expert_is_epsilon_greedy_and_target_greedy():
-    tar, exp = policies.target_policy().table, policies.expert_policy().table
+@pytest.mark.slow
+@pytest.mark.parametrize("reward", ["risk_diff", "normalized_risk"])
+def test_script_reproduces_the_shipped_files(script, tmp_path, reward):
+    """The shipped files are exactly the script's output with its defaults (about 10 s per reward)."""
+    script.main(["--eval-episodes", "0", "--reward", reward, "--out", str(tmp_path)])
+    for name in ("target_policy", "expert_policy"):
+        file = policies.policy_file(name, reward)
+        new, _ = load_npz(tmp_path / file, kind=policies.POLICY_KIND, version=1)
+        shipped, _ = load_npz(DATA / file, kind=policies.POLICY_KIND, version=1)
+        np.testing.assert_array_equal(new["table"], shipped["table"])
+
+
+def test_a_file_learned_under_another_reward_is_refused(tmp_path, monkeypatch):
+    table = epsilon_soft(policies.baseline_greedy(), 0.0, N_ACTIONS)
+    (tmp_path / "data").mkdir()
+    policies.save_policy(tmp_path / "data" / "target_policy_normalized_risk.npz", table, {"reward": "risk_diff"})
+    monkeypatch.setattr(policies.resources, "files", lambda package: tmp_path)
+    with pytest.raises(ValueError, match="learned under reward 'risk_diff', expected 'normalized_risk'"):
+        policies.target_policy("normalized_risk")
+
+
+@pytest.mark.parametrize("reward", ["risk_diff", "normalized_risk"])
+def test_expert_is_epsilon_greedy_and_target_greedy(reward):
+    tar, exp = policies.target_policy(reward).table, policies.expert_policy(reward).table
     assert np.all(tar.max(axis=2) == 1.0)
     eps = policies.EXPERT_EPSILON
     np.testing.assert_allclose(exp.max(axis=2), 1 - eps + eps / N_ACTIONS)
