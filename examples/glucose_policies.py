@@ -25,8 +25,19 @@ and the fraction of those days that end in severe glucose. Measured for the ship
     expert_policy  drifting      -5.585 ± 0.808   severe 0.008
     expert_policy  stationary     0.509 ± 0.237   severe 0.000
 
+The pair used for the paper table is learned the same way under the paper-scale reward
+(``--reward normalized_risk``: ``2 * (26.5 - risk) / 96`` per step, a day scores
+``2 * (26.5 - mean risk)``) and written to ``*_normalized_risk.npz``; measured
+(same seed and budgets; the values are on that reward's scale):
+
+    target_policy  drifting      35.105 ± 0.428   severe 0.040
+    target_policy  stationary    45.717 ± 0.156   severe 0.000
+    expert_policy  drifting      37.698 ± 0.382   severe 0.038
+    expert_policy  stationary    47.516 ± 0.146   severe 0.000
+
 Run:
-    python examples/glucose_policies.py                    # the shipped files (about 25 s)
+    python examples/glucose_policies.py                    # the shipped risk_diff files (about 10 s)
+    python examples/glucose_policies.py --reward normalized_risk   # the shipped paper-scale files
     python examples/glucose_policies.py --n-step 16 --out /tmp/pol   # another bootstrap horizon
     python examples/glucose_policies.py --episodes 50 --out /tmp/pol --eval-episodes 20
 """

@@ -6,7 +6,9 @@ for every SLTD variant (K = 200 and K = 1, 5 bootstraps) and the baselines, rank
 grid points by a 100-episode Monte-Carlo screen through the native vector env (the protocol
 and budgets of ``sltd reproduce --env diabetes``), evaluates the best with 1000 fresh
 episodes, and prints value ± 2 s.e. and the deferral frequency
-beside the paper's Table "value_results" (see agents.experiments.diabetes).
+beside the paper's Table "value_results" (see agents.experiments.diabetes). The reward is
+``normalized_risk`` (a day scores 2·(26.5 − mean risk), the paper's scale); ``--reward
+risk_diff`` gives 0.1.0's table.
 
 Run:
     python examples/glucose_sltd.py                           # the full protocol
@@ -19,9 +21,10 @@ import argparse
 import time
 
 import sltd_envs  # noqa: F401
-from agents.experiments.diabetes import reproduce_diabetes
+from agents.experiments.diabetes import REWARD, reproduce_diabetes
 from agents.experiments.registry import COSTS, THRESHOLDS
 from agents.sltd import VARIANTS
+from sltd_envs.glucose.task import REWARDS
 
 SMALL_GRID = ((0.0, 0.01, 0.1, 1.0), (0.0, 0.4, 0.8))
 
@@ -40,6 +43,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-ablations", dest="ablations", action="store_false", help="skip the K=1 ablations")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--reward",
+        choices=REWARDS,
+        default=REWARD,
+        help="env reward (default normalized_risk, the paper's scale; risk_diff: 0.1.0's table)",
+    )
     return p.parse_args(argv)
 
 
@@ -48,7 +57,7 @@ def main(argv: list[str] | None = None):
     costs, thresholds = (COSTS, THRESHOLDS) if kwargs.pop("grid") == "paper" else SMALL_GRID
     start = time.perf_counter()
     rep = reproduce_diabetes(**kwargs, costs=costs, thresholds=thresholds)
-    print(f"sltd/DiabetesDrift-v0, {rep.dataset.n_episodes} expert days, seed {kwargs['seed']}\n")
+    print(f"sltd/DiabetesDrift-v0 ({kwargs['reward']}), {rep.dataset.n_episodes} expert days, seed {kwargs['seed']}\n")
     print(rep.table())
     print(f"\nwall time {time.perf_counter() - start:.1f} s")
     return rep

@@ -61,8 +61,13 @@ one-round learner above ends more than 1.4% of days in severe glucose. Repeated 
 collection and re-learning overshoot (n = 16 and 32, 3 rounds: targets -4.1 and -3.4 on
 stationary days, up to 13.5% severe drifting days), so the shipped policies use one round.
 
-Learning uses the env's default reward, ``"risk_diff"``, the one every method is
-evaluated on (it telescopes: a day's return is its first risk minus its last).
+Each shipped pair is learned under the reward it is evaluated on, with this same recipe
+and seed: ``"risk_diff"`` (the env's default, 0.1.0's table; it telescopes: a day's
+return is its first risk minus its last) and ``"normalized_risk"`` (the paper table's,
+``2 * (26.5 - risk) / 96`` per step; ``examples/glucose_policies.py --reward
+normalized_risk``). With ``normalized_risk`` the env itself pays the held-risk lump sum
+on a severe termination, so the learner does not absorb (``absorb`` is only for
+``"risk"``). The table above is for ``risk_diff``.
 ``reward="risk"`` (minus the risk index every step; a severe episode end then keeps its
 last risk for the rest of the day, so that dying early does not look like escaping risk)
 is available; measured on ``risk_diff`` it learned worse policies than the baseline it
