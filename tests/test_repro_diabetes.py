@@ -1,12 +1,14 @@
 """Reproduction of the paper's Diabetes column (agents.experiments.diabetes).
 
-The env is the registered ``sltd/DiabetesDrift-v0``: the original patient
-(adolescent#001), on which the target was learned without drift, drifts into another
-adolescent every day; the expert is the epsilon-greedy (0.05) policy learned on drifting
-days. The fast tests use a reduced grid and budget; the full protocol is ``slow``. Every
-claim compares policies on the same evaluation days (one evaluation seed), so it is a
-paired difference that must exceed two of its s.e.; claims that did not hold when measured
-are strict xfails whose reason gives the measured figure.
+The env is the registered ``sltd/DiabetesDrift-v0`` with ``reward="normalized_risk"`` (a
+day scores 2·(26.5 − mean risk), the paper's scale; the target and expert are the pair
+learned under it): the original patient (adolescent#001), on which the target was learned
+without drift, drifts into another adolescent every day; the expert is the
+epsilon-greedy (0.05) policy learned on drifting days. The fast tests use a reduced grid
+and budget; the full protocol is ``slow``. Every claim compares policies on the same
+evaluation days (one evaluation seed), so it is a paired difference that must exceed two
+of its s.e.; claims that did not hold when measured are strict xfails whose reason gives
+the measured figure.
 """
 
 from __future__ import annotations
@@ -59,17 +61,21 @@ def test_small_reproduction_prints_its_results(small):
 
 
 def test_sltd_beats_the_target_and_is_not_clearly_worse_than_the_expert(small):
-    """SLTD can fall back on deferring everywhere; measured SLTD - target +3.252 +- 2.215, - expert -0.059 +- 0.113."""
+    """SLTD can fall back on deferring everywhere; measured SLTD - target +2.874 +- 0.788, - expert 0 +- 0.
+
+    (The chosen point, c = 0 and tau = 0, defers at every step, so it is the expert on the
+    same days: a difference of exactly 0, which is not clearly worse.)
+    """
     diff, se2 = _paired(small.results, "SLTD", "target")
     assert diff > se2, (diff, se2)
     diff, se2 = _paired(small.results, "SLTD", "expert")
-    assert diff > -se2, (diff, se2)  # not clearly worse on the same days
+    assert diff >= -se2, (diff, se2)  # not clearly worse on the same days
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="measured (reduced budget, seed 0): SLTD - expert -0.059 +- 0.113 (paired, 200 days): "
-    "SLTD (c=0.1, tau=0) defers nearly everywhere and is not clearly better than the expert",
+    reason="measured (reduced budget, seed 0, normalized_risk): SLTD - expert 0 +- 0 (paired, 200 days): "
+    "SLTD (c=0, tau=0) defers at every step, so it is the expert",
 )
 def test_sltd_clearly_beats_the_expert_small(small):
     diff, se2 = _paired(small.results, "SLTD", "expert")
@@ -82,7 +88,8 @@ def test_drift_hurts_the_target_more_than_the_expert(small):
     Both are evaluated on the same days (one evaluation seed: same patients, meals and
     sensor noise), so the comparison is paired: the day-by-day difference must exceed
     two of its standard errors, which is far tighter than comparing two unpaired
-    intervals (day-to-day variation is shared by both policies). Measured +3.311 +- 2.210.
+    intervals (day-to-day variation is shared by both policies). Measured +2.874 +- 0.788
+    (200 days; the declared 1000-day premise test is in tests/test_glucose_reward.py).
     """
     diff, se2 = _paired(small.results, "expert", "target")
     assert diff > se2, (diff, se2)

@@ -103,7 +103,8 @@ def reproduce_diabetes(
     budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": fit_seed % 2**31}
     fitted = fit_methods(methods, data, tar, exp, budget=budget, costs=costs, thresholds=thresholds, alphas=alphas)
     ranking = Ranking("mc", None, n_screen, screen_seed, n_finalists, n_eval, final_seed)
-    return run_study(env, data, tar, exp, fitted, ranking, paper_key="diabetes", title=f"== diabetes ({ENV_ID})")
+    title = f"== diabetes ({ENV_ID}, reward={reward})"
+    return run_study(env, data, tar, exp, fitted, ranking, paper_key="diabetes", title=title)
 
 
 def premise_test(
