@@ -103,8 +103,8 @@ def full():
 
 @pytest.mark.slow
 def test_full_protocol():
-    # Measured (seed 0, paired over 1000 days): expert - target +5.018 +- 1.050; against the
-    # target every SLTD variant +4.791 (SLTD) to +6.094 (SLTD-one_step), each > 2 s.e.
+    # Measured (seed 0, normalized_risk, paired over 1000 days): expert - target +2.648 +- 0.378;
+    # against the target every SLTD variant +1.248 (SLTD-one_step K=1) to +2.972 (SLTD), each > 2 s.e.
     rep = full()
     assert set(PAPER["diabetes"]) <= set(rep.results)
     diff, se2 = _paired(rep.results, "expert", "target")
@@ -116,12 +116,12 @@ def test_full_protocol():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured (full protocol, seed 0, paired over 1000 days): SLTD - expert -0.226 +- 0.726 "
-    "(SLTD c=2, tau=0.4); only SLTD-one_step is ahead (+1.076 +- 0.571), and it is the best of six "
-    "variants on the very days that report it",
-)
 def test_full_protocol_sltd_clearly_beats_the_expert():
+    """Measured (full protocol, seed 0, normalized_risk, paired over 1000 days): SLTD - expert +0.323 +- 0.185.
+
+    SLTD (c = 10, tau = 0) defers at 63% of the steps. Under risk_diff (0.1.0's table) this
+    claim did not hold (-0.226 +- 0.726). The data-free DisagreementDefer rule is not in
+    this table; the claim against it is the study's (issue 12, item 7).
+    """
     diff, se2 = _paired(full().results, "SLTD", "expert")
-    assert diff > se2
+    assert diff > se2, (diff, se2)
