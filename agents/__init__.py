@@ -1,9 +1,9 @@
 """Offline deferral agents, batch data and evaluation for sequential learning-to-defer."""
 
 from agents.base import DeferralAgent
-from agents.baselines import AugmentedMDP, DisagreementDefer, MadrasDefer, MozannarDefer, OnlineDeferral
+from agents.baselines import AugmentedMDP, DisagreementDefer, ExpertClone, MadrasDefer, MozannarDefer, OnlineDeferral
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
-from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
+from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy, acting_table
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.identifiability import identifiability, identifiable_share
 from agents.sltd import SLTD
@@ -20,10 +20,12 @@ __all__ = [
     "Episode",
     "EpisodeDataset",
     "EvalResult",
+    "ExpertClone",
     "MadrasDefer",
     "MozannarDefer",
     "OnlineDeferral",
     "UncertaintyDecomposition",
+    "acting_table",
     "collect",
     "decompose_uncertainty",
     "evaluate",

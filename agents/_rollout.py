@@ -16,6 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents.deferral import acting_policy_of
 from sltd_envs.core.sampling import categorical, categorical_one
 
 
@@ -56,8 +57,10 @@ def check_shapes(
 
     Policy tables (``.table``, (T, S, A)) and deferral tables (``.decisions``, (T, S))
     must have the env's horizon T and, for Discrete observations, its state count S; a
-    policy table may not have more actions than the env. Without these checks a (28, 100)
-    rule would "evaluate" on the 15-step, 8-state synthetic env through clamped indices.
+    policy table may not have more actions than the env. A rule's own ``acting_policy``
+    (which acts where it does not defer) is checked as a policy table. Without these checks
+    a (28, 100) rule would "evaluate" on the 15-step, 8-state synthetic env through clamped
+    indices.
 
     Raises:
         ValueError: naming the table and the mismatch.
@@ -66,6 +69,11 @@ def check_shapes(
     n_actions = int(action_space.n) if hasattr(action_space, "n") else None
     named = [("target_policy", target, "table"), ("expert_policy", expert, "table")]
     named += [("deferral_policy", rule, "decisions") for rule in rules]
+    named += [
+        ("deferral_policy.acting_policy", rule.acting_policy, "table")
+        for rule in rules
+        if getattr(rule, "acting_policy", None) is not None
+    ]
     for name, obj, attr in named:
         table = getattr(obj, attr, None)
         if not isinstance(table, np.ndarray):
@@ -161,7 +169,8 @@ def rollout_blocks(
         envs: A native vector env.
         target, expert: Policies with ``action_probs`` (tabular ones are indexed at once).
         policies: The deferral rule of each of the P blocks; empty for one block in which
-            the target always acts (data collection).
+            the target always acts (data collection). Where a rule does not defer, its
+            ``acting_policy`` acts if it has one, else ``target``.
         n: Sub-envs per block.
         n_active: The first ``n_active`` sub-envs of each block are counted; the others
             step along under NEXT_STEP autoreset, masked out.
@@ -179,6 +188,10 @@ def rollout_blocks(
     stacked = None
     if tables and all(isinstance(d, np.ndarray) and d.shape == tables[0].shape for d in tables):
         stacked = np.stack(tables)  # (P, T, S): one fancy index for every block
+    # The policy acting where each block's rule does not defer (the target unless the rule
+    # has its own); None when every block uses the target, the one-lookup path of 0.1.0.
+    actors = [acting_policy_of(pol, target) for pol in policies]
+    own_actors = any(a is not target for a in actors)
     obs, reset_info = envs.reset(seed=reset_seed, options=options)
     t = np.asarray(reset_info.get("t", np.zeros(P * n, dtype=np.int64)), dtype=np.int64)
     active = (np.arange(P * n) % n) < n_active
@@ -198,7 +211,14 @@ def rollout_blocks(
                 asked = np.concatenate([batch_defer(pol, obs[c], t[c]) for pol, c in zip(policies, cut, strict=True)])
             defer = (handed_over | asked) & active
             handed_over |= defer & permanent
-            p = np.where(defer[:, None], batch_probs(expert, obs, t, n_actions), batch_probs(target, obs, t, n_actions))
+            if own_actors:
+                cut = [slice(j * n, (j + 1) * n) for j in range(P)]
+                acting = np.concatenate(
+                    [batch_probs(act, obs[c], t[c], n_actions) for act, c in zip(actors, cut, strict=True)]
+                )
+            else:
+                acting = batch_probs(target, obs, t, n_actions)
+            p = np.where(defer[:, None], batch_probs(expert, obs, t, n_actions), acting)
         # Each block draws what a lone rollout draws (common random numbers).
         a = start + categorical(p, np.tile(rng.random(n), P), "the action probabilities of a policy")
         first = np.where(defer & (first < 0), t, first)

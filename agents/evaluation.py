@@ -1,12 +1,15 @@
 """Evaluate a composed policy: Monte-Carlo in the env, or exactly on a tabular model.
 
 The composed policy acts with the target unless ``g(s, t)`` says defer, in which case
-the expert acts. A *permanent* deferral policy (``deferral_policy.permanent``, e.g. the
-Augmented-MDP baseline) hands over for good: after its first deferral the expert acts for
-the rest of the episode, and those steps count as deferred. Values are the env's own
-returns, never cost-penalized (as in the paper); the deferral frequency is the fraction
-of the steps taken that were deferred, E[deferred steps] / E[steps taken], in both (an
-episode that terminates early takes fewer steps; a tabular model's absorbing sink takes none).
+the expert acts. A rule with its own ``acting_policy`` (e.g. Mozannar's recommender,
+``act="recommender"``) acts with that policy instead of the target where it does not
+defer, in :func:`evaluate`, :func:`evaluate_many` and :func:`exact_value` alike. A
+*permanent* deferral policy (``deferral_policy.permanent``, e.g. the Augmented-MDP
+baseline) hands over for good: after its first deferral the expert acts for the rest of
+the episode, and those steps count as deferred. Values are the env's own returns, never
+cost-penalized (as in the paper); the deferral frequency is the fraction of the steps
+taken that were deferred, E[deferred steps] / E[steps taken], in both (an episode that
+terminates early takes fewer steps; a tabular model's absorbing sink takes none).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents._rollout import action_probs, check_shapes, env_horizon, is_permanent, rollout_batches, vector_spec
-from agents.deferral import DeferralPolicy
+from agents.deferral import DeferralPolicy, acting_policy_of, acting_table
 from sltd_envs.core.checks import check_count
 from sltd_envs.core.policies import policy_table
 from sltd_envs.core.sampling import categorical_one
@@ -112,7 +115,8 @@ def evaluate(
         target_policy, expert_policy: Objects with ``action_probs(obs, t)``.
         deferral_policy: Object with ``defer(obs, t) -> bool``; when it has a true
             ``permanent`` attribute, its first deferral hands the episode to the expert
-            for good.
+            for good; when it has a non-None ``acting_policy``, that policy acts where it
+            does not defer (instead of ``target_policy``).
         n_episodes: Episodes to roll out, >= 2 (for a standard error).
         seed: Seed of the env and of the action draws.
         vectorized: Force (``True``) or forbid (``False``) the vector-env path; ``None``
@@ -141,6 +145,7 @@ def evaluate(
     deferred_steps = total_steps = 0
     firsts = []
     permanent = is_permanent(deferral_policy)
+    acting = acting_policy_of(deferral_policy, target_policy)
     for ep in range(n_episodes):
         obs, info = env.reset(seed=int(env_seq.generate_state(1)[0]) if ep == 0 else None)
         t = int(info.get("t", 0))
@@ -149,7 +154,7 @@ def evaluate(
         while not done:
             # After a permanent hand-over the rule is not consulted again: the expert acts.
             defer = (permanent and first is not None) or bool(deferral_policy.defer(obs, t))
-            a = start + categorical_one(action_probs(expert_policy if defer else target_policy, obs, t), rng.random())
+            a = start + categorical_one(action_probs(expert_policy if defer else acting, obs, t), rng.random())
             if defer:
                 deferred_steps += 1
                 if first is None:
@@ -205,11 +210,14 @@ def evaluate_many(
     for pol in policies:
         if not callable(getattr(pol, "defer", None)):
             raise TypeError("every deferral policy must have a defer(obs, t) method")
-    # Identical tables give identical rollouts: evaluate each distinct one once.
+    # Identical tables give identical rollouts: evaluate each distinct one once. The acting
+    # policy is part of the key: equal decisions with different recommenders differ.
     keys, distinct, index = {}, [], []
     for pol in policies:
         dec = getattr(pol, "decisions", None)
-        key = (dec.tobytes(), dec.shape, is_permanent(pol)) if isinstance(dec, np.ndarray) else id(pol)
+        acting = getattr(pol, "acting_policy", None)
+        acting_key = None if acting is None else np.asarray(acting.table).tobytes()
+        key = (dec.tobytes(), dec.shape, is_permanent(pol), acting_key) if isinstance(dec, np.ndarray) else id(pol)
         if key not in keys:
             keys[key] = len(distinct)
             distinct.append(pol)
@@ -283,6 +291,9 @@ def exact_value(
             or (T, S - 1, A) to leave out the sink.
         deferral_policy: A :class:`DeferralPolicy` or a (T, S) array of decisions (or
             deferral probabilities, for a stochastic rule); (T, S - 1) leaves out the sink.
+            A policy's ``acting_policy`` (see :func:`agents.deferral.acting_table`)
+            replaces the target where the rule does not defer, on the per-step and the
+            permanent path and in the first-deferral figure.
         initial_state: A start state index, or an initial distribution of shape (S,)
             (or (S - 1,) with the sink left out).
         permanent: Whether the first deferral hands over for good; ``None`` (the
@@ -302,6 +313,8 @@ def exact_value(
     P, R = validate_model(P, R)
     T, S, _ = R.shape
     tar = policy_table(target_policy, "target_policy")
+    # Where the rule does not defer its own acting policy acts, if it has one.
+    tar = acting_table(deferral_policy, tar, strict=False)  # shapes are checked after the sink padding
     exp = policy_table(expert_policy, "expert_policy")
     g = deferral_policy.decisions if isinstance(deferral_policy, DeferralPolicy) else np.asarray(deferral_policy)
     g = g.astype(np.float64)

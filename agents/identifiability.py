@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from agents._rollout import is_permanent
+from agents.deferral import acting_table
 from agents.evaluation import initial_distribution
 from sltd_envs.core.checks import check_bool, check_int, check_real
 from sltd_envs.core.policies import check_fit_inputs, policy_table
@@ -39,7 +40,13 @@ def action_counts(dataset: Any, *, pool_steps: bool = False) -> np.ndarray:
 
 
 def identifiability(
-    dataset: Any, target_policy: Any, min_count: int = 1, mass: float = 0.95, pool_steps: bool = False
+    dataset: Any,
+    target_policy: Any,
+    min_count: int = 1,
+    mass: float = 0.95,
+    pool_steps: bool = False,
+    *,
+    deferral_policy: Any = None,
 ) -> np.ndarray:
     """Which cells (t, s) the batch data identify the target's behaviour in.
 
@@ -58,6 +65,10 @@ def identifiability(
         mass: The share of the target's probability that must be observed, in (0, 1].
         pool_steps: Count the logged actions of a state over all steps t (for models that
             share the target's value across steps, e.g. SLTD-stationary), not per (t, s).
+        deferral_policy: A rule whose own ``acting_policy`` (e.g. Mozannar's recommender)
+            acts where it does not defer: that policy's behaviour is then what must be
+            identified, and it replaces the target here. ``None``, or a rule without one,
+            keeps the target.
 
     Returns:
         A (T, S) boolean array.
@@ -79,6 +90,7 @@ def identifiability(
     # The target stands in for the expert too: the checks are the agents' own, so a user gets
     # the same message for the same mistake.
     target, _ = check_fit_inputs(dataset, target_policy, target_policy, who="identifiability")
+    target = acting_table(deferral_policy, target)  # the policy that acts where the rule does not defer
     min_count = check_int(min_count, "min_count", minimum=1)
     mass = check_real(mass, "mass", minimum=0, strict=True)
     if mass > 1:
@@ -104,11 +116,11 @@ def visit_occupancy(
 
     A per-step rule mixes the two policies cell by cell; a permanent one (``permanent``, or
     the rule's own flag when ``None``) is tracked in two modes, as :func:`agents.exact_value`
-    does: not handed over yet, and handed over for good.
+    does: not handed over yet, and handed over for good. A rule with its own
+    ``acting_policy`` acts with it, instead of the target, where it does not defer.
 
     Raises:
-        ValueError: for shapes that disagree, a bad model or initial state, or a rule
-            with its own acting policy (not supported here yet).
+        ValueError: for shapes that disagree or a bad model or initial state.
     """
     P = np.asarray(P, dtype=np.float64)
     if P.ndim != 4:
@@ -119,9 +131,7 @@ def visit_occupancy(
     exp = policy_table(expert_policy, "expert_policy")
     if tar.shape != (T, S, A) or exp.shape != (T, S, A):
         raise ValueError(f"policy tables must have shape {(T, S, A)}, got {tar.shape} and {exp.shape}")
-    if getattr(deferral_policy, "acting_policy", None) is not None:
-        # Refused rather than ignored: the visits would be those of another policy.
-        raise ValueError("a deferral policy with its own acting_policy is not supported by visit_occupancy")
+    tar = acting_table(deferral_policy, tar)  # the policy that acts where the rule does not defer
     g = np.asarray(getattr(deferral_policy, "decisions", deferral_policy), dtype=np.float64)
     if g.shape != (T, S) or np.any(g < 0) or np.any(g > 1):
         raise ValueError(f"deferral decisions must have shape {(T, S)} and lie in [0, 1], got shape {g.shape}")

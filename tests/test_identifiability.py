@@ -244,9 +244,28 @@ def test_identifiable_share_refuses_bad_arguments(synthetic_batch):
     with pytest.raises(ValueError, match="initial_state 8 is outside"):
         identifiable_share(P, tar, exp, never, mask, 8)
 
-    class Acting:  # a rule with its own acting policy: the visits would be another policy's
+    class Acting:  # a rule whose acting policy covers another env's states
         decisions = np.zeros((15, 8), dtype=bool)
-        acting_policy = tar
+        acting_policy = TabularPolicy(np.full((15, 7, 2), 0.5))
 
-    with pytest.raises(ValueError, match="acting_policy is not supported"):
+    with pytest.raises(ValueError, match="acting_policy has shape"):
         identifiable_share(P, tar, exp, Acting(), mask)
+
+
+def test_the_acting_policy_replaces_the_target_where_the_rule_does_not_defer(synthetic_batch):
+    env, tar, exp, data = synthetic_batch
+    P, _ = env.unwrapped.transition_model()
+    rng = np.random.default_rng(4)
+    T, S, A = tar.table.shape
+    other = TabularPolicy(rng.dirichlet(np.ones(A), size=(T, S)), name="recommender")
+    g = rng.random((T, S)) > 0.7
+    rule = DeferralPolicy(g.astype(float), g, acting_policy=other)
+    # Oracle: the same rule without an acting policy, composed with `other` as the target.
+    want = visit_occupancy(P, other, exp, DeferralPolicy(g.astype(float), g))
+    np.testing.assert_array_equal(visit_occupancy(P, tar, exp, rule), want)
+    assert not np.allclose(want, visit_occupancy(P, tar, exp, DeferralPolicy(g.astype(float), g)))
+    mask = identifiability(data, other)
+    np.testing.assert_array_equal(identifiability(data, tar, deferral_policy=rule), mask)
+    plain = DeferralPolicy(g * 1.0)
+    np.testing.assert_array_equal(identifiability(data, tar, deferral_policy=plain), identifiability(data, tar))
+    assert identifiable_share(P, tar, exp, rule, mask) == identifiable_share(P, other, exp, g * 1.0, mask)

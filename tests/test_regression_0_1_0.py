@@ -55,8 +55,9 @@ def snapshot() -> dict[str, np.ndarray]:
             out[f"syn.sltd.{variant}.{c}.{x}.d"] = g.decisions
     for name, agent in (
         ("aug", AugmentedMDP(cost=0.1)),
-        ("moz", MozannarDefer(cost=0.1)),
-        ("mad", MadrasDefer(cost=0.1)),
+        # 0.1.0's defaults, named: the defaults became the expert-action label and the recommender.
+        ("moz", MozannarDefer(cost=0.1, label="immediate_reward", act="target", unidentified="pooled")),
+        ("mad", MadrasDefer(cost=0.1, label="immediate_reward", unidentified="pooled")),
     ):
         g = agent.fit(data, u.target_policy, u.expert_policy)
         out[f"syn.{name}.p"] = g.probabilities

@@ -14,7 +14,7 @@ import numpy as np
 
 from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
-from sltd_envs.core.policies import check_fit_inputs
+from sltd_envs.core.policies import TabularPolicy, check_fit_inputs
 
 #: Two expert probabilities within this of the maximum both count as greedy (a tie), so
 #: that float noise in a learned table does not pick one of two equal actions.
@@ -48,6 +48,14 @@ class DisagreementDefer(DeferralAgent):
     decisions (0 or 1) and no acting policy of their own: the target acts where they do not
     defer.
 
+    Args:
+        acting_policy: A :class:`~sltd_envs.TabularPolicy` that acts instead of the target
+            where the rule does not defer (e.g. a behaviour clone, or another rule's
+            recommender). When given, the rule compares *its* greedy action with the
+            expert's (the policy that would act is the one whose disagreement matters) and
+            the returned rules carry it as their ``acting_policy``. ``None`` (the default)
+            compares the target's, as before.
+
     Example:
         >>> import gymnasium as gym, sltd_envs
         >>> from agents import DisagreementDefer, collect
@@ -60,11 +68,22 @@ class DisagreementDefer(DeferralAgent):
 
     grid_params = ()
 
+    def __init__(self, *, acting_policy: TabularPolicy | None = None) -> None:
+        if acting_policy is not None and not isinstance(acting_policy, TabularPolicy):
+            raise TypeError(f"acting_policy must be a TabularPolicy or None, got {type(acting_policy).__name__}")
+        self.acting_policy = acting_policy
+
     def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
         """The one rule, after the agents' shared input checks."""
         target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
-        decisions = disagreement_decisions(target, expert)
-        return {point: self._policy(point, decisions.astype(np.float64), decisions) for point in self._grid(grid)}
+        acting = self.acting_policy
+        if acting is not None and acting.table.shape != target.shape:
+            raise ValueError(f"acting_policy has shape {acting.table.shape} but the target's table has {target.shape}")
+        decisions = disagreement_decisions(target if acting is None else acting.table, expert)
+        return {
+            point: self._policy(point, decisions.astype(np.float64), decisions, acting_policy=acting)
+            for point in self._grid(grid)
+        }
 
     def _params(self) -> dict[str, Any]:
-        return {}
+        return {} if self.acting_policy is None else {"acting_policy": self.acting_policy.name}

@@ -2,22 +2,62 @@
 
 "Predict Responsibly" learns to defer with a rejector ``r(x) in [0, 1]`` separate from
 the classifier, minimizing ``(1 - r)·ℓ(y, ŷ) + r·ℓ(y, ŷ_D)`` (plus a price for
-deferring). As in the paper, the predictor is the fixed target policy and the decision
-maker is the expert, so only the rejector is learned.
+deferring). As in the paper ("We modify it to use π_tar"), the predictor is the fixed
+target policy and the decision maker is the expert, so only the rejector is learned.
 
-**Sequential, myopic adaptation (our definition).** The rejector is
-``r(s, t) = sigmoid(theta · phi(s, t))`` over features of (state, step). Every logged step
-``i = (t, s, a_i, r_i)`` of the batch data (logged by the expert) contributes
+**Sequential adaptation (our definition).** The rejector is ``r(s, t) = sigmoid(theta ·
+phi(s, t))`` over features of (state, step). Every logged step ``i = (t, s, y_i)`` of the
+batch data (logged by the expert) contributes
 
     (1 - r(s, t)) · ℓ_tar,i + r(s, t) · (ℓ_exp,i + c),
 
-with immediate-reward losses ``ℓ_exp,i = -r_i`` (the expert's logged outcome) and
-``ℓ_tar,i = -sum_a pi_tar(a | s, t) r^(t, s, a)`` (the target's expected immediate
-reward; its outcome is counterfactual, so the empirical mean reward ``r^`` of
-:func:`agents.baselines._common.myopic_rewards` stands in). The sum is minimized with a
-small L2 penalty by L-BFGS; the rejector defers where ``r(s, t) > 1/2``. With one-hot
-features each cell's optimum has ``r > 1/2`` exactly when the expert's mean immediate
-loss plus ``c`` is below the target's there.
+and the sum is minimized with a small L2 penalty by L-BFGS; the rejector defers where
+``r(s, t) > 1/2``. The losses depend on ``label``:
+
+* ``"expert_action"`` (the default; the paper's "classifiers are trained on the samples
+  of an expert's decisions"): the label is the logged action ``y_i``, and both losses
+  are log-losses, ``ℓ_tar,i = -log max(pi_tar(y_i | s, t), δ)`` and ``ℓ_exp,i = -log
+  max(pi_0(y_i | s, t), δ)`` with δ = :data:`~agents.baselines._common.LOG_LOSS_DELTA`
+  = 10^-3. (With 0-1 losses a rejector could never defer at c >= 1, five of the paper's
+  eleven costs, and would merely equal :class:`~agents.DisagreementDefer` below.)
+* a reward label (``"next_reward"``, ``"return_to_go"``, ``"immediate_reward"``; see
+  :func:`~agents.baselines._common.step_labels`): ``ℓ_exp,i = -y_i``, the expert's logged
+  outcome, and ``ℓ_tar,i = -ŷ_tar(t, s)``, the target's expected label in the cell. Its
+  outcome is counterfactual, so it is estimated from the logged steps of the target's own
+  actions: ``ŷ_tar = sum_a pi_tar(a) ŷ(t, s, a) / sum_a pi_tar(a)`` over the actions
+  logged in the cell (ŷ the mean logged label), i.e. the target restricted to what the
+  data show. A cell where the target's greedy action was never logged carries no
+  training weight, and its decision follows ``unidentified``; ``unidentified="pooled"``
+  is 0.1.0's literal choice instead (:func:`~agents.baselines._common.myopic_rewards`:
+  the cell's mean over the expert's actions stands in for every unlogged action, and
+  every visited cell is trained on).
+
+**Per-cell optimum.** With one-hot features the objective separates by cell: cell (t, s)
+contributes ``G · sigmoid(z) + l2 · z^2`` (up to a constant and 1/N), with the cell's
+*gain* ``G = sum_i (ℓ_exp,i + c - ℓ_tar,i)`` over its logged steps. Its minimizer
+``z*`` solves ``G·sigmoid'(z) = -2 l2 z``, so ``sign(z*) = -sign(G)``: the rejector
+defers exactly where ``G < 0``, i.e. where the deferral *signal*
+
+    D(t, s) = mean_i (ℓ_tar,i - ℓ_exp,i)
+
+exceeds the cost c. For ``"expert_action"``, ``D = mean_i [log max(pi_0(y_i), δ) - log
+max(pi_tar(y_i), δ)]``: the expert's log-likelihood advantage on its own logged actions
+(about the KL divergence from pi_0 to the clipped target where the data are many). For a
+reward label it is the expert's mean logged label minus the target's estimated one.
+:meth:`MadrasDefer.fit` stores ``D`` (``arrays["signal"]``, 0 where unidentified) and the
+identified cells (``arrays["identified"]``). On envs where both policies are fixed
+regimens (HIV Case II: one drug combination each at every visit, ε-soft), the expected
+``D`` is the same in every cell, so the rejector defers everywhere or nowhere up to
+sampling noise; on Synthetic-v0 and Diabetes, where the policies agree in some cells and
+disagree in others, it varies (tested).
+
+**Unidentified cells** (never visited for ``"expert_action"``; the target's greedy action
+never logged for a reward label): ``unidentified="prior"`` (default) keeps the fitted
+model's value, which with one-hot features is the L2 prior's ``z = 0``, ``r = 1/2``, and
+does not defer (a tie goes to the target); with ``"additive"`` features it is the
+model's extrapolation from the state and step effects learned in other cells.
+``"defer"`` and ``"target"`` force the decision (``probabilities`` 1 or 0 there). The
+expert's cell mean is never copied in silently (only ``"pooled"`` does, by name).
 """
 
 from __future__ import annotations
@@ -27,7 +67,21 @@ from typing import Any
 import numpy as np
 
 from agents.base import DeferralAgent
-from agents.baselines._common import feature_matrix, lbfgs, logged_steps, myopic_rewards, sigmoid
+from agents.baselines._common import (
+    LABELS,
+    LOG_LOSS_DELTA,
+    UNIDENTIFIED,
+    cell_label_means,
+    check_choice,
+    feature_matrix,
+    label_identified,
+    lbfgs,
+    logged_steps,
+    myopic_rewards,
+    pooled_means,
+    sigmoid,
+    step_labels,
+)
 from agents.data import EpisodeDataset
 from sltd_envs.core.checks import check_cost, check_real
 from sltd_envs.core.policies import check_fit_inputs
@@ -64,15 +118,59 @@ def fit_rejector(
     return features @ theta
 
 
-class MadrasDefer(DeferralAgent):
-    """Learning to defer with a separate rejector (Madras et al. 2018), myopic and per step.
+def step_losses(
+    dataset: EpisodeDataset, target: np.ndarray, expert: np.ndarray, label: str, unidentified: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step losses ``(ℓ_tar, ℓ_exp)`` (N,) of the logged steps and the (T, S) identified cells.
 
-    See :mod:`agents.baselines.madras` for the exact losses. The predictor is the fixed
-    target policy; the rejector ``r(s, t)`` is logistic in features of (state, step) and
-    trained on the batch data (numpy/scipy, no torch).
+    See the module docstring for the losses of each label. Steps in unidentified cells
+    get both losses 0 (no training weight) unless ``unidentified == "pooled"``, which
+    reproduces 0.1.0's immediate-reward losses for every visited cell.
+    """
+    d = logged_steps(dataset)
+    T, S, A = target.shape
+    counts = np.zeros((T, S, A))
+    np.add.at(counts, (d["t"], d["s"], d["a"]), 1.0)
+    if label == "expert_action":
+        floor = LOG_LOSS_DELTA
+        loss_tar = -np.log(np.maximum(target[d["t"], d["s"], d["a"]], floor))
+        loss_exp = -np.log(np.maximum(expert[d["t"], d["s"], d["a"]], floor))
+        return loss_tar, loss_exp, label_identified(label, counts, target)
+    y = step_labels(dataset, label)
+    if unidentified == "pooled":
+        # 0.1.0's literal losses: the expert's cell mean stands in for unlogged actions.
+        r_hat = myopic_rewards(dataset) if label == "immediate_reward" else pooled_means(dataset, y)
+        loss_tar = -np.einsum("tsa,tsa->ts", target, r_hat)[d["t"], d["s"]]
+        return loss_tar, -y, counts.sum(axis=-1) > 0
+    identified = label_identified(label, counts, target)
+    mean, n = cell_label_means(dataset, y)
+    on_logged = np.where(n > 0, target, 0.0)
+    mass = on_logged.sum(axis=-1)
+    y_tar = np.divide((on_logged * mean).sum(axis=-1), mass, out=np.zeros((T, S)), where=mass > 0)
+    keep = identified[d["t"], d["s"]]
+    loss_tar = np.where(keep, -y_tar[d["t"], d["s"]], 0.0)
+    loss_exp = np.where(keep, -y, 0.0)
+    return loss_tar, loss_exp, identified
+
+
+class MadrasDefer(DeferralAgent):
+    """Learning to defer with a separate rejector (Madras et al. 2018), per step.
+
+    See :mod:`agents.baselines.madras` for the exact losses, each label's per-cell optimum
+    and the unidentified cells. The predictor is the fixed target policy; the rejector
+    ``r(s, t)`` is logistic in features of (state, step) and trained on the batch data
+    (numpy/scipy, no torch).
 
     Args:
-        cost: Deferral cost c >= 0 added to the expert's immediate loss.
+        cost: Deferral cost c >= 0 added to the expert's loss.
+        label: What the losses compare (:data:`~agents.baselines._common.LABELS`):
+            ``"expert_action"`` (default: log-losses of both policies on the logged
+            action), ``"next_reward"``, ``"return_to_go"`` (not myopic) or
+            ``"immediate_reward"`` (0.1.0's label; with ``unidentified="pooled"`` it is
+            0.1.0's Madras bit for bit).
+        unidentified: The decision in cells the label leaves unidentified:
+            ``"prior"`` (default), ``"defer"``, ``"target"`` or ``"pooled"`` (reward
+            labels only: 0.1.0's fallback); see the module docstring.
         features: ``"onehot"`` (one indicator per (state, step), the default) or
             ``"additive"`` (state and step indicators plus a bias).
         l2: L2 penalty, on the scale of the summed per-sample loss; it keeps the logits
@@ -80,7 +178,13 @@ class MadrasDefer(DeferralAgent):
             which does not defer.
 
     The fit has no random draws: it is a deterministic function of the data. The policies'
-    ``probabilities`` are ``r(s, t)``; :meth:`fit_grid` computes the immediate losses once.
+    ``probabilities`` are ``r(s, t)`` (1 or 0 where ``unidentified`` forces the decision);
+    the target acts where they do not defer (no ``acting_policy``). :meth:`fit_grid`
+    computes the losses once.
+
+    Raises:
+        ValueError: for an unknown label or ``unidentified`` value, or ``"pooled"`` with
+            the ``"expert_action"`` label (its cells have no unlogged outcome to fill).
 
     Example:
         >>> import gymnasium as gym, sltd_envs
@@ -94,30 +198,56 @@ class MadrasDefer(DeferralAgent):
 
     name = "Madras"
 
-    def __init__(self, cost: float = 0.0, *, features: str = "onehot", l2: float = 1e-3) -> None:
+    def __init__(
+        self,
+        cost: float = 0.0,
+        *,
+        label: str = "expert_action",
+        unidentified: str = "prior",
+        features: str = "onehot",
+        l2: float = 1e-3,
+    ) -> None:
         self.cost = check_cost(cost)
+        self.label = check_choice(label, "label", LABELS)
+        self.unidentified = check_choice(unidentified, "unidentified", UNIDENTIFIED)
+        if label == "expert_action" and unidentified == "pooled":
+            raise ValueError("unidentified='pooled' fills unlogged rewards; the 'expert_action' label has none")
         feature_matrix(1, 1, features)  # validates the name
         self.features = features
         self.l2 = check_real(l2, "l2", minimum=0, strict=True)  # keeps cells without data at logit 0
 
     def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
-        """Train the rejector for every cost of a grid (the immediate losses once)."""
-        target, _ = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
+        """Train the rejector for every cost of a grid (the losses once)."""
+        target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         points = self._grid(grid)
         T, S = dataset.horizon, dataset.n_states
-        r_hat = myopic_rewards(dataset)
+        loss_tar, loss_exp, identified = step_losses(dataset, target, expert, self.label, self.unidentified)
         d = logged_steps(dataset)
-        loss_tar = -np.einsum("tsa,tsa->ts", target, r_hat)[d["t"], d["s"]]
-        loss_exp = -d["r"]
         cell = d["t"] * S + d["s"]
-        counts = np.bincount(cell, minlength=T * S).astype(np.float64)
+        weighted = identified.ravel()[cell] | (self.unidentified == "pooled")
+        counts = np.bincount(cell, weights=weighted.astype(np.float64), minlength=T * S)
         gain0 = np.bincount(cell, weights=loss_exp - loss_tar, minlength=T * S)
+        signal = np.divide(-gain0, counts, out=np.zeros(T * S), where=counts > 0).reshape(T, S)
         phi = feature_matrix(T, S, self.features)
+        forced = None if self.unidentified in ("prior", "pooled") else ~identified
         out = {}
         for (c,) in points:
             z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
-            out[(c,)] = self._policy((c,), sigmoid(z), z > LOGIT_TOL, arrays={"logit": z})
+            prob, dec = sigmoid(z), z > LOGIT_TOL
+            if forced is not None:
+                value = self.unidentified == "defer"
+                prob, dec = np.where(forced, float(value), prob), np.where(forced, value, dec)
+            arrays = {"logit": z}
+            if self.label != "immediate_reward" or self.unidentified != "pooled":
+                arrays.update(signal=signal, identified=identified.astype(np.float64))
+            out[(c,)] = self._policy((c,), prob, dec, arrays=arrays)
         return out
 
     def _params(self) -> dict[str, Any]:
-        return {"cost": self.cost, "features": self.features, "l2": self.l2}
+        return {
+            "cost": self.cost,
+            "label": self.label,
+            "unidentified": self.unidentified,
+            "features": self.features,
+            "l2": self.l2,
+        }

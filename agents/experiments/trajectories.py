@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents._rollout import action_probs, is_permanent, rollout_blocks, vector_spec
+from agents.deferral import acting_policy_of
 from sltd_envs.core.sampling import categorical_one
 
 
@@ -23,7 +24,8 @@ def rollouts(
 
     Envs with a native ``vector_entry_point`` roll all episodes out at once; others step
     one env at a time. A permanent deferral policy (``permanent=True``) keeps the expert in
-    charge after its first deferral.
+    charge after its first deferral; a rule with its own ``acting_policy`` acts with it
+    where it does not defer (instead of the target), on both paths.
 
     Returns:
         ``rewards`` (N, T) and ``deferred`` (N, T) with zeros after an episode ends,
@@ -50,6 +52,7 @@ def rollouts(
         out = {name: np.pad(rec[name], pad) for name in ("rewards", "deferred", "alive")}
         return {**out, "observations": np.pad(rec["observations"].astype(np.int64), pad, mode="edge")}
     permanent = is_permanent(deferral_policy)
+    acting = acting_policy_of(deferral_policy, target_policy)
     rewards = np.zeros((n, horizon))
     deferred = np.zeros((n, horizon), dtype=bool)
     alive = np.zeros((n, horizon), dtype=bool)
@@ -62,7 +65,7 @@ def rollouts(
         while not done and t < horizon:
             defer = handed_over or bool(deferral_policy.defer(obs, t))
             handed_over = defer and permanent
-            p = action_probs(expert_policy if defer else target_policy, obs, t)
+            p = action_probs(expert_policy if defer else acting, obs, t)
             obs, r, terminated, truncated, info = env.step(start + categorical_one(p, rng.random()))
             rewards[ep, t], deferred[ep, t], alive[ep, t] = float(r), defer, True
             observations[ep, t + 1 :] = int(obs)
