@@ -291,24 +291,29 @@ def _with_action_rewards(data: EpisodeDataset, bonus: dict[tuple[int, int, int],
     return dataclasses.replace(data, rewards=r)
 
 
+#: 0.1.0's literal immediate-reward variants (the defaults now learn from the expert's actions).
+MOZ_0_1_0 = {"label": "immediate_reward", "act": "target", "unidentified": "pooled"}
+MAD_0_1_0 = {"label": "immediate_reward", "unidentified": "pooled"}
+
+
 def test_mozannar_defers_where_the_expert_is_myopically_right(synth):
     _, tar, exp, data = synth
     # Action 1 pays +3 in state 5 at every step: the expert (mostly a0 there) is wrong,
     # while in state 0 action 0 pays +3: the expert (mostly a0) is right.
     bonus = {(t, 5, 1): 3.0 for t in range(15)} | {(t, 0, 0): 3.0 for t in range(15)}
     toy = _with_action_rewards(data, bonus)
-    g = MozannarDefer(cost=0.0, alpha=0.0).fit(toy, tar, exp)
+    g = MozannarDefer(cost=0.0, alpha=0.0, **MOZ_0_1_0).fit(toy, tar, exp)
     assert g.decisions[0, 0]  # expert right: alpha = 0 leaves only the deferral term
     assert not g.decisions[:, 5].any()  # expert wrong: the recommender wins
     # A cost above the action effect removes the deferral.
-    assert not MozannarDefer(cost=5.0, alpha=0.0).fit(toy, tar, exp).decisions.any()
+    assert not MozannarDefer(cost=5.0, alpha=0.0, **MOZ_0_1_0).fit(toy, tar, exp).decisions.any()
     # alpha = 1 is the consistent case. On one-hot features the softmax's argmax per cell is
     # that of the cell's summed L_CE^1 weights, computed here from the loss itself: with
     # myopic costs c(a) = -r_hat(t, s, a) and c = 0, the weight of ⊥ is max c - c(m) per
     # logged step (m the expert's action), that of action a is max c - c(a). At c = 0 ⊥
     # cannot win strictly where every logged action is the cell's best one, and loses
     # wherever the expert sometimes took a worse one.
-    g1 = MozannarDefer(cost=0.0, alpha=1.0).fit(toy, tar, exp)
+    g1 = MozannarDefer(cost=0.0, alpha=1.0, **MOZ_0_1_0).fit(toy, tar, exp)
     r_hat = myopic_rewards(toy)
     tr = toy.transitions()
     c_i = -r_hat[tr["t"], tr["obs"]]  # (N, A)
@@ -370,14 +375,14 @@ def test_madras_defers_where_the_expert_is_myopically_better(synth):
     # In state 5 the target takes a0 (its table says so); a0 there now costs 2 in reward.
     toy = _with_action_rewards(data, {(t, 5, 0): -2.0 for t in range(15)})
     r_hat = myopic_rewards(toy)
-    g = MadrasDefer(cost=0.01).fit(toy, tar, exp)
+    g = MadrasDefer(cost=0.01, **MAD_0_1_0).fit(toy, tar, exp)
     visited = np.bincount(toy.transitions()["t"] * 8 + toy.transitions()["obs"], minlength=120).reshape(15, 8) > 0
     loss_tar = -np.einsum("tsa,tsa->ts", tar.table, r_hat)
     loss_exp = -np.einsum("tsa,tsa->ts", np.where(visited[..., None], behavior_policy(toy), 0), r_hat)
     expected = visited & (loss_exp + 0.01 < loss_tar - 1e-9)
     np.testing.assert_array_equal(g.decisions, expected)
     assert g.decisions[:, 5].any()
-    assert not MadrasDefer(cost=10.0).fit(toy, tar, exp).decisions.any()
+    assert not MadrasDefer(cost=10.0, **MAD_0_1_0).fit(toy, tar, exp).decisions.any()
 
 
 def test_myopic_rewards_ignore_prior_pulls(synth):
