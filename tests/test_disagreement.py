@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agents import DeferralAgent, DeferralPolicy, DisagreementDefer, exact_value
-from agents.experiments.registry import DEFAULT_METHODS, METHODS, fit_method_grid, make_agent
+from agents.experiments.registry import DEFAULT_METHODS, METHODS, OPT_IN_METHODS, fit_method_grid, make_agent
 from sltd_envs.core.policies import TabularPolicy
 from sltd_envs.synthetic.model import exact_values
 
@@ -106,7 +106,8 @@ def test_save_load_round_trip(synthetic_batch, tmp_path):
 def test_registered_but_not_in_the_default_methods(synthetic_batch):
     _, tar, exp, data = synthetic_batch
     assert "DisagreementDefer" in METHODS and "DisagreementDefer" not in DEFAULT_METHODS
-    assert list(DEFAULT_METHODS) == [m for m in METHODS if m != "DisagreementDefer"]
+    assert "DisagreementDefer" in OPT_IN_METHODS
+    assert list(DEFAULT_METHODS) == [m for m in METHODS if m not in OPT_IN_METHODS]
     [(params, policy)] = fit_method_grid(make_agent("DisagreementDefer"), data, tar, exp)
     assert params == {} and policy == DisagreementDefer().fit(data, tar, exp)
 

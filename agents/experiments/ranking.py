@@ -115,10 +115,12 @@ def evaluator(
     env: gym.Env, target_policy: Any, expert_policy: Any, n_episodes: int, seed: int
 ) -> Callable[[DeferralPolicy], EvalResult]:
     """``evaluate`` with fixed episodes and seed, run once per distinct deferral rule."""
-    cache: dict[tuple[bytes, bool], EvalResult] = {}
+    cache: dict[tuple[bytes, bool, bytes | None], EvalResult] = {}
 
     def run(policy: DeferralPolicy) -> EvalResult:
-        key = (policy.decisions.tobytes(), bool(policy.permanent))
+        # The acting policy is part of the rule: equal decisions with another actor differ.
+        acting = getattr(policy, "acting_policy", None)
+        key = (policy.decisions.tobytes(), bool(policy.permanent), None if acting is None else acting.table.tobytes())
         if key not in cache:
             cache[key] = evaluate(env, target_policy, expert_policy, policy, n_episodes=n_episodes, seed=seed)
         return cache[key]

@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 
 import sltd_envs
-from agents.baselines import ALPHAS, AugmentedMDP, DisagreementDefer, MadrasDefer, MozannarDefer
+from agents.baselines import ALPHAS, AugmentedMDP, DisagreementDefer, ExpertClone, MadrasDefer, MozannarDefer
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
 from agents.sltd import SLTD, VARIANTS, ContinuousSLTD
@@ -205,6 +205,16 @@ METHODS: dict[str, Callable[..., Any]] = {
     "Mozannar": _plain(MozannarDefer),
     "Madras": _plain(MadrasDefer),
     "DisagreementDefer": _plain(DisagreementDefer),
+    # The supervised baselines as the paper ran them ("Mozannar" and "Madras" above are these
+    # defaults too), the greedy expert clone beside them, and 0.1.0's literal variants.
+    "Mozannar (expert behaviour cloning + deferral)": _plain(
+        lambda: MozannarDefer(label="expert_action", act="recommender")
+    ),
+    "expert clone (greedy)": _plain(ExpertClone),
+    "Mozannar (immediate reward)": _plain(
+        lambda: MozannarDefer(label="immediate_reward", act="target", unidentified="pooled")
+    ),
+    "Madras (immediate reward)": _plain(lambda: MadrasDefer(label="immediate_reward", unidentified="pooled")),
     "target": _plain(lambda: FixedRule("target", always=False)),
     "expert": _plain(lambda: FixedRule("expert", always=True)),
 }
@@ -212,6 +222,8 @@ METHODS: dict[str, Callable[..., Any]] = {
 #: Registered methods that a run without ``--methods`` leaves out: the published tables
 #: were measured without them (``DisagreementDefer`` is run by naming it).
 OPT_IN_METHODS = ("DisagreementDefer",)
+# The faithful Mozannar under its descriptive name is the same fit as "Mozannar": run it by naming it.
+OPT_IN_METHODS += ("Mozannar (expert behaviour cloning + deferral)",)
 #: The methods of a sweep or reproduction that names none, in table order.
 DEFAULT_METHODS = tuple(m for m in METHODS if m not in OPT_IN_METHODS)
 
