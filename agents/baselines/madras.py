@@ -111,11 +111,55 @@ def rejector_objective(
 
 
 def fit_rejector(
-    features: np.ndarray, cell_gain: np.ndarray, cell_base: float, l2: float, n_samples: int
+    features: np.ndarray,
+    cell_gain: np.ndarray,
+    cell_base: float,
+    l2: float,
+    n_samples: int,
+    *,
+    method: str = "auto",
 ) -> np.ndarray:
-    """Minimize :func:`rejector_objective` with L-BFGS from theta = 0; returns the (C,) logits."""
+    """Minimize :func:`rejector_objective`; returns the (C,) logits.
+
+    Args:
+        features, cell_gain, cell_base, l2, n_samples: As for :func:`rejector_objective`.
+        method: ``"lbfgs"`` (L-BFGS from theta = 0 on the joint problem, 0.1.0's solver),
+            ``"per_cell"`` (one-hot features only: :func:`fit_rejector_per_cell`, exact to
+            machine precision and about a hundred times faster on Diabetes' 1248 cells) or
+            ``"auto"`` (per cell when the features are one-hot, else L-BFGS).
+    """
+    if method not in ("auto", "lbfgs", "per_cell"):
+        raise ValueError(f"method must be 'auto', 'lbfgs' or 'per_cell', got {method!r}")
+    onehot = features.shape[0] == features.shape[1] and np.array_equal(features, np.eye(features.shape[0]))
+    if method == "per_cell" and not onehot:
+        raise ValueError("method='per_cell' needs one-hot features")
+    if method == "per_cell" or (method == "auto" and onehot):
+        return fit_rejector_per_cell(cell_gain, l2)
     theta = lbfgs(rejector_objective, features.shape[1], features, cell_gain, cell_base, l2, max(n_samples, 1))
     return features @ theta
+
+
+def fit_rejector_per_cell(cell_gain: np.ndarray, l2: float, *, n_iter: int = 200) -> np.ndarray:
+    """Per-cell minimizers of ``G · sigmoid(z) + l2 · z^2`` (the one-hot rejector), by bisection.
+
+    With one-hot features :func:`rejector_objective` is, up to 1/N and a constant, a sum of
+    these scalar problems, one per cell. The minimizer lies on the side ``z · G <= 0``
+    (``z = 0`` for ``G = 0``), where the objective is strictly convex (its second
+    derivative ``G sigmoid'(z)(1 - 2 sigmoid(z)) + 2 l2`` is positive there), so it is the
+    unique root of the derivative ``G sigmoid'(z) + 2 l2 z`` in the bracket between 0 and
+    ``-G / (8 l2)`` (beyond which ``2 l2 |z|`` exceeds ``|G| / 4 >= |G sigmoid'|``).
+    Bisection halves that bracket ``n_iter`` times, all cells at once.
+    """
+    G = np.asarray(cell_gain, dtype=np.float64)
+    lo = np.where(G > 0, -G / (8 * l2) - 1.0, 0.0)
+    hi = np.where(G > 0, 0.0, -G / (8 * l2) + 1.0)
+    for _ in range(n_iter):
+        mid = 0.5 * (lo + hi)
+        r = sigmoid(mid)
+        up = G * r * (1 - r) + 2 * l2 * mid > 0  # the derivative is increasing in the bracket
+        hi, lo = np.where(up, mid, hi), np.where(up, lo, mid)
+    z = 0.5 * (lo + hi)
+    return np.where(G == 0, 0.0, z)
 
 
 def step_losses(
@@ -230,15 +274,20 @@ class MadrasDefer(DeferralAgent):
         signal = np.divide(-gain0, counts, out=np.zeros(T * S), where=counts > 0).reshape(T, S)
         phi = feature_matrix(T, S, self.features)
         forced = None if self.unidentified in ("prior", "pooled") else ~identified
+        # 0.1.0's literal variant keeps 0.1.0's solver, so that it reproduces 0.1.0 bit for bit.
+        legacy = self.label == "immediate_reward" and self.unidentified == "pooled"
+        solver = "lbfgs" if legacy else "auto"
         out = {}
         for (c,) in points:
-            z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell)).reshape(T, S)
+            z = fit_rejector(phi, gain0 + c * counts, float(loss_tar.sum()), self.l2, len(cell), method=solver).reshape(
+                T, S
+            )
             prob, dec = sigmoid(z), z > LOGIT_TOL
             if forced is not None:
                 value = self.unidentified == "defer"
                 prob, dec = np.where(forced, float(value), prob), np.where(forced, value, dec)
             arrays = {"logit": z}
-            if self.label != "immediate_reward" or self.unidentified != "pooled":
+            if not legacy:
                 arrays.update(signal=signal, identified=identified.astype(np.float64))
             out[(c,)] = self._policy((c,), prob, dec, arrays=arrays)
         return out
