@@ -1,4 +1,14 @@
-"""The paper's synthetic claims for the baselines: SLTD beats every one, and the myopic ones are not pre-emptive."""
+"""The paper's synthetic claims for the baselines, and where the faithful Mozannar reverses one.
+
+SLTD beats the Augmented-MDP, Madras (as the paper ran it, on the expert's actions) and
+0.1.0's literal immediate-reward variants. The faithful Mozannar (expert behaviour cloning
++ deferral) does *not* lose to SLTD on Synthetic-v0: its recommender is the greedy clone
+of the expert, and on this env the expert's harm is its randomness (an ε-soft a0 whose
+stray a1 leads into the trap), which a greedy clone removes. That is measured and pinned
+below rather than hidden. The old check that the myopic baselines never defer in the
+risky states before t = 5 passed trivially (0.1.0's immediate-reward labels have no
+signal on r(s) rewards) and is gone; item 4's Synthetic-v1 tests replace it.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +19,9 @@ from agents import exact_value
 from agents.experiments.synthetic import PAPER_SYNTHETIC, reproduce_synthetic
 from sltd_envs.synthetic import model
 
-RISKY = list(model.RISKY_STATES)
 BASELINES = ("Augmented-MDP", "Mozannar", "Madras")
-MYOPIC = ("Mozannar", "Madras")
+#: The baselines SLTD beats on Synthetic-v0 (the faithful Mozannar is the exception, see above).
+BEATEN = ("Augmented-MDP", "Madras", "Mozannar (immediate reward)", "Madras (immediate reward)")
 
 
 @pytest.fixture(scope="module")
@@ -23,15 +33,15 @@ def rep(synthetic_repro):
 def _check_sltd_beats_baselines(rep):
     # Ranked by exact values, as the sweep selects them (no Monte-Carlo noise).
     r = rep.results
-    for name in BASELINES:
+    for name in BEATEN:
         assert r["SLTD"].exact.value_mean > r[name].exact.value_mean, name
 
 
-def test_sltd_best_beats_every_baseline_best(rep):
+def test_sltd_best_beats_every_baseline_best_but_the_expert_clone(rep):
     _check_sltd_beats_baselines(rep)
     # The runner-up baseline is also beaten in the Monte-Carlo evaluation, beyond the noise.
     r = rep.results
-    runner_up = max(BASELINES, key=lambda n: r[n].exact.value_mean)
+    runner_up = max(BEATEN, key=lambda n: r[n].exact.value_mean)
     gap = r["SLTD"].mc.value_mean - r[runner_up].mc.value_mean
     assert gap > np.hypot(r["SLTD"].mc.value_se2, r[runner_up].mc.value_se2)
 
@@ -46,11 +56,26 @@ def test_every_baseline_grid_point_was_swept(rep):
                 assert row.policy.params["alpha"] == row.params["alpha"]
 
 
-def test_myopic_baselines_do_not_defer_pre_emptively(rep):
+def test_the_faithful_mozannar_is_the_greedy_expert_clone_and_beats_sltd(rep):
+    r = rep.results
+    moz, clone = r["Mozannar"], r["expert clone (greedy)"]
+    # Its best grid point recommends like the clone and (almost) never defers ...
+    assert moz.exact.defer_frequency < 0.01
+    assert moz.exact.value_mean == pytest.approx(clone.exact.value_mean, abs=0.05)
+    # ... and that beats SLTD, the expert and the target on this env, by far more than the noise.
+    for name in ("SLTD", "expert", "target"):
+        assert moz.exact.value_mean > r[name].exact.value_mean + 2.0, name
+    gap = moz.mc.value_mean - r["SLTD"].mc.value_mean
+    assert gap > 2 * np.hypot(moz.mc.value_se2, r["SLTD"].mc.value_se2)
+    # Monte-Carlo honours the recommender: it agrees with the exact value.
+    assert abs(moz.mc.value_mean - moz.exact.value_mean) < 2 * moz.mc.value_se2
+
+
+def test_the_literal_myopic_variants_have_no_signal_on_state_rewards(rep):
+    # 0.1.0's immediate-reward labels on r(s) rewards: every action has the same cost.
     for row in rep.rows:
-        if row.method in MYOPIC:
-            # States 2, 3, 4 pay +1 now; the harm of the target's action shows up later.
-            assert not row.policy.decisions[:5, RISKY].any(), (row.method, row.params)
+        if row.method in ("Madras (immediate reward)", "Mozannar (immediate reward)") and row.params.get("c", 0) > 0:
+            assert not row.policy.decisions.any(), (row.method, row.params)
 
 
 def test_augmented_mdp_hands_over_for_good(rep):
@@ -78,6 +103,4 @@ def test_sltd_beats_every_baseline_on_other_seeds(seed):
     # The paper averages 5 seeds; each seed's data set, fits and evaluations differ.
     rep = reproduce_synthetic(seed=seed)
     _check_sltd_beats_baselines(rep)
-    for row in rep.rows:
-        if row.method in MYOPIC:
-            assert not row.policy.decisions[:5, RISKY].any()
+    assert rep.results["Mozannar"].exact.value_mean > rep.results["SLTD"].exact.value_mean
