@@ -12,22 +12,42 @@ signal on r(s) rewards) and is gone; item 4's Synthetic-v1 tests replace it.
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
-from agents import exact_value
+from agents import collect, exact_value
+from agents.experiments.registry import fit_method_grid, make_agent
 from agents.experiments.synthetic import PAPER_SYNTHETIC, reproduce_synthetic
 from sltd_envs.synthetic import model
 
 BASELINES = ("Augmented-MDP", "Mozannar", "Madras")
 #: The baselines SLTD beats on Synthetic-v0 (the faithful Mozannar is the exception, see above).
-BEATEN = ("Augmented-MDP", "Madras", "Mozannar (immediate reward)", "Madras (immediate reward)")
+BEATEN = ("Augmented-MDP", "Madras")
+#: Registered, opt-in rows checked beside the reproduction.
+OPT_IN_ROWS = ("expert clone (greedy)", "Mozannar (immediate reward)", "Madras (immediate reward)")
 
 
 @pytest.fixture(scope="module")
 def rep(synthetic_repro):
     # The paper's protocol (K=200, 5 bootstraps, full c / tau / alpha grids), shared with test_repro_synthetic.
     return synthetic_repro
+
+
+@pytest.fixture(scope="module")
+def extra():
+    """The opt-in rows on the reproduction's data (1000 expert episodes, seed 0): best exact value and policy."""
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    tar, exp = u.target_policy, u.expert_policy
+    data = collect(env, exp, n_episodes=1000, seed=0)  # the reproduction's batch
+    P, R = model.transition_model()
+    out = {}
+    for name in OPT_IN_ROWS:
+        fits = fit_method_grid(make_agent(name), data, tar, exp)
+        scored = [(exact_value(P, R, tar, exp, g), g) for _, g in fits]
+        out[name] = max(scored, key=lambda x: (x[0].value_mean, -x[0].defer_frequency))
+    return out
 
 
 def _check_sltd_beats_baselines(rep):
@@ -56,12 +76,12 @@ def test_every_baseline_grid_point_was_swept(rep):
                 assert row.policy.params["alpha"] == row.params["alpha"]
 
 
-def test_the_faithful_mozannar_is_the_greedy_expert_clone_and_beats_sltd(rep):
+def test_the_faithful_mozannar_is_the_greedy_expert_clone_and_beats_sltd(rep, extra):
     r = rep.results
-    moz, clone = r["Mozannar"], r["expert clone (greedy)"]
+    moz, (clone, _) = r["Mozannar"], extra["expert clone (greedy)"]
     # Its best grid point recommends like the clone and (almost) never defers ...
     assert moz.exact.defer_frequency < 0.01
-    assert moz.exact.value_mean == pytest.approx(clone.exact.value_mean, abs=0.05)
+    assert moz.exact.value_mean == pytest.approx(clone.value_mean, abs=0.05)
     # ... and that beats SLTD, the expert and the target on this env, by far more than the noise.
     for name in ("SLTD", "expert", "target"):
         assert moz.exact.value_mean > r[name].exact.value_mean + 2.0, name
@@ -71,11 +91,17 @@ def test_the_faithful_mozannar_is_the_greedy_expert_clone_and_beats_sltd(rep):
     assert abs(moz.mc.value_mean - moz.exact.value_mean) < 2 * moz.mc.value_se2
 
 
-def test_the_literal_myopic_variants_have_no_signal_on_state_rewards(rep):
-    # 0.1.0's immediate-reward labels on r(s) rewards: every action has the same cost.
-    for row in rep.rows:
-        if row.method in ("Madras (immediate reward)", "Mozannar (immediate reward)") and row.params.get("c", 0) > 0:
-            assert not row.policy.decisions.any(), (row.method, row.params)
+def test_the_literal_myopic_variants_have_no_signal_on_state_rewards(rep, extra, synthetic_batch):
+    # 0.1.0's immediate-reward labels on r(s) rewards: every action has the same cost, so no
+    # grid point with c > 0 defers, and the best is the target's value; SLTD beats them.
+    _, tar, exp, data = synthetic_batch
+    target = rep.results["target"].exact.value_mean
+    for name in ("Mozannar (immediate reward)", "Madras (immediate reward)"):
+        best, _ = extra[name]
+        assert best.value_mean == pytest.approx(target, abs=1e-12) and best.defer_frequency == 0.0
+        assert rep.results["SLTD"].exact.value_mean > best.value_mean + 5.0
+        for params, g in fit_method_grid(make_agent(name), data, tar, exp):
+            assert params["c"] == 0 or not g.decisions.any(), (name, params)
 
 
 def test_augmented_mdp_hands_over_for_good(rep):

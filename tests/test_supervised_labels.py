@@ -336,7 +336,7 @@ def test_registry_rows():
     assert faithful.params == make_agent("Mozannar").params and faithful.label == "expert_action"
     assert faithful.act == "recommender" and "Mozannar (expert behaviour cloning + deferral)" in OPT_IN_METHODS
     for name in ("expert clone (greedy)", "Mozannar (immediate reward)", "Madras (immediate reward)"):
-        assert name in DEFAULT_METHODS
+        assert name in OPT_IN_METHODS and name not in DEFAULT_METHODS
     assert make_agent("Mozannar (immediate reward)").params["act"] == "target"
     assert make_agent("Madras (immediate reward)").params["unidentified"] == "pooled"
     assert isinstance(make_agent("expert clone (greedy)"), ExpertClone)

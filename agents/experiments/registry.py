@@ -222,8 +222,15 @@ METHODS: dict[str, Callable[..., Any]] = {
 #: Registered methods that a run without ``--methods`` leaves out: the published tables
 #: were measured without them (``DisagreementDefer`` is run by naming it).
 OPT_IN_METHODS = ("DisagreementDefer",)
-# The faithful Mozannar under its descriptive name is the same fit as "Mozannar": run it by naming it.
-OPT_IN_METHODS += ("Mozannar (expert behaviour cloning + deferral)",)
+# The faithful Mozannar under its descriptive name is the same fit as "Mozannar"; the clone and
+# 0.1.0's literal variants wait for a table whose method column holds their names (24 characters
+# today). Run them by naming them.
+OPT_IN_METHODS += (
+    "Mozannar (expert behaviour cloning + deferral)",
+    "expert clone (greedy)",
+    "Mozannar (immediate reward)",
+    "Madras (immediate reward)",
+)
 #: The methods of a sweep or reproduction that names none, in table order.
 DEFAULT_METHODS = tuple(m for m in METHODS if m not in OPT_IN_METHODS)
 
