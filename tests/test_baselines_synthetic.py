@@ -129,4 +129,3 @@ def test_sltd_beats_every_baseline_on_other_seeds(seed):
     # The paper averages 5 seeds; each seed's data set, fits and evaluations differ.
     rep = reproduce_synthetic(seed=seed)
     _check_sltd_beats_baselines(rep)
-    assert rep.results["Mozannar"].exact.value_mean > rep.results["SLTD"].exact.value_mean

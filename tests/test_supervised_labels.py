@@ -341,3 +341,47 @@ def test_registry_rows():
     assert make_agent("Madras (immediate reward)").params["unidentified"] == "pooled"
     assert isinstance(make_agent("expert clone (greedy)"), ExpertClone)
     assert ALPHAS == (0.0, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+
+
+def test_the_additive_counterfactual_recovers_additive_outcomes(synth):
+    # Labels that are exactly beta(s, a) + gamma(t): the least-squares estimate must give
+    # every unlogged (t, s, a) whose pair (s, a) was logged somewhere its true value, and the
+    # fits must then be the per-cell optimum computed with the true outcomes.
+    from agents.baselines._common import label_estimates
+
+    tar, exp, data, _ = synth
+    T, S, A = tar.shape
+    rng = np.random.default_rng(5)
+    beta, gamma = rng.normal(size=(S, A)), rng.normal(size=T)
+    tr = data.transitions()
+    s, a, t = tr["obs"], tr["action"], tr["t"]
+    d = dataclasses.replace(data, rewards=beta[s, a] + gamma[t])
+    mean, known = label_estimates(d, d.rewards, "additive")
+    pair_logged = np.zeros((S, A), bool)
+    pair_logged[s, a] = True
+    truth = beta[None] + gamma[:, None, None]
+    np.testing.assert_array_equal(known, np.broadcast_to(pair_logged, (T, S, A)))
+    np.testing.assert_allclose(mean[known], truth[known], atol=1e-9)
+    g = MadrasDefer(cost=0.05, label="immediate_reward", counterfactual="additive").fit(d, tar, exp)
+    D = np.zeros((T, S))
+    n = np.zeros((T, S))
+    for i in range(len(t)):  # expert's logged label minus the target's true expected one
+        D[t[i], s[i]] += d.rewards[i] - (tar[t[i], s[i]] * truth[t[i], s[i]]).sum()
+        n[t[i], s[i]] += 1
+    ident = (n > 0) & pair_logged[np.arange(S)[None, :], tar.argmax(-1)]
+    D = np.divide(D, n, out=np.zeros_like(D), where=n > 0)
+    np.testing.assert_array_equal(g.arrays["identified"] > 0, ident)
+    np.testing.assert_allclose(g.arrays["signal"][ident], D[ident], atol=1e-8)
+    clear = ident & (np.abs(D - 0.05) > 1e-6)
+    np.testing.assert_array_equal(g.decisions[clear], (D > 0.05)[clear])
+    plain = MadrasDefer(cost=0.05, label="immediate_reward").fit(d, tar, exp)
+    assert (g.arrays["identified"] > plain.arrays["identified"]).any()  # more cells are identified
+    moz = MozannarDefer(cost=0.05, alpha=0.5, label="immediate_reward", counterfactual="additive").fit(d, tar, exp)
+    np.testing.assert_array_equal(moz.arrays["identified"] > 0, ident)
+    assert g.params["counterfactual"] == "additive" and "counterfactual" not in plain.params
+    with pytest.raises(ValueError, match="counterfactual must be one of"):
+        MadrasDefer(label="return_to_go", counterfactual="linear")
+    with pytest.raises(ValueError, match="'expert_action' label has none"):
+        MozannarDefer(counterfactual="additive")
+    with pytest.raises(ValueError, match="pick one"):
+        MadrasDefer(label="return_to_go", unidentified="pooled", counterfactual="additive")

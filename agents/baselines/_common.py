@@ -118,6 +118,23 @@ def check_choice(value: Any, name: str, choices: tuple[str, ...]) -> str:
     return value
 
 
+def check_counterfactual(counterfactual: Any, label: str, unidentified: str) -> str | None:
+    """A checked ``counterfactual=`` of the supervised baselines.
+
+    Raises:
+        ValueError: for an unknown value, or ``"additive"`` with the ``"expert_action"``
+            label (its labels are never counterfactual) or with ``unidentified="pooled"``
+            (which fills the unlogged outcomes its own way).
+    """
+    if counterfactual is not None and counterfactual not in COUNTERFACTUALS:
+        raise ValueError(f"counterfactual must be one of {COUNTERFACTUALS}, got {counterfactual!r}")
+    if counterfactual is not None and label == "expert_action":
+        raise ValueError("counterfactual='additive' estimates unlogged rewards; the 'expert_action' label has none")
+    if counterfactual is not None and unidentified == "pooled":
+        raise ValueError("counterfactual='additive' and unidentified='pooled' both fill unlogged rewards; pick one")
+    return counterfactual
+
+
 def reward_inputs(dataset: EpisodeDataset) -> str:
     """What the dataset's step reward depends on: ``metadata["reward_inputs"]``, ``"state_action"`` if absent.
 
@@ -214,3 +231,41 @@ def pooled_means(dataset: EpisodeDataset, y: np.ndarray) -> np.ndarray:
     overall = float(y.mean()) if y.size else 0.0
     cell = np.divide((mean * n).sum(axis=-1, keepdims=True), cell_n, out=np.full((T, S, 1), overall), where=cell_n > 0)
     return np.where(n > 0, mean, cell)
+
+
+#: How a reward label's unlogged (t, s, a) outcomes are estimated (``counterfactual=``).
+COUNTERFACTUALS = (None, "additive")
+
+
+def label_estimates(
+    dataset: EpisodeDataset, values: np.ndarray, counterfactual: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Estimated label of every (t, s, a) and whether there is one: ``(mean (T, S, A), known (T, S, A))``.
+
+    ``counterfactual=None``: the mean logged label where (t, s, a) was logged, nothing
+    elsewhere. ``"additive"``: where (t, s, a) was not logged, the least-squares fit of the
+    logged labels on (state, action) plus step indicators, ``ŷ = β(s, a) + γ(t)``, so that an
+    action logged in state s at other steps lends its effect to step t. Its minimum-norm
+    solution is used (the indicators are collinear: a constant can move between β and γ,
+    which leaves the predictions unchanged); a pair (s, a) never logged at any step has no
+    estimate and stays unknown, since its β would be the solver's zero, not evidence.
+
+    Raises:
+        ValueError: for an unknown ``counterfactual``.
+    """
+    if counterfactual not in COUNTERFACTUALS:
+        raise ValueError(f"counterfactual must be one of {COUNTERFACTUALS}, got {counterfactual!r}")
+    mean, n = cell_label_means(dataset, values)
+    known = n > 0
+    if counterfactual is None:
+        return mean, known
+    T, S, A = mean.shape
+    d = logged_steps(dataset)
+    pair = d["s"] * A + d["a"]
+    X = np.zeros((len(pair), S * A + T))
+    X[np.arange(len(pair)), pair] = 1.0
+    X[np.arange(len(pair)), S * A + d["t"]] = 1.0
+    coef = np.linalg.lstsq(X, values, rcond=None)[0]
+    pred = coef[: S * A].reshape(1, S, A) + coef[S * A :].reshape(T, 1, 1)
+    pair_logged = np.bincount(pair, minlength=S * A).reshape(1, S, A) > 0
+    return np.where(known, mean, pred), known | pair_logged

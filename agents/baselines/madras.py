@@ -58,6 +58,9 @@ does not defer (a tie goes to the target); with ``"additive"`` features it is th
 model's extrapolation from the state and step effects learned in other cells.
 ``"defer"`` and ``"target"`` force the decision (``probabilities`` 1 or 0 there). The
 expert's cell mean is never copied in silently (only ``"pooled"`` does, by name).
+``counterfactual="additive"`` shrinks the unidentified set for reward labels instead: an
+unlogged (t, s, a) takes the (state, action) + step least-squares estimate of
+:func:`~agents.baselines._common.label_estimates` where (s, a) was logged at some step.
 """
 
 from __future__ import annotations
@@ -71,9 +74,10 @@ from agents.baselines._common import (
     LABELS,
     LOG_LOSS_DELTA,
     UNIDENTIFIED,
-    cell_label_means,
     check_choice,
+    check_counterfactual,
     feature_matrix,
+    label_estimates,
     label_identified,
     lbfgs,
     logged_steps,
@@ -163,13 +167,21 @@ def fit_rejector_per_cell(cell_gain: np.ndarray, l2: float, *, n_iter: int = 200
 
 
 def step_losses(
-    dataset: EpisodeDataset, target: np.ndarray, expert: np.ndarray, label: str, unidentified: str
+    dataset: EpisodeDataset,
+    target: np.ndarray,
+    expert: np.ndarray,
+    label: str,
+    unidentified: str,
+    counterfactual: str | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-step losses ``(ℓ_tar, ℓ_exp)`` (N,) of the logged steps and the (T, S) identified cells.
 
     See the module docstring for the losses of each label. Steps in unidentified cells
     get both losses 0 (no training weight) unless ``unidentified == "pooled"``, which
-    reproduces 0.1.0's immediate-reward losses for every visited cell.
+    reproduces 0.1.0's immediate-reward losses for every visited cell. With
+    ``counterfactual="additive"`` the target's unlogged outcomes come from
+    :func:`~agents.baselines._common.label_estimates`, and a visited cell is identified where
+    the target's greedy action has an estimate.
     """
     d = logged_steps(dataset)
     T, S, A = target.shape
@@ -186,9 +198,10 @@ def step_losses(
         r_hat = myopic_rewards(dataset) if label == "immediate_reward" else pooled_means(dataset, y)
         loss_tar = -np.einsum("tsa,tsa->ts", target, r_hat)[d["t"], d["s"]]
         return loss_tar, -y, counts.sum(axis=-1) > 0
-    identified = label_identified(label, counts, target)
-    mean, n = cell_label_means(dataset, y)
-    on_logged = np.where(n > 0, target, 0.0)
+    mean, known = label_estimates(dataset, y, counterfactual)
+    visited = counts.sum(axis=-1) > 0
+    identified = label_identified(label, known.astype(np.float64), target) & visited
+    on_logged = np.where(known, target, 0.0)
     mass = on_logged.sum(axis=-1)
     y_tar = np.divide((on_logged * mean).sum(axis=-1), mass, out=np.zeros((T, S)), where=mass > 0)
     keep = identified[d["t"], d["s"]]
@@ -215,6 +228,10 @@ class MadrasDefer(DeferralAgent):
         unidentified: The decision in cells the label leaves unidentified:
             ``"prior"`` (default), ``"defer"``, ``"target"`` or ``"pooled"`` (reward
             labels only: 0.1.0's fallback); see the module docstring.
+        counterfactual: ``None`` (default: an unlogged (t, s, a) has no outcome) or
+            ``"additive"`` (reward labels only: estimate it from (state, action) + step
+            features, :func:`~agents.baselines._common.label_estimates`, so that fewer cells
+            are unidentified). Left out of ``params`` when ``None``.
         features: ``"onehot"`` (one indicator per (state, step), the default) or
             ``"additive"`` (state and step indicators plus a bias).
         l2: L2 penalty, on the scale of the summed per-sample loss; it keeps the logits
@@ -248,11 +265,13 @@ class MadrasDefer(DeferralAgent):
         *,
         label: str = "expert_action",
         unidentified: str = "prior",
+        counterfactual: str | None = None,
         features: str = "onehot",
         l2: float = 1e-3,
     ) -> None:
         self.cost = check_cost(cost)
         self.label = check_choice(label, "label", LABELS)
+        self.counterfactual = check_counterfactual(counterfactual, label, unidentified)
         self.unidentified = check_choice(unidentified, "unidentified", UNIDENTIFIED)
         if label == "expert_action" and unidentified == "pooled":
             raise ValueError("unidentified='pooled' fills unlogged rewards; the 'expert_action' label has none")
@@ -265,7 +284,9 @@ class MadrasDefer(DeferralAgent):
         target, expert = check_fit_inputs(dataset, target_policy, expert_policy, who=self.name)
         points = self._grid(grid)
         T, S = dataset.horizon, dataset.n_states
-        loss_tar, loss_exp, identified = step_losses(dataset, target, expert, self.label, self.unidentified)
+        loss_tar, loss_exp, identified = step_losses(
+            dataset, target, expert, self.label, self.unidentified, self.counterfactual
+        )
         d = logged_steps(dataset)
         cell = d["t"] * S + d["s"]
         weighted = identified.ravel()[cell] | (self.unidentified == "pooled")
@@ -297,6 +318,7 @@ class MadrasDefer(DeferralAgent):
             "cost": self.cost,
             "label": self.label,
             "unidentified": self.unidentified,
+            **({} if self.counterfactual is None else {"counterfactual": self.counterfactual}),
             "features": self.features,
             "l2": self.l2,
         }

@@ -73,10 +73,11 @@ from agents.base import DeferralAgent
 from agents.baselines._common import (
     LABELS,
     UNIDENTIFIED,
-    cell_label_means,
     check_choice,
+    check_counterfactual,
     feature_matrix,
     greedy_table,
+    label_estimates,
     label_identified,
     lbfgs,
     logged_steps,
@@ -308,6 +309,9 @@ class MozannarDefer(DeferralAgent):
             labels, ``"pooled"`` (0.1.0's fallback); see the module docstring. With
             ``label="immediate_reward", act="target", unidentified="pooled"`` the fit is
             0.1.0's Mozannar bit for bit.
+        counterfactual: ``None`` (default) or ``"additive"`` (reward labels only: unlogged
+            actions' outcomes estimated from (state, action) + step features, as for
+            :class:`~agents.MadrasDefer`). Left out of ``params`` when ``None``.
         features: ``"onehot"`` (one indicator per (state, step): a tabular model, the
             default) or ``"additive"`` (state and step indicators plus a bias).
         l2: L2 penalty, on the scale of the summed per-sample loss.
@@ -344,12 +348,14 @@ class MozannarDefer(DeferralAgent):
         label: str = "expert_action",
         act: str = "recommender",
         unidentified: str = "prior",
+        counterfactual: str | None = None,
         features: str = "onehot",
         l2: float = 1e-3,
     ) -> None:
         self.cost = check_cost(cost)
         self.alpha = check_real(alpha, "alpha", minimum=0)
         self.label = check_choice(label, "label", LABELS)
+        self.counterfactual = check_counterfactual(counterfactual, label, unidentified)
         self.act = check_choice(act, "act", ACTS)
         self.unidentified = check_choice(unidentified, "unidentified", UNIDENTIFIED)
         if label == "expert_action" and unidentified == "pooled":
@@ -379,10 +385,10 @@ class MozannarDefer(DeferralAgent):
             costs_i = -r_hat[d["t"], d["s"]]  # (N, A)
             visited = counts.sum(axis=-1) > 0
             return (lambda c, a: ce_alpha_weights(costs_i, d["a"], c, a)), np.ones(len(y), bool), visited
-        identified = label_identified(self.label, counts, target)
-        mean, n = cell_label_means(dataset, y)
+        mean, known = label_estimates(dataset, y, self.counterfactual)
+        identified = label_identified(self.label, known.astype(np.float64), target) & (counts.sum(axis=-1) > 0)
         keep = identified[d["t"], d["s"]]
-        costs_i = np.where(n > 0, -mean, np.nan)[d["t"], d["s"]][keep]
+        costs_i = np.where(known, -mean, np.nan)[d["t"], d["s"]][keep]
         return (lambda c, a: reward_label_weights(costs_i, d["a"][keep], c, a)), keep, identified
 
     def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:
@@ -432,6 +438,7 @@ class MozannarDefer(DeferralAgent):
             "label": self.label,
             "act": self.act,
             "unidentified": self.unidentified,
+            **({} if self.counterfactual is None else {"counterfactual": self.counterfactual}),
             "features": self.features,
             "l2": self.l2,
         }
