@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.deferral import acting_policy_of
+from sltd_envs.core.policies import env_horizon
 from sltd_envs.core.sampling import categorical, categorical_one
 
 
@@ -39,15 +40,6 @@ def vector_spec(env: gym.Env | str, vectorized: bool | None = None) -> Any:
 def is_permanent(deferral_policy: Any) -> bool:
     """Whether the rule hands over for good (duck-typed, so custom rules may opt in)."""
     return bool(getattr(deferral_policy, "permanent", False))
-
-
-def env_horizon(env: Any) -> int | None:
-    """The env's decision horizon T: ``unwrapped.horizon``, else the spec's ``max_episode_steps``."""
-    horizon = getattr(getattr(env, "unwrapped", env), "horizon", None)
-    if horizon is None:
-        spec = getattr(env, "spec", None)
-        horizon = getattr(spec, "max_episode_steps", None)
-    return None if horizon is None else int(horizon)
 
 
 def check_shapes(

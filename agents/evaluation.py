@@ -24,7 +24,7 @@ import numpy as np
 from agents._rollout import action_probs, check_shapes, env_horizon, is_permanent, rollout_batches, vector_spec
 from agents.deferral import DeferralPolicy, acting_policy_of, acting_table
 from sltd_envs.core.checks import check_count
-from sltd_envs.core.policies import policy_table
+from sltd_envs.core.policies import as_policy, policy_table
 from sltd_envs.core.sampling import categorical_one
 from sltd_envs.core.tabular import mixture_table, policy_q_values, state_occupancy, validate_model
 
@@ -93,6 +93,23 @@ def _evaluate_vector(
     return [_result(ret[j].copy(), int(deferred[j]), int(steps[j]), first[j][first[j] >= 0]) for j in range(P)]
 
 
+def _as_policies(env: gym.Env | str, *policies: Any) -> list[Any]:
+    """Every policy form (:data:`sltd_envs.core.policies.POLICY_FORMS`) as an ``action_probs`` object."""
+    if all(callable(getattr(p, "action_probs", None)) for p in policies):
+        return list(policies)
+    e = gym.make(env) if isinstance(env, str) else env
+    try:
+        n_actions = int(e.action_space.n) if hasattr(e.action_space, "n") else None
+        names = ("target_policy", "expert_policy")
+        return [
+            as_policy(p, horizon=env_horizon(e), n_actions=n_actions, name=n)
+            for p, n in zip(policies, names, strict=True)
+        ]
+    finally:
+        if e is not env:
+            e.close()
+
+
 def evaluate(
     env: gym.Env | str,
     target_policy: Any,
@@ -129,6 +146,7 @@ def evaluate(
     """
     n_episodes = check_count(n_episodes, "n_episodes", minimum=2, expected="an integer >= 2")
     batch_size = check_count(batch_size, "batch_size")
+    target_policy, expert_policy = _as_policies(env, target_policy, expert_policy)
     if not callable(getattr(deferral_policy, "defer", None)):
         raise TypeError("deferral_policy must have a defer(obs, t) method")
     spec = vector_spec(env, vectorized)
@@ -206,6 +224,7 @@ def evaluate_many(
     """
     n_episodes = check_count(n_episodes, "n_episodes", minimum=2, expected="an integer >= 2")
     max_envs = check_count(max_envs, "max_envs")
+    target_policy, expert_policy = _as_policies(env, target_policy, expert_policy)
     policies = list(deferral_policies)
     for pol in policies:
         if not callable(getattr(pol, "defer", None)):
@@ -312,10 +331,12 @@ def exact_value(
     """
     P, R = validate_model(P, R)
     T, S, _ = R.shape
-    tar = policy_table(target_policy, "target_policy")
+    # (S, A) tables are tiled over the model's T steps; callables and SB3 models need
+    # tabulating first (sltd_envs.core.policies.tabulate), for the model may add a sink.
+    tar = policy_table(target_policy, "target_policy", horizon=T)
     # Where the rule does not defer its own acting policy acts, if it has one.
     tar = acting_table(deferral_policy, tar, strict=False)  # shapes are checked after the sink padding
-    exp = policy_table(expert_policy, "expert_policy")
+    exp = policy_table(expert_policy, "expert_policy", horizon=T)
     g = deferral_policy.decisions if isinstance(deferral_policy, DeferralPolicy) else np.asarray(deferral_policy)
     g = g.astype(np.float64)
     tar, exp, g, initial_state, sink = _pad_sink(P, R, tar, exp, g, initial_state, sink)
