@@ -844,7 +844,11 @@ def collect(
         batch_size: Sub-envs per batch on the vector path.
 
     Returns:
-        An :class:`EpisodeDataset`.
+        An :class:`EpisodeDataset`. Its metadata holds the env id, the ``policy`` that
+        logged it (its ``name``), the seed and the number of episodes, and, where the
+        env declares them on ``env.unwrapped``, ``reward_inputs`` (``"state"``,
+        ``"state_action"`` or ``"next_state"``: what the step reward depends on) and
+        ``logging_policy`` (the name of the env's declared logging policy pi_b).
 
     Raises:
         ValueError: if ``n_episodes < 1`` or the env has no known horizon and no
@@ -882,6 +886,16 @@ def collect(
         "seed": None if seed is None else int(seed),
         "n_episodes": int(n_episodes),
     }
+    # The env's own declarations, recorded only where it makes them (so that other envs'
+    # metadata is unchanged): what its reward depends on, which SLTD reads to pool its reward
+    # posterior, and which policy it declares as the logger of its batch data (pi_b), beside
+    # the ``policy`` that actually logged this one.
+    declared = env.unwrapped
+    if isinstance(getattr(declared, "reward_inputs", None), str):
+        metadata["reward_inputs"] = declared.reward_inputs
+    if getattr(declared, "logging_policy", None) is not None:
+        pi_b = declared.logging_policy
+        metadata["logging_policy"] = getattr(pi_b, "name", type(pi_b).__name__)
     return EpisodeDataset(
         **arrays,
         observation_space=env.observation_space,

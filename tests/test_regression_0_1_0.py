@@ -20,6 +20,12 @@ import sltd_envs  # noqa: F401
 from agents import SLTD, AugmentedMDP, DeferralPolicy, MadrasDefer, MozannarDefer, collect, evaluate, evaluate_many
 
 GOLDEN = Path(__file__).parent / "data" / "golden_0_1_0.npz"
+#: 0.2.0 changed three defaults on purpose (issue 12): SLTD's and the Augmented-MDP's reward
+#: model follows the dataset's ``reward_inputs`` (Synthetic declares ``"state"``) and its
+#: categorical prior is centred on the state's pooled rewards, and the Augmented-MDP no longer
+#: knows the expert (``expert_model="none"``). The golden values pin 0.1.0's behaviour, which
+#: these explicit options still reproduce bit for bit.
+OLD_REWARD_MODEL = {"reward_inputs": "state_action", "reward_prior": "perks"}
 
 
 def snapshot() -> dict[str, np.ndarray]:
@@ -49,12 +55,12 @@ def snapshot() -> dict[str, np.ndarray]:
     u = env.unwrapped
     data = collect(env, u.expert_policy, 200, seed=0)
     for variant in ("full", "one_step"):
-        agent = SLTD(n_samples=10, n_bootstraps=2, variant=variant, sampler="numpy", seed=1)
+        agent = SLTD(n_samples=10, n_bootstraps=2, variant=variant, sampler="numpy", seed=1, **OLD_REWARD_MODEL)
         for (c, x), g in agent.fit_grid(data, u.target_policy, u.expert_policy, [0.0, 0.5], [0.2, 0.6]).items():
             out[f"syn.sltd.{variant}.{c}.{x}.p"] = g.probabilities
             out[f"syn.sltd.{variant}.{c}.{x}.d"] = g.decisions
     for name, agent in (
-        ("aug", AugmentedMDP(cost=0.1)),
+        ("aug", AugmentedMDP(cost=0.1, expert_model="known", **OLD_REWARD_MODEL)),
         ("moz", MozannarDefer(cost=0.1)),
         ("mad", MadrasDefer(cost=0.1)),
     ):

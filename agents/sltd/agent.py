@@ -11,11 +11,43 @@ from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
 from agents.sltd import _kernels
 from agents.sltd.planner import VARIANTS, plan
-from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
+from agents.sltd.posterior import (
+    REWARD_PRIORS,
+    MeanSampler,
+    NumbaSampler,
+    NumpySampler,
+    TabularPosterior,
+    check_reward_inputs,
+)
 from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
 from sltd_envs.core.policies import check_fit_inputs
 
 SAMPLERS = ("auto", "numba", "numpy")
+#: What SLTD does in the cells the batch data do not identify (:func:`agents.identifiability`).
+UNIDENTIFIED = ("prior", "defer", "target")
+#: :func:`agents.identifiability`'s arguments for ``unidentified=`` (issue 12, item 7).
+IDENTIFIABILITY_MIN_COUNT = 1
+IDENTIFIABILITY_MASS = 0.95
+
+
+def resolve_reward_inputs(declared: str | None, dataset: EpisodeDataset) -> str:
+    """``declared`` if given, else the dataset's ``metadata["reward_inputs"]``, else ``"state_action"``.
+
+    ``"state_action"`` is the safe fallback: it assumes nothing about the reward, at the
+    price of one reward model per action.
+
+    Raises:
+        ValueError: for a dataset whose declaration is not one of the known ones.
+    """
+    if declared is not None:
+        return declared
+    meta = dataset.metadata.get("reward_inputs")
+    if meta is None:
+        return "state_action"
+    try:
+        return check_reward_inputs(meta)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"the dataset's metadata declares an unknown reward_inputs: {err}") from err
 
 
 class SLTD(DeferralAgent):
@@ -61,11 +93,38 @@ class SLTD(DeferralAgent):
         prior: Dirichlet pseudo-count per next state. The default 1 is the uniform
             (Laplace) prior: every row of an unvisited (s, a, t) is uniform on the simplex.
             Integer pseudo-counts also keep the fast sampler on its fastest path.
-        reward_prior: Dirichlet pseudo-count per observed reward value; ``None`` (the
-            default) uses ``1 / V`` for V distinct values (Perks' prior: one pseudo-
-            observation in all), so rarely tried actions are not pulled hard towards the
-            average reward; the Normal-Gamma prior is described in
-            :mod:`agents.sltd.posterior`.
+        reward_prior: The Dirichlet prior of categorical rewards (see
+            :func:`agents.sltd.posterior.reward_posterior`). ``None`` (the default, also
+            ``"pooled"``): one pseudo-observation centred on the reward distribution of
+            the cell's state pooled over actions, so an action the expert rarely logged
+            is not made to look worse by the prior (the count bias of a per-value prior:
+            a +1 cell seen n times has mean (n - 2) / (n + 1) among {-5, +1}).
+            ``"perks"``: ``1 / V`` per value for V distinct values, 0.1.0's default. A
+            number: that pseudo-count per value. The Normal-Gamma prior of continuous
+            rewards is unchanged (:mod:`agents.sltd.posterior`).
+        reward_inputs: What the step reward depends on. ``None`` (the default) takes the
+            dataset's declaration (``metadata["reward_inputs"]``, recorded by
+            :func:`agents.collect` from ``env.unwrapped.reward_inputs``), else
+            ``"state_action"``. ``"state_action"``: a reward model per (t, s, a).
+            ``"state"``: the reward is ``r(s_t)``, one model per (t, s) pooled over
+            actions, drawn once per sample for every action, so the target and the
+            expert get the same immediate reward in each sampled MDP (the one-step
+            variant can then never defer on a reward that cannot differ). ``"next_state"``:
+            the reward of step t is a function of ``s_{t+1}``; a model per (t, s') (the
+            absorbing terminal index collecting the steps that terminate) enters the DP
+            as the expected reward through the *same* sampled transition,
+            ``R_k(t, s, a) = sum_s' P_k(t, s' | s, a) rho_k(t, s')``, so the immediate
+            reward of the one-step variant is this expectation too.
+        unidentified: What to decide in the cells (t, s) the data do not identify,
+            i.e. where less than 95% of the target's probability falls on actions logged
+            there at least once (:func:`agents.identifiability` with ``min_count=1``,
+            ``mass=0.95``, counted on the whole dataset before bootstrapping, and pooled
+            over steps for the stationary variant, whose model is). ``"prior"`` (the
+            default, 0.1.0's behaviour): whatever the posterior says, i.e. mostly the
+            prior. ``"defer"``: always defer there. ``"target"``: never defer there.
+            The pinned decisions are used by the backward pass (the continuation of
+            earlier steps follows them) and ``probabilities`` still report ``g~``. Needs
+            Discrete observations (not ContinuousSLTD).
         reward_model: ``"auto"`` (categorical for at most 16 distinct reward values, else
             Normal-Gamma), ``"categorical"`` or ``"normal_gamma"``.
         charge_future_costs: See above.
@@ -96,11 +155,13 @@ class SLTD(DeferralAgent):
         variant: str = "full",
         *,
         prior: float = 1.0,
-        reward_prior: float | None = None,
+        reward_prior: float | str | None = None,
         reward_model: str = "auto",
         charge_future_costs: bool = True,
         sampler: str = "auto",
         seed: int | None = None,
+        reward_inputs: str | None = None,
+        unidentified: str = "prior",
     ) -> None:
         self.cost = check_cost(cost)
         self.threshold = check_real(threshold, "threshold")
@@ -112,9 +173,20 @@ class SLTD(DeferralAgent):
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant = variant
         self.prior = check_real(prior, "prior")
-        self.reward_prior = None if reward_prior is None else check_real(reward_prior, "reward_prior")
-        if self.prior <= 0 or (self.reward_prior is not None and self.reward_prior <= 0):
+        if reward_prior is None or isinstance(reward_prior, str):
+            if reward_prior is not None and reward_prior not in REWARD_PRIORS:
+                raise ValueError(
+                    f"reward_prior must be None, one of {REWARD_PRIORS} or a number > 0, got {reward_prior!r}"
+                )
+            self.reward_prior = reward_prior
+        else:
+            self.reward_prior = check_real(reward_prior, "reward_prior")
+        if self.prior <= 0 or (isinstance(self.reward_prior, float) and self.reward_prior <= 0):
             raise ValueError("prior and reward_prior must be > 0")
+        self.reward_inputs = None if reward_inputs is None else check_reward_inputs(reward_inputs)
+        if not isinstance(unidentified, str) or unidentified not in UNIDENTIFIED:
+            raise ValueError(f"unidentified must be one of {UNIDENTIFIED}, got {unidentified!r}")
+        self.unidentified = unidentified
         if reward_model not in ("auto", "categorical", "normal_gamma"):
             raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
         self.reward_model = reward_model
@@ -148,12 +220,32 @@ class SLTD(DeferralAgent):
             np.array([x for _, x in pairs]),
             variant=self.variant,
             charge_future_costs=self.charge_future_costs,
+            forced=self._forced(dataset, target),
         )
         arrays = [{"value_mean": res.value_mean[i], "value_std": res.value_std[i]} for i in range(len(pairs))]
+        # The resolved declaration, so a saved rule says which reward model it was fitted with.
+        extra = {"reward_inputs": resolve_reward_inputs(self.reward_inputs, dataset)}
         return {
-            pair: self._policy(pair, res.probabilities[i], res.decisions[i], threshold=pair[1], arrays=arrays[i])
+            pair: self._policy(
+                pair, res.probabilities[i], res.decisions[i], threshold=pair[1], arrays=arrays[i], params=extra
+            )
             for i, pair in enumerate(pairs)
         }
+
+    def _forced(self, dataset: EpisodeDataset, target: np.ndarray) -> np.ndarray | None:
+        """The decisions pinned by ``unidentified`` (T, S): 1 defer, 0 never, -1 free; None for ``"prior"``."""
+        if self.unidentified == "prior":
+            return None
+        from agents.identifiability import identifiability  # a leaf module; imported late against cycles
+
+        ident = identifiability(
+            dataset,
+            target,
+            min_count=IDENTIFIABILITY_MIN_COUNT,
+            mass=IDENTIFIABILITY_MASS,
+            pool_steps=self.variant == "stationary",
+        )
+        return np.where(ident, -1, 1 if self.unidentified == "defer" else 0).astype(np.int8)
 
     # --- hooks (ContinuousSLTD overrides _check_inputs, _posterior and _draw_sampler) -----
     def _prepare(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
@@ -188,6 +280,7 @@ class SLTD(DeferralAgent):
             reward_model=self.reward_model,
             stationary=self.variant == "stationary",
             terminal=terminal,
+            reward_inputs=resolve_reward_inputs(self.reward_inputs, data),  # resamples keep the metadata
         )
 
     def _sampler(self, posterior: Any, b: int, seeds: np.random.SeedSequence):
@@ -217,4 +310,6 @@ class SLTD(DeferralAgent):
             "reward_model": self.reward_model,
             "charge_future_costs": self.charge_future_costs,
             "seed": self.seed,
+            "reward_inputs": self.reward_inputs,
+            "unidentified": self.unidentified,
         }

@@ -57,7 +57,7 @@ from gymnasium import spaces
 
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
-from agents.sltd.agent import SLTD
+from agents.sltd.agent import SLTD, resolve_reward_inputs
 from agents.sltd.posterior import (
     CategoricalRewards,
     NormalGammaPrior,
@@ -66,6 +66,7 @@ from agents.sltd.posterior import (
     StepPosterior,
     contract_mixtures,
     normal_gamma_update,
+    check_reward_inputs,
     reward_posterior,
 )
 from sltd_envs.core.discretize import BoxGrid, as_box_grid
@@ -92,6 +93,8 @@ class ContinuousPosterior(StepPosterior):
         prior: The empirical-Bayes prior used.
         horizon: T.
         stationary: Whether one model serves every step.
+        reward_inputs: As :class:`~agents.sltd.posterior.TabularPosterior`'s; with
+            ``"next_state"`` the reward cells are the grid cells of ``s_{t+1}``.
     """
 
     _cells: ClassVar[str] = "mu"
@@ -104,11 +107,22 @@ class ContinuousPosterior(StepPosterior):
     prior: NormalGammaPrior
     horizon: int
     stationary: bool
+    reward_inputs: str = "state_action"
+
+    def __post_init__(self) -> None:
+        check_reward_inputs(self.reward_inputs)
 
     @property
     def n_next(self) -> int:
         """Next-state columns: S (episodes never terminate here)."""
         return self.n_states
+
+    def mean_rewards(self, t: int) -> np.ndarray:
+        """Posterior-mean expected rewards (S, A); through the mean grid transitions for ``"next_state"``."""
+        r = self.rewards.mean(self.model_step(t))
+        if self.reward_inputs == "next_state":
+            return self.mean_transitions(t) @ r[:, 0]
+        return r
 
     def mean_transitions(self, t: int) -> np.ndarray:
         """Grid transitions of the posterior-mean model (``mu'``, mean precision), (S, A, S)."""
@@ -123,11 +137,15 @@ class ContinuousPosterior(StepPosterior):
         grid: BoxGrid,
         *,
         n_actions: int | None = None,
-        reward_prior: float | None = None,
+        reward_prior: float | str | None = None,
         reward_model: str = "auto",
         stationary: bool = False,
+        reward_inputs: str = "state_action",
     ) -> ContinuousPosterior:
         """Discretize the states, collect next-state features per cell, form the posterior.
+
+        ``reward_prior`` and ``reward_inputs`` are those of
+        :meth:`~agents.sltd.posterior.TabularPosterior.from_dataset`.
 
         Raises:
             ValueError: for non-Box observations, terminating episodes, or observations
@@ -152,8 +170,15 @@ class ContinuousPosterior(StepPosterior):
         mu, kappa, alpha, beta = (
             v.reshape(Tm, S, A, grid.n_features) for v in normal_gamma_update(x2, group, Tm * S * A, prior)
         )
-        rewards = reward_posterior(tr["reward"], (m, s, a), (Tm, S, A), reward_prior, reward_model)
-        return cls(mu, kappa, alpha, beta, rewards, grid, prior, T, stationary)
+        check_reward_inputs(reward_inputs)
+        if reward_inputs == "next_state":
+            cells, shape = (m, grid.transform(tr["next_obs"].reshape(len(tr["t"]), -1)), np.zeros_like(a)), (Tm, S, 1)
+        else:
+            cells, shape = (m, s, a), (Tm, S, A)
+        rewards = reward_posterior(
+            tr["reward"], cells, shape, reward_prior, reward_model, pool_actions=reward_inputs != "state_action"
+        )
+        return cls(mu, kappa, alpha, beta, rewards, grid, prior, T, stationary, reward_inputs)
 
 
 # --- sampler -------------------------------------------------------------------------
@@ -315,6 +340,9 @@ class ContinuousSLTD(SLTD):
         if kwargs.get("sampler", "auto") not in ("auto", "numpy"):
             raise ValueError("ContinuousSLTD draws with numpy: sampler must be 'auto' or 'numpy'")
         super().__init__(*args, **kwargs)
+        if self.unidentified != "prior":
+            # agents.identifiability counts Discrete observations; a grid version is not written yet.
+            raise ValueError("ContinuousSLTD supports unidentified='prior' only")
         self.grid = as_box_grid(discretizer)
 
     def _check_inputs(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
@@ -339,6 +367,7 @@ class ContinuousSLTD(SLTD):
             reward_prior=self.reward_prior,
             reward_model=self.reward_model,
             stationary=self.variant == "stationary",
+            reward_inputs=resolve_reward_inputs(self.reward_inputs, data),
         )
 
     def _draw_sampler(self, posterior: ContinuousPosterior, b: int, seed: np.random.SeedSequence):

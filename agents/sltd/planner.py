@@ -10,7 +10,10 @@ Given sampled MDPs, for ``t = T-1, ..., 0`` and every sample ``k``:
     V_mix,k(t, s)  = V_0,k(t, s) - c  if g(s, t) else V_tar,k(t, s)
 
 so the mixture used at ``t`` is the one induced by the decisions already made for
-``t+1..T`` (``V_mix(T) = 0``). :func:`plan` is vectorized over samples, states, actions
+``t+1..T`` (``V_mix(T) = 0``). ``forced`` (T, S) pins the decision of some cells
+(``1``: defer, ``0``: never, ``-1``: free), e.g. ``SLTD(unidentified="defer")`` in the
+cells the data do not identify; ``g~`` is still reported there, and the pinned decision
+is the one the continuation of earlier steps uses. :func:`plan` is vectorized over samples, states, actions
 and a whole grid of (c, tau) pairs; :func:`plan_loop` is the plain reference written as
 Algorithm 1 reads, kept as the correctness oracle and the speed baseline.
 """
@@ -47,6 +50,20 @@ def _check_grid(costs: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, 
     return costs, thresholds
 
 
+def _check_forced(forced: np.ndarray | None, T: int, S: int) -> np.ndarray | None:
+    """``forced`` as a (T, S) int array with entries in {-1, 0, 1}, or None.
+
+    Raises:
+        ValueError: for another shape or other entries.
+    """
+    if forced is None:
+        return None
+    f = np.asarray(forced)
+    if f.shape != (T, S) or not np.all(np.isin(f, (-1, 0, 1))):
+        raise ValueError(f"forced must be a (T, S) = {(T, S)} array of -1 (free), 0 (never) or 1 (defer)")
+    return f.astype(np.int8)
+
+
 def plan(
     samplers: list,
     target: np.ndarray,
@@ -56,6 +73,7 @@ def plan(
     *,
     variant: str = "full",
     charge_future_costs: bool = True,
+    forced: np.ndarray | None = None,
 ) -> PlanResult:
     """Vectorized backward pass, pooling the samples of every bootstrap.
 
@@ -70,12 +88,15 @@ def plan(
             in the samplers' posterior); ``"one_step"`` compares immediate rewards only.
         charge_future_costs: Subtract ``c`` inside the continuation for every future
             deferral (see :class:`agents.SLTD`).
+        forced: Optional (T, S) integer array of pinned decisions (see the module
+            docstring); ``None`` pins none.
 
     Returns:
         A :class:`PlanResult`.
     """
     costs, thresholds = _check_grid(costs, thresholds)
     T, S, A = target.shape
+    forced = _check_forced(forced, T, S)
     G = len(costs)
     n_next = samplers[0].posterior.n_next
     n_total = sum(sp.n_samples for sp in samplers)
@@ -106,6 +127,8 @@ def plan(
             q_exp.append(v0)
         probs[:, t] = defer_counts / n_total
         decisions[:, t] = probs[:, t] > thresholds[:, None]
+        if forced is not None:
+            decisions[:, t] = np.where(forced[t] >= 0, forced[t] == 1, decisions[:, t])
         all_v = []
         for b in range(len(samplers)):
             v = np.where(decisions[:, t, None, :], q_exp[b] - charge[:, None, None], q_tar[b])
@@ -127,6 +150,7 @@ def plan_loop(
     *,
     variant: str = "full",
     charge_future_costs: bool = True,
+    forced: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reference implementation: Algorithm 1 with explicit loops over b, t, s, k and a.
 
@@ -137,11 +161,13 @@ def plan_loop(
         cost, threshold: c and tau.
         variant: As in :func:`plan`.
         charge_future_costs: As in :func:`plan`.
+        forced: As in :func:`plan`.
 
     Returns:
         ``(g_tilde, decisions)``, each (T, S).
     """
     T, S, A = target.shape
+    forced = _check_forced(forced, T, S)
     n_boot = len(transitions)
     n_next = transitions[0][0].shape[-1]
     n_total = sum(transitions[b][0].shape[0] for b in range(n_boot))
@@ -169,6 +195,8 @@ def plan_loop(
                         count += 1
             g_tilde[t, s] = count / n_total
             decisions[t, s] = g_tilde[t, s] > threshold
+            if forced is not None and forced[t, s] >= 0:
+                decisions[t, s] = forced[t, s] == 1
         for b in range(n_boot):
             for k in range(len(V[b])):
                 new = np.zeros(n_next)

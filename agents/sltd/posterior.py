@@ -5,8 +5,12 @@ For every step ``t`` (or once, pooled over steps, for the stationary variant):
 * transitions: ``P_t(. | s, a) ~ Dir(prior + N_t(s, a, .))`` from the transition counts
   at ``t`` (Appendix "Bayesian RL for Dynamics and Rewards Estimation");
 * rewards: for discrete rewards, a Dirichlet over the observed reward *values*,
-  ``w_t(s, a) ~ Dir(reward_prior + C_t(s, a, .))`` with expected reward ``w . values``;
-  otherwise a Normal-Gamma posterior over the mean and precision of the reward.
+  ``w_t(s, a) ~ Dir(alpha_0 + C_t(s, a, .))`` with expected reward ``w . values``, whose
+  prior ``alpha_0`` is centred on the state's rewards pooled over actions (see
+  :func:`reward_posterior`); otherwise a Normal-Gamma posterior over the mean and
+  precision of the reward. What the reward depends on (``reward_inputs``) sets the
+  cells: (t, s, a), (t, s) pooled over actions, or (t, s') for the landing state, whose
+  expected reward enters the DP through the sampled transition (``sum_s' P_k rho_k``).
 
 Episodes that *terminate* (rather than truncate) move into an extra absorbing state
 with zero reward, appended as index ``S``; every row's prior includes it, so an
@@ -46,6 +50,9 @@ class CategoricalRewards:
 
     values: np.ndarray  #: (V,) the distinct observed rewards
     alpha: np.ndarray  #: (Tm, S, A, V) posterior pseudo-counts
+    #: One reward model per cell shared by every action (``alpha`` is then the same along
+    #: the action axis, and samplers draw it once per cell and broadcast it).
+    pooled: bool = False
 
     def __post_init__(self) -> None:
         check_pseudo_counts(self.alpha, "reward pseudo-counts")
@@ -64,6 +71,7 @@ class NormalGammaRewards:
     kappa: np.ndarray  #: (Tm, S, A)
     shape: np.ndarray  #: (Tm, S, A)
     rate: np.ndarray  #: (Tm, S, A)
+    pooled: bool = False  #: as :attr:`CategoricalRewards.pooled`
 
     def mean(self, m: int) -> np.ndarray:
         """Posterior-mean expected reward for model step ``m``, shape (S, A)."""
@@ -113,6 +121,13 @@ class TabularPosterior(StepPosterior):
         rewards: The reward posterior.
         horizon: T.
         stationary: Whether one model serves every step.
+        reward_inputs: What the step reward depends on (see :data:`REWARD_INPUTS`). With
+            ``"next_state"`` the reward cells are the landing states: ``rewards`` has shape
+            (Tm, S_next, 1[, V]), ``rho_t(s')`` is the expected reward of a step ``t`` that
+            lands in ``s'`` (the terminal index collects the terminating steps), and the
+            expected reward of (s, a) is ``sum_s' P_t(s' | s, a) rho_t(s')`` under the same
+            transition model (:meth:`mean_rewards` for the mean model, the samplers'
+            ``rewards`` for each drawn one).
     """
 
     _cells: ClassVar[str] = "alpha"
@@ -120,9 +135,22 @@ class TabularPosterior(StepPosterior):
     rewards: CategoricalRewards | NormalGammaRewards
     horizon: int
     stationary: bool
+    reward_inputs: str = "state_action"
 
     def __post_init__(self) -> None:
         check_pseudo_counts(self.alpha, "transition pseudo-counts")
+        check_reward_inputs(self.reward_inputs)
+
+    def mean_rewards(self, t: int) -> np.ndarray:
+        """Posterior-mean expected rewards ``R_t``, shape (S, A).
+
+        With ``reward_inputs="next_state"`` it is ``P̄_t rhō_t``, the mean landing reward
+        averaged over the mean model's next states.
+        """
+        r = self.rewards.mean(self.model_step(t))
+        if self.reward_inputs == "next_state":
+            return self.mean_transitions(t) @ r[:, 0]
+        return r
 
     @property
     def n_next(self) -> int:
@@ -144,21 +172,31 @@ class TabularPosterior(StepPosterior):
         reward_model: str = "auto",
         stationary: bool = False,
         terminal: bool | None = None,
+        reward_inputs: str = "state_action",
     ) -> TabularPosterior:
         """Count the batch data and form the conjugate posterior.
 
         Args:
             data: Episodes with Discrete observations.
             prior: Dirichlet pseudo-count added to every next-state entry.
-            reward_prior: Dirichlet pseudo-count per reward value (categorical rewards);
-                ``None`` gives ``1 / V`` for V distinct values.
+            reward_prior: The categorical reward prior (see :func:`reward_posterior`):
+                ``None`` or ``"pooled"`` (one pseudo-observation centred on the cell's
+                reward distribution pooled over actions), ``"perks"`` (``1 / V`` per value,
+                0.1.0's default) or a pseudo-count per value.
             reward_model: ``"categorical"``, ``"normal_gamma"`` or ``"auto"`` (categorical
                 when at most 16 distinct reward values occur).
             stationary: Pool all steps into one model.
             terminal: Model the absorbing terminal state; ``None`` does so when ``data``
                 has terminations. Bootstrap resamples pass the full dataset's answer so
                 that every resample's posterior has the same state space.
+            reward_inputs: ``"state_action"`` (a reward model per (t, s, a)), ``"state"``
+                (one per (t, s), pooled over actions) or ``"next_state"`` (one per step and
+                landing state s_{t+1}); see the class docstring.
+
+        Raises:
+            ValueError: for an unknown ``reward_inputs`` or ``reward_prior``.
         """
+        check_reward_inputs(reward_inputs)
         T, S, A = data.horizon, data.n_states, data.n_actions
         tr = data.transitions()
         t = tr["t"]
@@ -173,41 +211,132 @@ class TabularPosterior(StepPosterior):
         counts = np.zeros((Tm, S, A, n_next))
         np.add.at(counts, (m, s, a, s2), 1.0)
         alpha = counts + prior
-        rewards = reward_posterior(tr["reward"], (m, s, a), (Tm, S, A), reward_prior, reward_model)
-        return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary)
+        if reward_inputs == "next_state":
+            cells, shape = (m, s2, np.zeros_like(a)), (Tm, n_next, 1)
+        else:
+            cells, shape = (m, s, a), (Tm, S, A)
+        rewards = reward_posterior(
+            tr["reward"], cells, shape, reward_prior, reward_model, pool_actions=reward_inputs != "state_action"
+        )
+        return cls(alpha=alpha, rewards=rewards, horizon=T, stationary=stationary, reward_inputs=reward_inputs)
+
+
+#: What a step's reward may depend on: the state (``r(s_t)``), the state and action
+#: (``r(s_t, a_t)``, the general case) or the state it leads to (``r(s_{t+1})``).
+REWARD_INPUTS = ("state", "state_action", "next_state")
+#: The named categorical reward priors (:func:`reward_posterior`).
+REWARD_PRIORS = ("pooled", "perks")
+
+
+def check_reward_inputs(value: object) -> str:
+    """``value`` if it is one of :data:`REWARD_INPUTS`.
+
+    Raises:
+        TypeError: for a value that is not a string.
+        ValueError: for an unknown string.
+    """
+    if not isinstance(value, str):
+        raise TypeError(f"reward_inputs must be a string, one of {REWARD_INPUTS}, got {type(value).__name__}")
+    if value not in REWARD_INPUTS:
+        raise ValueError(f"reward_inputs must be one of {REWARD_INPUTS}, got {value!r}")
+    return value
+
+
+def check_reward_prior(value: object) -> float | str | None:
+    """``None``, one of :data:`REWARD_PRIORS` or a finite pseudo-count > 0.
+
+    Raises:
+        TypeError: for a value of another type (a bool included).
+        ValueError: for an unknown name or a pseudo-count that is not finite and > 0.
+    """
+    if value is None:
+        return None
+    if isinstance(value, str):
+        if value not in REWARD_PRIORS:
+            raise ValueError(f"reward_prior must be None, one of {REWARD_PRIORS} or a number > 0, got {value!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"reward_prior must be None, one of {REWARD_PRIORS} or a number, got {type(value).__name__}")
+    x = float(value)
+    if not np.isfinite(x) or x <= 0:
+        raise ValueError(f"prior and reward_prior must be > 0, got reward_prior={value}")
+    return x
 
 
 def reward_posterior(
-    r: np.ndarray, cells: tuple[np.ndarray, ...], shape: tuple[int, ...], prior: float | None, model: str
+    r: np.ndarray,
+    cells: tuple[np.ndarray, ...],
+    shape: tuple[int, ...],
+    prior: float | str | None,
+    model: str,
+    *,
+    pool_actions: bool = False,
 ) -> CategoricalRewards | NormalGammaRewards:
     """The reward posterior of every posterior, per (model step, state or grid cell, action).
 
     ``cells`` are the ``(m, s, a)`` indices of the rewards ``r`` into ``shape = (Tm, S, A)``.
-    ``model="categorical"`` is a Dirichlet over the observed values with ``prior``
-    pseudo-counts each (``None``: 1 / V); ``"normal_gamma"`` is :func:`normal_gamma_update` under
-    :meth:`NormalGammaPrior.empirical`, so an unvisited cell's expected reward is as uncertain as one observation;
-    ``"auto"`` is categorical for at most :data:`MAX_DISCRETE_REWARD_VALUES` values.
+    ``"normal_gamma"`` is :func:`normal_gamma_update` under :meth:`NormalGammaPrior.empirical`,
+    so an unvisited cell's expected reward is as uncertain as one observation; ``"auto"`` is
+    categorical for at most :data:`MAX_DISCRETE_REWARD_VALUES` values. ``"categorical"`` is
+    a Dirichlet over the V observed values whose prior is, by ``prior``:
+
+    * ``None`` or ``"pooled"`` (the default): **one pseudo-observation centred on the
+      reward distribution of the cell's state, pooled over actions**,
+      ``alpha_0(t, s, a, v) = (C_t(s, v) + 1 / V) / (n_t(s) + 1)`` with ``C_t(s, v)`` the
+      logged rewards of value ``v`` at (t, s) over every action and ``n_t(s)`` their number
+      (the ``1 / V`` keeps every pseudo-count > 0 and makes an unvisited state uniform).
+      An action never logged at (t, s) gets the state's pooled estimate, not the mean of
+      the reward *values*. Why: a per-value prior of ``1 / V`` (Perks') pulls every cell
+      towards the average of the values, so a rarely logged action of a state that always
+      pays +1 (a +1 cell seen n times has mean (n - 2) / (n + 1) on Synthetic's {-5, +1})
+      looked worse than the logging policy's actions, though the true gap is 0: a count
+      bias that made the expert's actions look better wherever the expert logged the data.
+      The centred prior keeps one pseudo-observation in all (as Perks') and only moves its
+      location, so well-logged cells barely change.
+    * ``"perks"``: ``1 / V`` per value (0.1.0's default, kept to reproduce it).
+    * a number ``x > 0``: ``x`` per value.
+
+    With ``pool_actions`` one reward model serves every action of a (m, s) cell: the data
+    are pooled over actions, the prior is the per-value one (``None``/``"pooled"`` and
+    ``"perks"`` both give ``1 / V``, so the pooled posterior is the very distribution the
+    default centres the per-action prior on), and the arrays are broadcast back to
+    ``shape`` with ``pooled=True``, so samplers draw one value per cell for all actions.
 
     Raises:
-        ValueError: for an unknown ``model``.
+        ValueError: for an unknown ``model`` or ``prior``.
     """
+    prior = check_reward_prior(prior)
     values = np.unique(r)
     if model == "auto":
         model = "categorical" if len(values) <= MAX_DISCRETE_REWARD_VALUES else "normal_gamma"
+    if model not in ("categorical", "normal_gamma"):
+        raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {model!r}")
+    full = tuple(shape)
+    if pool_actions:  # one cell per (m, s): the action index is dropped, then broadcast back
+        cells = (cells[0], cells[1], np.zeros_like(cells[2]))
+        shape = (*full[:2], 1)
     if model == "categorical":
         if len(values) == 0:
             values = np.zeros(1)
-        rc = np.zeros((*shape, len(values)))
+        V = len(values)
+        rc = np.zeros((*shape, V))
         np.add.at(rc, (*cells, np.searchsorted(values, r)), 1.0)
-        return CategoricalRewards(values, rc + (1.0 / len(values) if prior is None else prior))
-    if model == "normal_gamma":
-        x = np.asarray(r, dtype=np.float64)[:, None]
-        post = normal_gamma_update(
-            x, np.ravel_multi_index(cells, shape), int(np.prod(shape)), NormalGammaPrior.empirical(x)
-        )
-        mu, kappa, shape_, rate = (v.reshape(shape) for v in post)
-        return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate)
-    raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {model!r}")
+        if isinstance(prior, float):
+            alpha = rc + prior
+        elif prior == "perks" or pool_actions:
+            alpha = rc + (1.0 / V)  # the expression of 0.1.0, for its bits
+        else:  # centred on the state's pooled distribution
+            pooled = rc.sum(axis=2, keepdims=True)
+            alpha = rc + (pooled + 1.0 / V) / (pooled.sum(axis=-1, keepdims=True) + 1.0)
+        if pool_actions:
+            alpha = np.broadcast_to(alpha, (*full, V)).copy()
+        return CategoricalRewards(values, alpha, pooled=pool_actions)
+    x = np.asarray(r, dtype=np.float64)[:, None]
+    post = normal_gamma_update(
+        x, np.ravel_multi_index(cells, shape), int(np.prod(shape)), NormalGammaPrior.empirical(x)
+    )
+    mu, kappa, shape_, rate = (np.broadcast_to(v.reshape(shape), full).copy() for v in post)
+    return NormalGammaRewards(mu=mu, kappa=kappa, shape=shape_, rate=rate, pooled=pool_actions)
 
 
 @dataclass(frozen=True)
@@ -321,6 +450,22 @@ def dirichlet_from_gammas(g: np.ndarray, alpha: np.ndarray, rng: np.random.Gener
 
 
 # --- samplers -----------------------------------------------------------------------
+def _expected_reward(sampler: Any, t: int, drawn: np.ndarray) -> np.ndarray:
+    """(K, S, A) expected rewards from the drawn reward cells ``drawn`` (K, cells, A or 1).
+
+    Pooled cells are broadcast over the actions. For ``reward_inputs="next_state"`` the
+    cells are landing states: ``R_k(s, a) = sum_s' P_k(s' | s, a) rho_k(s')``, contracted
+    with the sampler's own transition draws of step ``t`` (``expected_next`` re-draws the
+    same rows from the same streams, so they are the rows the continuation uses).
+    """
+    post = sampler.posterior
+    if getattr(post, "reward_inputs", "state_action") == "next_state":
+        return sampler.expected_next(t, drawn[None, :, :, 0])[0]
+    if drawn.shape[-1] == post.n_actions:
+        return drawn
+    return np.ascontiguousarray(np.broadcast_to(drawn, (*drawn.shape[:-1], post.n_actions)))
+
+
 class MeanSampler:
     """The posterior-mean model as a single "sample" (K = 1)."""
 
@@ -379,11 +524,16 @@ class NumpySampler:
         rng = self._rng(1, m)
         rw = self.posterior.rewards
         K = self.n_samples
+        cols = slice(0, 1) if rw.pooled else slice(None)  # a pooled cell is drawn once for all actions
         if isinstance(rw, CategoricalRewards):
-            alpha = np.broadcast_to(rw.alpha[m], (K, *rw.alpha[m].shape))
-            return dirichlet_from_gammas(rng.standard_gamma(alpha), alpha, self._rng(4, m)) @ rw.values
-        tau = rng.standard_gamma(np.broadcast_to(rw.shape[m], (K, *rw.shape[m].shape))) / rw.rate[m]
-        return rw.mu[m] + rng.standard_normal(tau.shape) / np.sqrt(rw.kappa[m] * np.maximum(tau, 1e-300))
+            a_m = rw.alpha[m][:, cols]
+            alpha = np.broadcast_to(a_m, (K, *a_m.shape))
+            out = dirichlet_from_gammas(rng.standard_gamma(alpha), alpha, self._rng(4, m)) @ rw.values
+        else:
+            shp, rate, mu, kappa = (x[m][:, cols] for x in (rw.shape, rw.rate, rw.mu, rw.kappa))
+            tau = rng.standard_gamma(np.broadcast_to(shp, (K, *shp.shape))) / rate
+            out = mu + rng.standard_normal(tau.shape) / np.sqrt(kappa * np.maximum(tau, 1e-300))
+        return _expected_reward(self, t, out)
 
     def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
         """``(G, K, S, A)`` expected next values from ``values`` of shape (G, K, S_next)."""
@@ -487,13 +637,14 @@ class NumbaSampler:
         m = self.posterior.model_step(t)
         rw = self.posterior.rewards
         seeds = self._seeds(1, m)
+        cols = slice(0, 1) if rw.pooled else slice(None)  # a pooled cell is drawn once for all actions
         if isinstance(rw, CategoricalRewards):
-            out = np.empty((1, self.n_samples, *rw.alpha[m].shape[:2]))
+            a_m = np.ascontiguousarray(rw.alpha[m][:, cols])
+            out = np.empty((1, self.n_samples, *a_m.shape[:2]))
             vals = np.ascontiguousarray(np.broadcast_to(rw.values, (1, self.n_samples, len(rw.values))))
-            _kernels.dirichlet_expectations(rw.alpha[m], vals, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE)
-            return out[0]
-        out = np.empty((self.n_samples, *rw.mu[m].shape))
-        _kernels.normal_gamma_means(
-            rw.mu[m], rw.kappa[m], rw.shape[m], rw.rate[m], seeds, out, _kernels.KE, _kernels.WE, _kernels.FE
-        )
-        return out
+            _kernels.dirichlet_expectations(a_m, vals, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE)
+            return _expected_reward(self, t, out[0])
+        mu, kappa, shp, rate = (np.ascontiguousarray(x[m][:, cols]) for x in (rw.mu, rw.kappa, rw.shape, rw.rate))
+        out = np.empty((self.n_samples, *mu.shape))
+        _kernels.normal_gamma_means(mu, kappa, shp, rate, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE)
+        return _expected_reward(self, t, out)

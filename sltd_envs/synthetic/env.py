@@ -15,7 +15,19 @@ from sltd_envs.synthetic.model import SyntheticParams
 
 
 class SyntheticTask(StampsEnvId):
-    """What :class:`SyntheticEnv` and its vector env build alike: the params, horizon and policies."""
+    """What :class:`SyntheticEnv` and its vector env build alike: the params, horizon and policies.
+
+    Declarations read by the agents (set by :meth:`_init_task`):
+
+    * ``reward_inputs = "state"``: the reward of step ``t`` is ``r(s_t)``, whatever the
+      action (``R[t, s, a] = r(s)``); :func:`agents.collect` records it in the dataset
+      metadata and :class:`agents.SLTD` then pools its reward posterior over actions.
+    * ``logging_policy``: the policy that logs the batch data, pi_b; here the expert pi_0
+      (the default of issue 12's "who logs the data"), recorded by :func:`agents.collect`.
+    """
+
+    #: What the step reward depends on: ``"state"``, ``"state_action"`` or ``"next_state"``.
+    reward_inputs = "state"
 
     def _init_task(self, params: SyntheticParams | None) -> tuple[spaces.Discrete, spaces.Discrete]:
         """Check and set ``params``, the horizon and the two policies; return the single-env spaces."""
@@ -25,6 +37,7 @@ class SyntheticTask(StampsEnvId):
         self.horizon = model.HORIZON
         self.target_policy = TabularPolicy(model.target_table(self.params), name="target")
         self.expert_policy = TabularPolicy(model.expert_table(self.params), name="expert")
+        self.logging_policy = self.expert_policy  # pi_b = pi_0: the clinicians log the data
         return spaces.Discrete(model.N_STATES), spaces.Discrete(model.N_ACTIONS)
 
 
