@@ -145,7 +145,9 @@ def test_bad_grid_values(synth):
 
 
 def test_repr_is_built_from_the_parameters():
-    assert repr(AugmentedMDP(cost=0.1)) == "AugmentedMDP(cost=0.1, prior=1.0, expert_model='policy')"
+    assert repr(AugmentedMDP(cost=0.1)) == (
+        "AugmentedMDP(cost=0.1, prior=1.0, expert_model='none', reward_prior=None, reward_inputs=None)"
+    )
     assert repr(MozannarDefer(alpha=2.0)) == "MozannarDefer(cost=0.0, alpha=2.0, features='onehot', l2=0.001)"
     assert repr(MadrasDefer()) == "MadrasDefer(cost=0.0, features='onehot', l2=0.001)"
     assert repr(SLTD(seed=3)).startswith("SLTD(cost=0.0, threshold=0.5, n_samples=200, n_bootstraps=5, variant='full'")

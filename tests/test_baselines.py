@@ -127,14 +127,14 @@ def test_augmented_terminal_state_counts_as_zero():
 
 def test_augmented_mdp_plans_on_the_posterior_mean(synth):
     _, tar, exp, data = synth
-    agent = AugmentedMDP(cost=0.05)
+    agent = AugmentedMDP(cost=0.05, expert_model="known")
     g = agent.fit(data, tar, exp)
-    post = TabularPosterior.from_dataset(data)
+    post = TabularPosterior.from_dataset(data, reward_inputs="state")  # Synthetic's declaration
     P = np.stack([post.mean_transitions(t) for t in range(15)])
     R = np.stack([post.mean_rewards(t) for t in range(15)])
     res = plan_augmented(P, R, tar.table, exp.table, [0.05])
     np.testing.assert_array_equal(g.decisions, res["decisions"][0])
-    assert g.permanent and g.method == "Augmented-MDP"
+    assert g.permanent and g.method == "Augmented-MDP (expert known)"
     assert g.params["cost"] == 0.05
     np.testing.assert_allclose(g.arrays["defer_value"], res["defer_value"] - 0.05)
     # Optimal stopping: the hand-over region shrinks as the cost grows (V_{t+1} falls by
@@ -161,7 +161,7 @@ def test_augmented_mdp_behavior_expert_model(synth):
     # difference (the behaviour estimate's error at every visited cell feeds into it).
     def gap(d):
         beh = AugmentedMDP(cost=0.0, expert_model="behavior").fit(d, tar, exp).arrays["defer_value"][0, 0]
-        return beh - AugmentedMDP(cost=0.0).fit(d, tar, exp).arrays["defer_value"][0, 0]
+        return beh - AugmentedMDP(cost=0.0, expert_model="known").fit(d, tar, exp).arrays["defer_value"][0, 0]
 
     rng = np.random.default_rng(0)
     se = np.std([gap(data.bootstrap(rng)) for _ in range(20)], ddof=1)
@@ -425,7 +425,7 @@ def test_deterministic_and_records_its_parameters(synth, name, tmp_path):
         (
             lambda: AugmentedMDP(expert_model="oracle"),
             ValueError,
-            r"expert_model must be one of \('policy', 'behavior'\), got 'oracle'",
+            r"expert_model must be one of \('none', 'known', 'behavior', 'policy'\), got 'oracle'",
         ),
         (lambda: MozannarDefer(alpha=-0.5), ValueError, "alpha must be >= 0"),
         (lambda: MozannarDefer(alpha=True), TypeError, "alpha must be a real number"),

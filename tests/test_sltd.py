@@ -102,7 +102,7 @@ def test_future_costs_choice(charge, synthetic):
     c = 0.3
     agent = SLTD(cost=c, threshold=0.5, n_samples=1, n_bootstraps=1, charge_future_costs=charge, seed=0)
     g = agent.fit(data, tar, exp)
-    post = TabularPosterior.from_dataset(data)
+    post = TabularPosterior.from_dataset(data, reward_inputs="state")  # the agent reads the declaration
     P = np.stack([post.mean_transitions(t) for t in range(15)])
     R = np.stack([post.mean_rewards(t) for t in range(15)])
     mix = mixture_table(tar.table, exp.table, g.decisions)
@@ -125,7 +125,7 @@ def test_pooled_bootstraps(synthetic):
 def test_k1_plans_on_posterior_mean(synthetic):
     _, tar, exp, data = synthetic
     g = SLTD(cost=0.0, threshold=0.5, n_samples=1, n_bootstraps=1, seed=0).fit(data, tar, exp)
-    post = TabularPosterior.from_dataset(data)
+    post = TabularPosterior.from_dataset(data, reward_inputs="state")  # the agent reads the declaration
     res = plan([MeanSampler(post)], tar.table, exp.table, np.array([0.0]), np.array([0.5]))
     np.testing.assert_array_equal(g.decisions, res.decisions[0])
     assert set(np.unique(g.probabilities)) <= {0.0, 1.0}

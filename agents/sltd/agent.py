@@ -309,7 +309,7 @@ class SLTD(DeferralAgent):
             "reward_prior": self.reward_prior,
             "reward_model": self.reward_model,
             "charge_future_costs": self.charge_future_costs,
-            "seed": self.seed,
             "reward_inputs": self.reward_inputs,
             "unidentified": self.unidentified,
+            "seed": self.seed,
         }

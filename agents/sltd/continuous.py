@@ -64,9 +64,9 @@ from agents.sltd.posterior import (
     NormalGammaRewards,
     NumpySampler,
     StepPosterior,
+    check_reward_inputs,
     contract_mixtures,
     normal_gamma_update,
-    check_reward_inputs,
     reward_posterior,
 )
 from sltd_envs.core.discretize import BoxGrid, as_box_grid
@@ -374,5 +374,5 @@ class ContinuousSLTD(SLTD):
         return ContinuousSampler(posterior, self.n_samples, seed)
 
     def _policy(self, point: tuple[float, ...], *args: Any, **kwargs: Any) -> DiscretizedDeferralPolicy:
-        extra = {"discretizer": self.grid.to_json(), "dynamics": "normal_gamma"}
+        extra = {"discretizer": self.grid.to_json(), "dynamics": "normal_gamma", **kwargs.pop("params", {})}
         return super()._policy(point, self.grid, *args, policy=DiscretizedDeferralPolicy, params=extra, **kwargs)
