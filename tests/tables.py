@@ -65,6 +65,9 @@ def assert_paper_columns(rows: dict[str, Row], paper_key: str) -> None:
     """Each printed row's paper columns are the paper's numbers for that method (and env)."""
     paper = PAPER[paper_key]
     for name, row in rows.items():
+        if name not in paper:  # a row the paper has no number for (e.g. "Aug-MDP (expert known)")
+            assert row.paper is None and row.paper_defer is None, name
+            continue
         value, se2, defer = paper[name]
         assert row.paper == (round(value, 3), round(se2, 3)), name
         assert row.paper_defer == (None if defer is None else round(defer, 3)), name

@@ -54,7 +54,9 @@ def test_myopic_baselines_do_not_defer_pre_emptively(rep):
 
 
 def test_augmented_mdp_hands_over_for_good(rep):
-    best = rep.results["Augmented-MDP"]
+    # The expert-aware row (issue 12: the default "Augmented-MDP" no longer knows the expert and
+    # hands over only in the trap, where a per-step rule would hand back into it).
+    best = rep.results["Aug-MDP (expert known)"]
     assert best.policy.permanent
     # Never handing back makes it pay for the expert's carelessness after the risky states,
     # which a per-step rule avoids: the same cells as a per-step rule are worth more.

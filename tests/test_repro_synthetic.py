@@ -39,8 +39,10 @@ def test_one_step_defers_around_state_6_and_is_not_pre_emptive(rep):
     one = rep.maps["SLTD-one_step"]
     full = rep.maps["SLTD"]
     early_risky = one[2:5, RISKY].mean()
-    assert one[1:, model.TRAP_STATE].mean() > early_risky  # its deferral signal sits on the trap
-    assert early_risky < 0.7  # coin-flip noise, not a pre-emptive decision
+    # Synthetic-v0 declares reward_inputs="state": each sampled MDP gives both actions the same
+    # immediate reward, so the one-step comparison never favours the expert (issue 12, item 3;
+    # 0.1.0's signal on the trap came from the per-action reward prior).
+    assert one.max() == 0.0
     assert full[2:5, RISKY].mean() - early_risky > 0.25
 
 

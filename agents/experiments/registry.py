@@ -202,7 +202,7 @@ def _plain(make: Callable[[], Any]) -> Callable[..., Any]:
 METHODS: dict[str, Callable[..., Any]] = {
     **{sltd_method(v, k1): _sltd(v, k1) for k1 in (False, True) for v in VARIANTS},
     "Augmented-MDP": _plain(AugmentedMDP),
-    "Augmented-MDP (expert known)": _plain(lambda: AugmentedMDP(expert_model="known")),
+    "Aug-MDP (expert known)": _plain(lambda: AugmentedMDP(expert_model="known")),
     "Mozannar": _plain(MozannarDefer),
     "Madras": _plain(MadrasDefer),
     "DisagreementDefer": _plain(DisagreementDefer),
