@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from agents import SLTD, DeferralPolicy, EpisodeDataset, collect, exact_value
 from agents.sltd import MeanSampler, NumpySampler, TabularPosterior, _kernels, plan, plan_loop
+from agents.sltd import posterior as posterior_module
 from sltd_envs.core.policies import TabularPolicy
 from sltd_envs.core.tabular import mixture_table, policy_q_values
 
@@ -332,3 +333,44 @@ def test_bootstraps_share_the_terminal_state(n_samples):
     for seed in range(8):
         g = SLTD(cost=0.1, threshold=0.3, n_samples=n_samples, n_bootstraps=4, seed=seed).fit(one, tar, exp)
         assert np.all(np.isfinite(g.arrays["value_mean"]))
+
+
+# --- issue 12, item 11: duplicate value columns of a (c, tau) grid are contracted once -------
+def test_unique_value_rows_against_byte_grouping():
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(4, 3, 5))
+    base[3] = 0.0
+    neg = -base[3]  # -0.0 everywhere: equal as floats, other bits
+    values = np.concatenate([base, base[[1, 0, 1]], neg[None], base[[3]]])
+    first, inverse = posterior_module.unique_value_rows(values)
+    groups: dict[bytes, int] = {}
+    want_inverse = [groups.setdefault(v.tobytes(), len(groups)) for v in values]
+    np.testing.assert_array_equal(inverse, want_inverse)
+    np.testing.assert_array_equal(first, [want_inverse.index(u) for u in range(len(groups))])
+    assert len(first) == 5  # four rows, and -0.0 kept apart from 0.0
+
+
+@pytest.mark.skipif(not _kernels.HAVE_NUMBA, reason="the deduplicated contraction runs with numba only")
+@pytest.mark.parametrize("sampler", ["numba", "numpy"])
+def test_deduplicated_grid_contraction_is_bitwise(synthetic, monkeypatch, sampler):
+    _, tar, exp, data = synthetic
+    costs, taus = [0.0, 0.01, 0.5, 5.0], [0.0, 0.2, 0.6, 1.0]
+    agent = SLTD(n_samples=20, n_bootstraps=2, sampler=sampler, seed=2)
+    calls = []
+    real = posterior_module.unique_value_rows
+
+    def spy(values):
+        out = real(values)
+        calls.append((values.shape[0], len(out[0])))
+        return out
+
+    monkeypatch.setattr(posterior_module, "unique_value_rows", spy)
+    fast = agent.fit_grid(data, tar, exp, costs, taus)
+    assert any(u < g for g, u in calls)  # duplicates occurred and were skipped
+    monkeypatch.setattr(posterior_module, "DEDUP_COLUMNS", False)
+    full = agent.fit_grid(data, tar, exp, costs, taus)
+    for point, g in full.items():
+        np.testing.assert_array_equal(fast[point].probabilities, g.probabilities)
+        np.testing.assert_array_equal(fast[point].decisions, g.decisions)
+        for name, arr in g.arrays.items():
+            np.testing.assert_array_equal(fast[point].arrays[name], arr)

@@ -32,6 +32,7 @@ Both draw a Dirichlet row as normalised gamma variates, except rows with tiny ps
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -540,13 +541,67 @@ class NumpySampler:
         return np.einsum("ksaj,gkj->gksa", self.transitions(t), values)
 
 
+#: Contract each distinct value vector of a (c, tau) grid once (:func:`contract_mixtures`).
+DEDUP_COLUMNS = True
+
+
+@functools.lru_cache(maxsize=8)
+def _hash_weights(n: int) -> np.ndarray:
+    """``n`` fixed odd 64-bit multipliers (a seeded generator: the same on every run)."""
+    rng = np.random.default_rng(0x5EED)
+    return rng.integers(0, 2**63, size=n, dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+
+
+def unique_value_rows(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct (bit for bit) leading-axis rows of ``values`` (G, ...): ``(first, inverse)``.
+
+    ``values[first[inverse[g]]]`` has the same bits as ``values[g]``; ``first`` is in order of
+    first appearance. Rows are bucketed by a wrapping 64-bit multiply-add hash of their bit
+    patterns, then compared bit for bit, so equal floats of different bits (``0.0`` and
+    ``-0.0``) stay distinct and a hash collision can never merge two rows.
+    """
+    G = values.shape[0]
+    bits = np.ascontiguousarray(values, dtype=np.float64).reshape(G, -1).view(np.uint64)
+    keys = (bits * _hash_weights(bits.shape[1])).sum(axis=1)  # wraps modulo 2**64
+    first: list[int] = []
+    buckets: dict[int, list[int]] = {}
+    inverse = np.empty(G, dtype=np.intp)
+    for g in range(G):
+        for u in buckets.get(int(keys[g]), ()):
+            if np.array_equal(bits[g], bits[first[u]]):
+                inverse[g] = u
+                break
+        else:
+            buckets.setdefault(int(keys[g]), []).append(len(first))
+            inverse[g] = len(first)
+            first.append(g)
+    return np.asarray(first, dtype=np.intp), inverse
+
+
 def contract_mixtures(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
     """``out[p, g, k, s] = sum_j mixed[k, p, s, j] * values[g, k, j]`` (batched BLAS).
+
+    Grid points whose value vectors are the same (bit for bit: the same decisions so far
+    and, where they defer, the same charged cost) are contracted once and copied
+    (:data:`DEDUP_COLUMNS`); on Synthetic- and HIV-sized (c, tau) grids about half the
+    columns are duplicates. This is done with the numba contraction only, whose every
+    output column is a loop of its own, so the result is bitwise that of the full
+    contraction; numpy's ``matmul`` (without numba) keeps every column, as its blocking may
+    round a column differently with a different number of columns.
 
     Args:
         mixed: Policy-mixed transition rows, shape (K, P, S, J).
         values: Next-state values, shape (G, K, J).
     """
+    if DEDUP_COLUMNS and _kernels.HAVE_NUMBA and values.shape[0] > 1:
+        first, inverse = unique_value_rows(values)
+        if len(first) < values.shape[0]:
+            return _contract(mixed, values[first])[:, inverse]
+    return _contract(mixed, values)
+
+
+def _contract(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """:func:`contract_mixtures` for every column."""
     K, P, S, J = mixed.shape
     a = np.ascontiguousarray(mixed.reshape(K, P * S, J), dtype=np.float64)
     b = np.ascontiguousarray(np.transpose(values, (1, 2, 0)), dtype=np.float64)  # (K, J, G)
