@@ -313,10 +313,12 @@ def test_one_step_is_not_pre_emptive_on_synthetic(synthetic_1000):
 
 
 def test_full_sltd_still_finds_the_risky_states(synthetic_1000):
-    """Full SLTD with the new reward model, seed 0: the measured 8.882 (0.1.0's model: 8.958).
+    """Full SLTD with the new reward model: best exact 8.882 at seed 0 (0.1.0's model: 8.958).
 
-    The bound (within 0.2 of the oracle rule's 9.003, above the expert's 5.495 by 3) was set after
-    measuring seeds 0-4 (8.882, 8.991, and see declare_B.md); it fails if the deferral in the risky
+    Measured over data seeds 0-4 (K = 200, B = 5, paper grids): 8.882 / 8.991 / 8.999 / 9.003 /
+    8.940 (mean 8.963) against 0.1.0's 8.958 / 8.972 / 8.999 / 9.003 / 8.979 (mean 8.982); paired
+    difference -0.019 (s.e. 0.017), i.e. unchanged within the seed noise. The bound (within 0.2 of
+    the oracle rule's 9.003) was set after these measurements; it fails if the deferral in the risky
     states is lost.
     """
     P, R, tar, exp, data = synthetic_1000

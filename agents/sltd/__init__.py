@@ -1,10 +1,17 @@
 """SLTD: posterior (``posterior``) ▸ planner (``planner``) ▸ agent (``agent``)."""
 
 from agents.sltd._kernels import set_threads
-from agents.sltd.agent import SLTD
+from agents.sltd.agent import SLTD, UNIDENTIFIED
 from agents.sltd.continuous import BoxGrid, ContinuousSampler, ContinuousSLTD, DiscretizedDeferralPolicy
 from agents.sltd.planner import VARIANTS, plan, plan_loop
-from agents.sltd.posterior import MeanSampler, NumbaSampler, NumpySampler, TabularPosterior
+from agents.sltd.posterior import (
+    REWARD_INPUTS,
+    REWARD_PRIORS,
+    MeanSampler,
+    NumbaSampler,
+    NumpySampler,
+    TabularPosterior,
+)
 
 __all__ = [
     "SLTD",
@@ -13,6 +20,9 @@ __all__ = [
     "ContinuousSampler",
     "DiscretizedDeferralPolicy",
     "VARIANTS",
+    "REWARD_INPUTS",
+    "REWARD_PRIORS",
+    "UNIDENTIFIED",
     "MeanSampler",
     "NumbaSampler",
     "NumpySampler",

@@ -596,12 +596,12 @@ def contract_mixtures(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
     if DEDUP_COLUMNS and _kernels.HAVE_NUMBA and values.shape[0] > 1:
         first, inverse = unique_value_rows(values)
         if len(first) < values.shape[0]:
-            return _contract(mixed, values[first])[:, inverse]
+            return _contract(mixed, values[first], inverse)
     return _contract(mixed, values)
 
 
-def _contract(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """:func:`contract_mixtures` for every column."""
+def _contract(mixed: np.ndarray, values: np.ndarray, inverse: np.ndarray | None = None) -> np.ndarray:
+    """:func:`contract_mixtures` for every column of ``values``, then column ``inverse[g]`` as column g."""
     K, P, S, J = mixed.shape
     a = np.ascontiguousarray(mixed.reshape(K, P * S, J), dtype=np.float64)
     b = np.ascontiguousarray(np.transpose(values, (1, 2, 0)), dtype=np.float64)  # (K, J, G)
@@ -610,6 +610,10 @@ def _contract(mixed: np.ndarray, values: np.ndarray) -> np.ndarray:
         _kernels.batched_matmul(a, b, prod)
     else:
         prod = np.matmul(a, b)  # (K, P·S, G)
+    if inverse is not None:
+        # Copy the columns back along the contiguous axis, before the transposed view: gathering
+        # through the view instead reads with a stride and cost more than the contraction saved.
+        prod = np.take(prod, inverse, axis=2)
     return np.transpose(prod.reshape(K, P, S, -1), (1, 3, 0, 2))
 
 
