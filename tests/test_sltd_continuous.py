@@ -259,3 +259,32 @@ def test_discretized_policy_file_is_read_once(tmp_path, monkeypatch):
     back = DiscretizedDeferralPolicy.load(path)
     assert back == g and back.grid == GRID and len(reads) == 1
     assert type(DeferralPolicy.load(path)) is DeferralPolicy
+
+
+# --- issue 12, item 3: what the reward depends on, on the grid ----------------------------------
+@pytest.mark.parametrize("inputs", ["state", "next_state"])
+def test_reward_inputs_on_the_grid(inputs):
+    """The rewards here depend on the next state (-|x'_0|); each declaration builds its own cells."""
+    data = box_dataset()
+    post = ContinuousPosterior.from_dataset(data, GRID, reward_inputs=inputs, reward_model="normal_gamma")
+    tr = data.transitions()
+    s = GRID.transform(tr["obs"])
+    s2 = GRID.transform(tr["next_obs"])
+    cell = s if inputs == "state" else s2
+    r = post.rewards
+    assert r.pooled and post.reward_inputs == inputs
+    mu0 = tr["reward"].mean()  # the empirical-Bayes prior mean, worth one observation
+    for t in range(T):
+        for c in range(GRID.n_states):
+            x = tr["reward"][(tr["t"] == t) & (cell == c)]
+            want = (mu0 + x.sum()) / (1 + len(x))  # the conjugate posterior mean, from a loop over cells
+            np.testing.assert_allclose(r.mu[t, c], want, rtol=1e-12)
+    if inputs == "state":
+        np.testing.assert_array_equal(r.mu, np.broadcast_to(r.mu[..., :1], r.mu.shape))
+    else:
+        for t in range(T):
+            np.testing.assert_allclose(post.mean_rewards(t), post.mean_transitions(t) @ r.mu[t, :, 0], rtol=1e-14)
+        tar, exp = tables()
+        g = ContinuousSLTD(discretizer=GRID, n_samples=6, n_bootstraps=2, seed=0, reward_inputs=inputs)
+        pol = g.fit(data, tar, exp)
+        assert pol.params["reward_inputs"] == "next_state" and np.isfinite(pol.arrays["value_mean"]).all()
