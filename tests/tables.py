@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from agents.experiments.paper import PAPER
 
-NAME_WIDTH = 24  #: the method column of format_table
+NAME_WIDTH = 30  #: the method column of format_table
 HALF_ULP = 5e-4 + 1e-9  #: rounding to the table's three decimals
 
 
@@ -74,7 +74,7 @@ def assert_paper_columns(rows: dict[str, Row], paper_key: str) -> None:
     """Each printed row's paper columns are the paper's numbers for that method (and env)."""
     paper = PAPER[paper_key]
     for name, row in rows.items():
-        if name not in paper:  # a row the paper has no number for (e.g. "Aug-MDP (expert known)")
+        if name not in paper:  # a row the paper has no number for (e.g. "Augmented-MDP (expert known)")
             assert row.paper is None and row.paper_defer is None, name
             continue
         value, se2, defer = paper[name]

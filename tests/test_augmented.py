@@ -119,17 +119,17 @@ def test_known_and_its_old_name(synthetic_batch):
     _, tar, exp, data = synthetic_batch
     known = AugmentedMDP(cost=0.05, expert_model="known")
     alias = AugmentedMDP(cost=0.05, expert_model="policy")
-    assert alias.expert_model == "known" and known.name == "Aug-MDP (expert known)"
+    assert alias.expert_model == "known" and known.name == "Augmented-MDP (expert known)"
     a, b = known.fit(data, tar, exp), alias.fit(data, tar, exp)
     assert a == b
     none = AugmentedMDP(cost=0.05).fit(data, tar, exp)
     assert not np.array_equal(a.decisions, none.decisions)
-    assert AugmentedMDP(expert_model="behavior").name == "Aug-MDP (behaviour)"
+    assert AugmentedMDP(expert_model="behavior").name == "Augmented-MDP (behaviour)"
 
 
 def test_registry_rows():
     assert make_agent("Augmented-MDP").expert_model == "none"
-    known = make_agent("Aug-MDP (expert known)")
+    known = make_agent("Augmented-MDP (expert known)")
     assert known.expert_model == "known" and known.name in METHODS
 
 

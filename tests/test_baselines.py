@@ -134,7 +134,7 @@ def test_augmented_mdp_plans_on_the_posterior_mean(synth):
     R = np.stack([post.mean_rewards(t) for t in range(15)])
     res = plan_augmented(P, R, tar.table, exp.table, [0.05])
     np.testing.assert_array_equal(g.decisions, res["decisions"][0])
-    assert g.permanent and g.method == "Aug-MDP (expert known)"
+    assert g.permanent and g.method == "Augmented-MDP (expert known)"
     assert g.params["cost"] == 0.05
     np.testing.assert_allclose(g.arrays["defer_value"], res["defer_value"] - 0.05)
     # Optimal stopping: the hand-over region shrinks as the cost grows (V_{t+1} falls by

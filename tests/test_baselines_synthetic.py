@@ -107,7 +107,7 @@ def test_the_literal_myopic_variants_have_no_signal_on_state_rewards(rep, extra,
 def test_augmented_mdp_hands_over_for_good(rep):
     # The expert-aware row (issue 12: the default "Augmented-MDP" no longer knows the expert and
     # hands over only in the trap, where a per-step rule would hand back into it).
-    best = rep.results["Aug-MDP (expert known)"]
+    best = rep.results["Augmented-MDP (expert known)"]
     assert best.policy.permanent
     # Never handing back makes it pay for the expert's carelessness after the risky states,
     # which a per-step rule avoids: the same cells as a per-step rule are worth more.

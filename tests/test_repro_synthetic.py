@@ -83,5 +83,5 @@ def test_table_prints_the_recomputed_figures_beside_the_paper(rep):
         best = max(grid, key=lambda pe: (pe[1].value_mean, -pe[1].defer_frequency))
         assert exact.value_mean == pytest.approx(best[1].value_mean, abs=1e-12), name
         assert rows[name].params == params_text(res.params), name
-        assert len(grid) > 1 or name in ("target", "expert"), name
+        assert len(grid) > 1 or name in ("target", "expert", "expert clone (greedy)", "DisagreementDefer"), name
     assert rows["target"].score == -1.793 and rows["expert"].score == 5.495

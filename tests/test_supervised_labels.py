@@ -50,12 +50,12 @@ def oracle_labels(data, label, reward_inputs):
 
 
 def with_bonus(data, bonus, reward_inputs=None):
-    """A copy of ``data`` whose rewards get ``bonus[(t, s, a)]``, optionally declaring ``reward_inputs``."""
+    """A copy of ``data`` whose rewards get ``bonus[(t, s, a)]``, declaring ``reward_inputs`` (None: no declaration)."""
     tr = data.transitions()
     r = data.rewards.copy()
     for (t, s, a), b in bonus.items():
         r[(tr["t"] == t) & (tr["obs"] == s) & (tr["action"] == a)] += b
-    meta = dict(data.metadata)
+    meta = {k: v for k, v in data.metadata.items() if k != "reward_inputs"}  # collect records the env's
     if reward_inputs is not None:
         meta["reward_inputs"] = reward_inputs
     return dataclasses.replace(data, rewards=r, metadata=meta)
@@ -332,11 +332,16 @@ def test_the_expected_signal_is_constant_on_hiv_fixed_regimens():
 def test_registry_rows():
     from agents.experiments.registry import DEFAULT_METHODS, OPT_IN_METHODS, make_agent
 
-    faithful = make_agent("Mozannar (expert behaviour cloning + deferral)")
-    assert faithful.params == make_agent("Mozannar").params and faithful.label == "expert_action"
-    assert faithful.act == "recommender" and "Mozannar (expert behaviour cloning + deferral)" in OPT_IN_METHODS
-    for name in ("expert clone (greedy)", "Mozannar (immediate reward)", "Madras (immediate reward)"):
-        assert name in OPT_IN_METHODS and name not in DEFAULT_METHODS
+    faithful = make_agent("Mozannar")
+    assert faithful.label == "expert_action" and faithful.act == "recommender"
+    # Every table shows the literal and the faithful variants side by side, the clone and the data-free rule.
+    for name in (
+        "expert clone (greedy)",
+        "Mozannar (immediate reward)",
+        "Madras (immediate reward)",
+        "DisagreementDefer",
+    ):
+        assert name in DEFAULT_METHODS and name not in OPT_IN_METHODS
     assert make_agent("Mozannar (immediate reward)").params["act"] == "target"
     assert make_agent("Madras (immediate reward)").params["unidentified"] == "pooled"
     assert isinstance(make_agent("expert clone (greedy)"), ExpertClone)

@@ -175,9 +175,9 @@ class AugmentedMDP(DeferralAgent):
 
     @property
     def name(self) -> str:
-        """``"Augmented-MDP"``, ``"Aug-MDP (expert known)"`` or ``"Aug-MDP (behaviour)"``."""
-        return {"none": "Augmented-MDP", "known": "Aug-MDP (expert known)"}.get(
-            self.expert_model, "Aug-MDP (behaviour)"
+        """``"Augmented-MDP"``, ``"Augmented-MDP (expert known)"`` or ``"Augmented-MDP (behaviour)"``."""
+        return {"none": "Augmented-MDP", "known": "Augmented-MDP (expert known)"}.get(
+            self.expert_model, "Augmented-MDP (behaviour)"
         )
 
     def _fit_grid(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any, grid: dict) -> dict:

@@ -37,13 +37,19 @@ BASELINES = ("Augmented-MDP", "Mozannar", "Madras")
 #: Short env names used on the command line -> (env id, default batch episodes).
 ENVS: dict[str, tuple[str, int]] = {
     "synthetic": ("sltd/Synthetic-v0", 1000),
+    "synthetic_v1": ("sltd/Synthetic-v1", 1000),
     "diabetes": ("sltd/DiabetesDrift-v0", 10),
     "hiv1": ("sltd/HIV-CaseI-v0", 100),
     "hiv2": ("sltd/HIV-CaseII-v0", 100),
 }
 #: Constructor arguments of the sweep's envs. The tabular methods need discrete states,
 #: so the HIV envs run on their 100-state grid.
-ENV_KWARGS: dict[str, dict[str, Any]] = {"hiv1": {"observation": "grid"}, "hiv2": {"observation": "grid"}}
+ENV_KWARGS: dict[str, dict[str, Any]] = {
+    # The paper's reward scale: a day scores 2·(26.5 − mean risk) (Chandak et al.'s env).
+    "diabetes": {"reward": "normalized_risk"},
+    "hiv1": {"observation": "grid"},
+    "hiv2": {"observation": "grid"},
+}
 
 #: The observation kinds of each env, the sweep's first: ``"grid"`` (Discrete states, every
 #: method) or ``"box"`` (continuous; the SLTD methods run as ContinuousSLTD on the env's
@@ -202,36 +208,27 @@ def _plain(make: Callable[[], Any]) -> Callable[..., Any]:
 METHODS: dict[str, Callable[..., Any]] = {
     **{sltd_method(v, k1): _sltd(v, k1) for k1 in (False, True) for v in VARIANTS},
     "Augmented-MDP": _plain(AugmentedMDP),
-    "Aug-MDP (expert known)": _plain(lambda: AugmentedMDP(expert_model="known")),
+    "Augmented-MDP (expert known)": _plain(lambda: AugmentedMDP(expert_model="known")),
+    # The supervised baselines as the paper ran them: trained on the expert's logged actions
+    # ("Mozannar" is expert behaviour cloning + deferral, its recommender acting), each beside
+    # 0.1.0's literal immediate-reward variant, and the greedy expert clone beside Mozannar.
     "Mozannar": _plain(MozannarDefer),
-    "Madras": _plain(MadrasDefer),
-    "DisagreementDefer": _plain(DisagreementDefer),
-    # The supervised baselines as the paper ran them ("Mozannar" and "Madras" above are these
-    # defaults too), the greedy expert clone beside them, and 0.1.0's literal variants.
-    "Mozannar (expert behaviour cloning + deferral)": _plain(
-        lambda: MozannarDefer(label="expert_action", act="recommender")
-    ),
-    "expert clone (greedy)": _plain(ExpertClone),
     "Mozannar (immediate reward)": _plain(
         lambda: MozannarDefer(label="immediate_reward", act="target", unidentified="pooled")
     ),
+    "expert clone (greedy)": _plain(ExpertClone),
+    "Madras": _plain(MadrasDefer),
     "Madras (immediate reward)": _plain(lambda: MadrasDefer(label="immediate_reward", unidentified="pooled")),
+    # The data-free rule "defer iff the greedy actions differ": a row in every table, for no
+    # claim that SLTD beats the expert stands unless SLTD also beats it.
+    "DisagreementDefer": _plain(DisagreementDefer),
     "target": _plain(lambda: FixedRule("target", always=False)),
     "expert": _plain(lambda: FixedRule("expert", always=True)),
 }
 
-#: Registered methods that a run without ``--methods`` leaves out: the published tables
-#: were measured without them (``DisagreementDefer`` is run by naming it).
-OPT_IN_METHODS = ("DisagreementDefer",)
-# The faithful Mozannar under its descriptive name is the same fit as "Mozannar"; the clone and
-# 0.1.0's literal variants wait for a table whose method column holds their names (24 characters
-# today). Run them by naming them.
-OPT_IN_METHODS += (
-    "Mozannar (expert behaviour cloning + deferral)",
-    "expert clone (greedy)",
-    "Mozannar (immediate reward)",
-    "Madras (immediate reward)",
-)
+#: Registered methods that a run without ``--methods`` leaves out (none: every table shows
+#: the literal and the faithful baselines side by side, and the data-free rule).
+OPT_IN_METHODS: tuple[str, ...] = ()
 #: The methods of a sweep or reproduction that names none, in table order.
 DEFAULT_METHODS = tuple(m for m in METHODS if m not in OPT_IN_METHODS)
 

@@ -98,7 +98,7 @@ def format_table(
     rows = results if isinstance(results, dict) else {r.method: r for r in results}
     paper = PAPER.get(paper_key, {})
     head = (
-        f"{'method':<24}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}{'ident.':>8}   {'paper':>16}"
+        f"{'method':<30}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}{'ident.':>8}   {'paper':>16}"
         f"{'defer':>7}  seeds  best params"
     )
     lines = [title or f"== {paper_key}", head, "-" * len(head)]
@@ -112,11 +112,13 @@ def format_table(
         params = ", ".join(f"{k}={v:g}" for k, v in r.params.items()) or "—"
         ident = "—" if r.identifiable is None else f"{r.identifiable:.2f}"
         lines.append(
-            f"{name:<24}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}{ident:>8}   "
+            f"{name:<30}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}{ident:>8}   "
             f"{paper_s:>16}{pdef:>7}  {r.n_seeds:>5}  {params}"
         )
     lines.append(
         "ident.: share of the composed policy's visits in cells where the batch data identify the target "
-        "(95% of its probability logged)"
+        "(95% of its probability logged). Mozannar = expert behaviour cloning + deferral (labels: the "
+        "logged expert actions; its recommender acts); Madras: the expert-action log-loss; '(immediate reward)': "
+        "0.1.0's literal variants"
     )
     return "\n".join(lines)
