@@ -22,7 +22,7 @@ from agents.experiments.study import deferral_maps
 from agents.experiments.tasks import TaskConfig, logging_policy, make_tasks
 from agents.experiments.trajectories import rollouts
 from agents.sltd import SLTD
-from agents.uncertainty import decompose_uncertainty
+from agents.uncertainty import exact_decomposition
 
 #: Seeds per profile: "fast" is the README's main command (minutes on 2 cores), "full" the paper's protocol.
 PROFILES = {"fast": 2, "full": 5}
@@ -200,8 +200,9 @@ def _figures(
     for label, d in (("all data", data), ("1/20 of the data", data.select(np.arange(max(2, data.n_episodes // 20))))):
         try:
             fit = agent.fit(d, tar, exp)
-            decomps[f"{env}, {label}\n({d.n_episodes} episodes)"] = decompose_uncertainty(
-                e, d, tar, exp, fit, agent=agent, n_models=200, n_trajectories=50, seed=0
+            # Exact first- and second-moment DPs on each sampled MDP (no Monte-Carlo noise).
+            decomps[f"{env}, {label}\n({d.n_episodes} episodes)"] = exact_decomposition(
+                d, tar, exp, fit, env=e, agent=agent, n_models=200, seed=0
             )
         except ValueError:  # that fit never defers: nothing to decompose
             continue
