@@ -1,0 +1,683 @@
+"""Off-policy evaluation (OPE) of deferral policies from logged episodes.
+
+Given episodes logged by a behaviour policy ``mu`` (by default the expert: the data a
+clinic records), :func:`estimate` estimates the value ``E[sum_t r_t]`` of the *evaluated*
+policy: the composition of a deferral rule ``g(s, t)`` with the expert (where it defers)
+and the acting policy (the target, or the rule's own ``acting_policy``), without a
+simulator. Six estimators, all over the finite, undiscounted horizon T of the dataset:
+
+* ``"is"``, ``"wis"``: trajectory-wise importance sampling, plain and self-normalised;
+* ``"pdis"``, ``"pdwis"``: per-decision importance sampling, plain and self-normalised
+  per step (Precup et al. 2000);
+* ``"dr"``: the per-decision doubly robust estimator of Jiang & Li (2016),
+  ``V_DR = sum_t w_t (r_t - Q(x_t, a_t)) + w_{t-1} V(x_t)``, with ``Q``/``V`` from a
+  tabular model fitted to the data (:ref:`the fallback <fallback>` below);
+* ``"fqe"``: fitted Q evaluation with one tabular cell per (t, s, a), i.e. the value of
+  the evaluated policy in the fitted model (the direct method).
+
+Here ``w_t = prod_{k<=t} pi(a_k | x_k) / mu(a_k | t, s_k)``.
+
+**Permanent hand-over rules.** After a permanent rule's first deferral the expert acts
+for the rest of the episode, so the evaluated policy depends on the history. Because the
+rule's decisions are deterministic, the hand-over flag ``m_t`` ("deferred before t") is
+a function of the logged states: IS methods read ``pi(a | x_t)`` at the augmented state
+``x_t = (t, s_t, m_t)`` exactly, and DR and FQE plan on the augmented state space
+(S states x 2 flags). A per-step rule has one flag value and ``x_t = (t, s_t)``.
+
+**Terminal states and episode ends.** An episode that terminates enters an absorbing
+zero-reward sink (as in :func:`sltd_envs.core.tabular_model`): in the sink every policy
+agrees with ``mu`` (ratio 1) and collects nothing, so a terminated episode keeps its
+final weight in the per-step normalisers of ``"pdwis"`` (the standard padding). An
+episode that ends before the horizon *without* terminating is censored: its remaining
+return is unknown and no estimator here can use it without bias, so it is refused.
+
+.. _fallback:
+
+**The fitted model (DR, FQE).** Maximum likelihood per (t, s, a): the logged next states
+(the sink for terminations) and the mean logged reward. A cell never logged at step t
+falls back, in order, to (s, a) pooled over all steps (the dynamics are assumed
+stationary there), to s pooled over steps and actions (the unlogged action is assumed to
+act like the logged ones: the same assumption as SLTD's ``support="observed"``), and for
+a state never logged at all to ending the episode with reward 0 (the model claims
+nothing). DR stays unbiased whatever the fallback, where ``mu`` covers the evaluated
+policy; FQE inherits the fallback's bias. Both report :attr:`OPEResult.coverage`, the
+share of the evaluated policy's action mass (its expected steps under the fitted model)
+that falls on (t, s, a) cells logged at least once, and refuse nothing.
+
+**Intervals.** A percentile bootstrap over whole episodes (``n_boot`` resamples, 2000 by
+default): every resample refits the model (DR, FQE) and, with
+``behavior_policy="estimate"``, the behaviour policy, so the interval includes their
+estimation error. Resample ``b`` is drawn by its own generator, spawned from ``seed``,
+so a replicate does not depend on how the work is chunked. All resamples and policies are
+evaluated in vectorized chunks (a Python loop runs over the horizon, never over
+resamples).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from gymnasium import spaces
+
+from sltd_envs.core.checks import check_count, check_real, check_seed
+from sltd_envs.core.tabular import validate_policy_table
+
+#: The estimators :func:`estimate` knows.
+METHODS = ("is", "wis", "pdis", "pdwis", "dr", "fqe")
+#: The importance-weighted ones, which need the behaviour policy to cover the evaluated one.
+IS_METHODS = ("is", "wis", "pdis", "pdwis")
+#: At most this many float64 entries in one chunk's largest working array (about 40 MB).
+CHUNK_ENTRIES = 5_000_000
+
+
+@dataclass(frozen=True)
+class OPEResult:
+    """An off-policy estimate of a deferral policy's value, with its bootstrap interval.
+
+    Attributes:
+        value: The estimate on the logged data.
+        low, high: The percentile-bootstrap interval at :attr:`level`.
+        method: The estimator (one of :data:`METHODS`).
+        ess: Kish's effective sample size of the trajectory importance weights,
+            ``(sum w)^2 / sum w^2`` (0 when every weight is 0); for DR and FQE too, as a
+            diagnostic of how far the evaluated policy is from the behaviour policy.
+        coverage: Share of the evaluated policy's expected steps, under the fitted model,
+            whose (t, s, a) was logged at least once (1 when the data cover it fully).
+        coverage_pooled: The same share, with (s, a) logged at any step counting as covered.
+        n_episodes: Logged episodes N.
+        n_boot: Bootstrap resamples.
+        level: Confidence level of ``[low, high]``.
+        se: Standard deviation of the bootstrap replicates (a standard error).
+        behavior: ``"expert"``, ``"estimate"`` or ``"given"``: where ``mu`` came from.
+        replicates: The ``n_boot`` bootstrap estimates, in resample order.
+    """
+
+    value: float
+    low: float
+    high: float
+    method: str
+    ess: float
+    coverage: float
+    coverage_pooled: float
+    n_episodes: int
+    n_boot: int
+    level: float
+    se: float
+    behavior: str
+    replicates: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+
+    def __str__(self) -> str:
+        return format_ope(self)
+
+
+def format_ope(result: OPEResult) -> str:
+    """One line: the estimate, its interval and the diagnostics.
+
+    Example: ``dr 0.412 [0.388, 0.437] 95% (2000 resamples, se 0.013) ESS 812.3/5000 coverage 0.970``.
+    """
+    return (
+        f"{result.method} {result.value:.4g} [{result.low:.4g}, {result.high:.4g}] {100 * result.level:g}% "
+        f"({result.n_boot} resamples, se {result.se:.3g}) ESS {result.ess:.1f}/{result.n_episodes} "
+        f"coverage {result.coverage:.3f}"
+    )
+
+
+# --- inputs ---------------------------------------------------------------------------
+def policy_table_for(policy: Any, name: str, shape: tuple[int, int, int], start: int = 0) -> np.ndarray:
+    """The (T, S, A) probability table of a policy in any of the accepted forms.
+
+    Accepted: an object with a ``.table`` (a :class:`~sltd_envs.core.policies.TabularPolicy`),
+    a (T, S, A) array, an (S, A) array (a stationary policy, tiled over T), an object with
+    ``action_probs(obs, t)`` or a callable ``f(obs, t) -> probabilities`` (tabulated at
+    every step and state; ``obs = start + s``).
+
+    Raises:
+        TypeError: for anything else.
+        ValueError: for a table that is no policy, or whose horizon, state or action
+            count differs from ``shape`` (the dataset's).
+    """
+    T, S, A = shape
+    table = getattr(policy, "table", policy)
+    if isinstance(table, np.ndarray | list):
+        table = np.asarray(table, dtype=np.float64)
+        if table.ndim == 2:
+            table = np.broadcast_to(table, (T, *table.shape))
+    else:
+        fn = getattr(policy, "action_probs", None)
+        if fn is None and callable(policy):
+            fn = policy  # a bare f(obs, t) -> probabilities
+        if not callable(fn):
+            raise TypeError(
+                f"{name} must be a TabularPolicy, a (T, S, A) or (S, A) array, or have action_probs(obs, t); "
+                f"got {type(policy).__name__}"
+            )
+        table = np.array([[np.asarray(fn(start + s, t), dtype=np.float64) for s in range(S)] for t in range(T)])
+    if table.ndim != 3:
+        raise ValueError(f"{name} must have shape (T, S, A) or (S, A), got {table.shape}")
+    for what, got, want in zip(("horizon", "state count", "action count"), table.shape, shape, strict=True):
+        if got != want:
+            raise ValueError(f"the dataset's {what} is {want} but the {name}'s is {got}")
+    return validate_policy_table(table, name)
+
+
+def _decisions(deferral_policy: Any, shape: tuple[int, int]) -> tuple[np.ndarray, bool]:
+    """The (T, S) deferral probabilities of a rule (its ``.decisions``, or an array) and its mode."""
+    permanent = bool(getattr(deferral_policy, "permanent", False))
+    g = getattr(deferral_policy, "decisions", deferral_policy)
+    if not isinstance(g, np.ndarray | list):
+        raise TypeError(
+            f"deferral_policy must be a DeferralPolicy or a (T, S) array, got {type(deferral_policy).__name__}"
+        )
+    g = np.asarray(g, dtype=np.float64)
+    if g.ndim != 2:
+        raise ValueError(f"deferral decisions must have shape (T, S), got {g.shape}")
+    for what, got, want in zip(("horizon", "state count"), g.shape, shape, strict=True):
+        if got != want:
+            raise ValueError(f"the dataset's {what} is {want} but the deferral_policy's is {got}")
+    if not np.all(np.isfinite(g)) or np.any(g < 0) or np.any(g > 1):
+        raise ValueError("deferral decisions must lie in [0, 1]")
+    if permanent and not np.all((g == 0) | (g == 1)):
+        # A stochastic hand-over would make the flag a latent variable: IS could not read it.
+        raise ValueError("a permanent deferral rule must have 0/1 decisions")
+    return g, permanent
+
+
+@dataclass
+class _Evaluated:
+    """The evaluated policies: ``pi[p, t, s, m, a]`` at flag ``m`` and the next flag ``nxt[p, t, s, m]``."""
+
+    pi: np.ndarray  # (P, T, S, M, A)
+    nxt: np.ndarray  # (P, T, S, M) int
+    permanent: np.ndarray  # (P,) bool
+
+
+def evaluated_policies(
+    rules: list[Any], target: np.ndarray, expert: np.ndarray, start: int = 0
+) -> tuple[_Evaluated, np.ndarray]:
+    """The mixture tables of every rule; also the (P, T, S) deferral probabilities.
+
+    Flag 1 (handed over for good) exists only for permanent rules; per-step rules never
+    reach it (their next flag is always 0) and their flag-1 row is the flag-0 row.
+    """
+    T, S, A = target.shape
+    P = len(rules)
+    M = 2 if any(bool(getattr(r, "permanent", False)) for r in rules) else 1
+    pi = np.empty((P, T, S, M, A))
+    nxt = np.zeros((P, T, S, M), dtype=np.int64)
+    gs = np.empty((P, T, S))
+    perm = np.zeros(P, dtype=bool)
+    for p, rule in enumerate(rules):
+        g, permanent = _decisions(rule, (T, S))
+        acting = getattr(rule, "acting_policy", None)
+        act = target if acting is None else policy_table_for(acting, "acting_policy", (T, S, A), start)
+        mix = g[..., None] * expert + (1 - g[..., None]) * act
+        pi[p] = mix[:, :, None, :]
+        if permanent:
+            pi[p, :, :, 1] = expert  # handed over: the expert acts whatever g says
+            nxt[p, :, :, 0] = g.astype(np.int64)
+            nxt[p, :, :, 1] = 1
+        gs[p], perm[p] = g, permanent
+    return _Evaluated(pi, nxt, perm), gs
+
+
+@dataclass
+class _Logged:
+    """The logged transitions ordered by step, with the sparse count structures of the model."""
+
+    T: int
+    S: int
+    A: int
+    N: int
+    ep: np.ndarray  # (n,) episode of each transition
+    t: np.ndarray
+    s: np.ndarray
+    a: np.ndarray
+    r: np.ndarray
+    s2: np.ndarray  # next state, S for the sink
+    bounds: np.ndarray  # (T + 1,) transitions of step t are [bounds[t], bounds[t + 1])
+    s0: np.ndarray  # (N,) start states
+    key_counts: sp.csr_matrix  # (T * S * A, N): visits of (t, s, a) per episode
+    key_rewards: sp.csr_matrix  # (T * S * A, N): reward sums
+    cells1: list[tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]]  # per t: (cell counts (C, N), (SA, C), s2)
+    cells2: tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]  # (s, a, s2) pooled over t
+    cells3: tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]  # (s, s2) pooled over t and a
+
+
+def _cells(key: np.ndarray, s2: np.ndarray, ep: np.ndarray, n_keys: int, n_eps: int, S1: int) -> tuple:
+    """Sparse structures of the distinct (key, s2) cells: counts per episode, key incidence, s2."""
+    cell, inv = np.unique(key * S1 + s2, return_inverse=True)
+    C = len(cell)
+    counts = sp.csr_matrix((np.ones(len(key)), (inv, ep)), shape=(C, n_eps))
+    incidence = sp.csr_matrix((np.ones(C), (cell // S1, np.arange(C))), shape=(n_keys, C))
+    return counts, incidence, (cell % S1).astype(np.int64)
+
+
+def _logged(dataset: Any) -> _Logged:
+    """Check a dataset for OPE and build its policy-independent structures."""
+    if not all(hasattr(dataset, k) for k in ("observation_space", "action_space", "horizon", "transitions")):
+        raise TypeError(f"dataset must be an EpisodeDataset, got {type(dataset).__name__}")
+    if not isinstance(dataset.observation_space, spaces.Discrete):
+        raise ValueError("off-policy evaluation needs Discrete observations; discretize continuous states first")
+    T, S, A, N = dataset.horizon, int(dataset.observation_space.n), int(dataset.action_space.n), dataset.n_episodes
+    tr = dataset.transitions()
+    lengths = np.asarray(dataset.episode_lengths)
+    last = np.cumsum(lengths) - 1
+    early = np.flatnonzero((lengths < T) & ~np.asarray(tr["terminated"])[last])
+    if early.size:
+        i = int(early[0])
+        raise ValueError(
+            f"episode {i} ends at step {lengths[i]} < horizon {T} without terminating ({early.size} such episodes): "
+            "OPE of the T-step value needs whole episodes, terminated or run to the horizon"
+        )
+    ep = np.repeat(np.arange(N), lengths)
+    o0, a0 = int(dataset.observation_space.start), int(dataset.action_space.start)
+    t = np.asarray(tr["t"], dtype=np.int64)
+    order = np.argsort(t, kind="stable")  # by step, episodes in order within a step
+    ep, t = ep[order], t[order]
+    s = np.asarray(tr["obs"], dtype=np.int64)[order] - o0
+    a = np.asarray(tr["action"], dtype=np.int64)[order] - a0
+    r = np.asarray(tr["reward"], dtype=np.float64)[order]
+    s2 = np.where(np.asarray(tr["terminated"])[order], S, np.asarray(tr["next_obs"], dtype=np.int64)[order] - o0)
+    bounds = np.searchsorted(t, np.arange(T + 1))
+    key = (t * S + s) * A + a
+    n = len(t)
+    key_counts = sp.csr_matrix((np.ones(n), (key, ep)), shape=(T * S * A, N))
+    key_rewards = sp.csr_matrix((r, (key, ep)), shape=(T * S * A, N))
+    cells1 = []
+    for k in range(T):
+        sl = slice(bounds[k], bounds[k + 1])
+        cells1.append(_cells(s[sl] * A + a[sl], s2[sl], ep[sl], S * A, N, S + 1))
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]]) + np.arange(N)  # each episode's first observation row
+    s0 = np.asarray(dataset.observations, dtype=np.int64)[first] - o0
+    return _Logged(
+        T, S, A, N, ep, t, s, a, r, s2, bounds, s0, key_counts, key_rewards,
+        cells1, _cells(s * A + a, s2, ep, S * A, N, S + 1), _cells(s, s2, ep, S, N, S + 1),
+    )  # fmt: skip
+
+
+def _flags(log: _Logged, ev: _Evaluated, gs: np.ndarray) -> np.ndarray:
+    """(P, n) hand-over flag m_j of every logged transition: deferred at an earlier step (permanent rules)."""
+    P = len(ev.permanent)
+    m = np.zeros((P, len(log.t)), dtype=np.int64)
+    if not ev.permanent.any():
+        return m
+    state = np.zeros((P, log.N), dtype=np.int64)
+    for k in range(log.T):
+        sl = slice(log.bounds[k], log.bounds[k + 1])
+        e = log.ep[sl]
+        m[:, sl] = state[:, e]
+        state[:, e] = np.where(ev.permanent[:, None], state[:, e] | (gs[:, k, log.s[sl]] > 0), 0)
+    return m
+
+
+def _behavior(behavior_policy: Any, expert: np.ndarray, shape: tuple[int, int, int], start: int) -> tuple:
+    """The behaviour table (``None`` for ``"estimate"``) and its label."""
+    if behavior_policy is None:
+        return expert, "expert"
+    if isinstance(behavior_policy, str):
+        if behavior_policy != "estimate":
+            raise ValueError(f"behavior_policy must be None, 'estimate' or a policy, got {behavior_policy!r}")
+        return None, "estimate"
+    return policy_table_for(behavior_policy, "behavior_policy", shape, start), "given"
+
+
+def _check_behavior(log: _Logged, mu: np.ndarray) -> None:
+    """Refuse a behaviour policy that gives a logged action probability 0."""
+    zero = np.flatnonzero(mu[log.t, log.s, log.a] <= 0)
+    if zero.size:
+        j = zero[0]
+        raise ValueError(
+            f"behavior policy probabilities are 0 on {zero.size} logged actions, e.g. episode {log.ep[j]} step "
+            f"{log.t[j]} (state {log.s[j]}, action {log.a[j]}): the data cannot come from this behaviour policy"
+        )
+
+
+def _check_support(log: _Logged, ev: _Evaluated, m: np.ndarray, mu: np.ndarray, method: str) -> None:
+    """Refuse IS where the evaluated policy puts mass on an action ``mu`` never takes at a logged state."""
+    for p in range(len(ev.permanent)):
+        pi = ev.pi[p, log.t, log.s, m[p]]  # (n, A)
+        bad = (pi > 0) & (mu[log.t, log.s] <= 0)
+        if bad.any():
+            rows, acts = np.nonzero(bad)
+            cells = sorted({(int(log.t[j]), int(log.s[j]), int(b)) for j, b in zip(rows, acts, strict=True)})
+            shown = ", ".join(f"(t={t}, s={s}, a={b})" for t, s, b in cells[:5])
+            more = f" and {len(cells) - 5} more" if len(cells) > 5 else ""
+            raise ValueError(
+                f"method {method!r}: the evaluated policy puts mass on actions the behaviour policy never takes, "
+                f"in {len(cells)} (t, s, a) cells at logged states: {shown}{more}. Importance weights cannot "
+                "correct for them; use method='dr' or 'fqe', which report the covered share"
+            )
+
+
+# --- the vectorized core ----------------------------------------------------------------
+def _chunk_size(log: _Logged, P: int, M: int, n_boot: int) -> int:
+    """Resamples per chunk, so that the largest working array stays within :data:`CHUNK_ENTRIES`."""
+    per_resample = max(log.N * P, log.T * log.S * log.A, log.S * log.A * M * P, 1)
+    return int(max(1, min(n_boot, CHUNK_ENTRIES // per_resample)))
+
+
+def _select(n1: np.ndarray, n2: np.ndarray, n3: np.ndarray, x1: np.ndarray, x2: np.ndarray, x3: np.ndarray):
+    """The fallback: x1 / n1 where n1 > 0, else x2 / n2, else x3 / n3, else 0 (broadcast)."""
+    out = np.zeros(np.broadcast_shapes(x1.shape, x2.shape, x3.shape))
+    for n, x in ((n3, x3), (n2, x2), (n1, x1)):  # finest last, so it wins
+        mask = np.broadcast_to(n > 0, out.shape)
+        np.divide(np.broadcast_to(x, out.shape), np.broadcast_to(n, out.shape), out=out, where=mask)
+    return out
+
+
+def _run(
+    log: _Logged,
+    ev: _Evaluated,
+    m: np.ndarray,
+    mu: np.ndarray | None,
+    method: str,
+    C: np.ndarray,
+    reward: tuple[np.ndarray, ...] | None = None,
+) -> np.ndarray:
+    """The (P, B) estimates of ``method`` for episode multiplicities ``C`` (N, B).
+
+    ``reward`` replaces the fitted rewards of the FQE pass by fixed (T, S, A) tables
+    (one estimate per table, stacked on the first axis; for the coverage shares).
+    """
+    T, S, A, N = log.T, log.S, log.A, log.N
+    P, B = len(ev.permanent), C.shape[1]
+    n1 = (log.key_counts @ C).reshape(T, S, A, B)
+    pi_log = ev.pi[np.arange(P)[:, None], log.t, log.s, m, log.a].T  # (n, P)
+
+    def ratios(sl: slice, k: int) -> np.ndarray:
+        """(n_t, P, B) importance ratios of the transitions at step k."""
+        if mu is not None:
+            return (pi_log[sl] / mu[k, log.s[sl], log.a[sl]][:, None])[:, :, None]
+        counts = n1[k, log.s[sl]]  # (n_t, A, B)
+        hit, total = counts[np.arange(sl.stop - sl.start), log.a[sl]], counts.sum(axis=1)
+        # An episode a resample leaves out may meet mu_hat = 0/0; its multiplicity 0 drops it.
+        mu_hat = np.divide(hit, total, out=np.ones_like(hit), where=hit > 0)
+        return pi_log[sl][:, :, None] / mu_hat[:, None, :]
+
+    if method in IS_METHODS:
+        w = np.ones((N, P, B))
+        G = np.zeros((N, P, B)) if method in ("is", "wis") else None
+        total = np.zeros((P, B))
+        den = np.broadcast_to(C.sum(axis=0), (P, B)).copy()  # sum_i c_i w_i with every w_i = 1
+        for k in range(T):
+            sl = slice(log.bounds[k], log.bounds[k + 1])
+            if sl.start == sl.stop:
+                break
+            e, c = log.ep[sl], C[log.ep[sl]][:, None, :]  # (n_t, 1, B)
+            old = w[e]
+            w[e] = old * ratios(sl, k)
+            r = log.r[sl][:, None, None]
+            if G is not None:
+                G[e] += r
+            elif method == "pdis":
+                total += (c * w[e] * r).sum(axis=0) / N
+            else:
+                den += (c * (w[e] - old)).sum(axis=0)  # terminated episodes keep their weight: padding
+                num = (c * w[e] * r).sum(axis=0)
+                total += np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+        if method == "is":
+            return (C[:, None, :] * w * G).sum(axis=0) / N
+        if method == "wis":
+            num, d = (C[:, None, :] * w * G).sum(axis=0), (C[:, None, :] * w).sum(axis=0)
+            return np.divide(num, d, out=np.zeros_like(num), where=d > 0)
+        return total
+
+    # The fitted model, pooled levels (counts and reward sums per resample).
+    rs1 = (log.key_rewards @ C).reshape(T, S, A, B)
+    n2, rs2 = n1.sum(axis=0), rs1.sum(axis=0)  # (S, A, B)
+    n3, rs3 = n2.sum(axis=1), rs2.sum(axis=1)  # (S, B)
+    cnt2 = log.cells2[0] @ C
+    cnt3 = log.cells3[0] @ C
+    M = ev.pi.shape[3]
+    n_rewards = 1 if reward is None else len(reward)
+    V = np.zeros((n_rewards, S + 1, M, P, B))  # V_{t+1}; the sink's row stays 0
+    run = np.zeros((N, P, B))  # the DR recursion, per episode
+    iS, iP = np.arange(S)[:, None, None], np.arange(P)[None, None, :]
+
+    def expect(cells: tuple, cnt: np.ndarray, Vn: np.ndarray, n_keys: int) -> np.ndarray:
+        """Sum over cells of count * V(s2), per key: (n_keys, n_rewards, M, P, B)."""
+        _, inc, s2 = cells
+        X = cnt[:, None, None, None, :] * Vn[:, s2].transpose(1, 0, 2, 3, 4)  # (C, R, M, P, B)
+        return (inc @ X.reshape(len(s2), n_rewards * M * P * B)).reshape(n_keys, n_rewards, M, P, B)
+
+    for k in range(T - 1, -1, -1):
+        cells1 = log.cells1[k]
+        E1 = expect(cells1, cells1[0] @ C, V, S * A).reshape(S, A, n_rewards, M, P, B)
+        E2 = expect(log.cells2, cnt2, V, S * A).reshape(S, A, n_rewards, M, P, B)
+        E3 = expect(log.cells3, cnt3, V, S)[:, None]
+        shape = (S, A, 1, 1, 1, B)
+        nn1, nn2, nn3 = n1[k].reshape(shape), n2.reshape(shape), n3[:, None].reshape(S, 1, 1, 1, 1, B)
+        E = _select(nn1, nn2, nn3, E1, E2, E3)  # (S, A, R, M', P, B)
+        if reward is None:
+            Rk = _select(n1[k], n2, n3[:, None], rs1[k], rs2, rs3[:, None])[:, :, None]  # (S, A, 1, B)
+        else:
+            Rk = np.stack([rw[k] for rw in reward], axis=-1)[:, :, :, None]  # (S, A, R, 1)
+        # Q[s, m, p, a, r, b]: the next flag depends on (p, t, s, m).
+        nxt = ev.nxt[:, k].transpose(1, 2, 0)  # (S, M, P)
+        Enext = E.transpose(0, 3, 4, 1, 2, 5)[iS, nxt, iP]  # (S, M, P, A, R, B)
+        Q = Rk[:, None, None] + Enext  # (S, 1, 1, A, R, B) + (S, M, P, A, R, B)
+        pik = ev.pi[:, k].transpose(1, 2, 0, 3)  # (S, M, P, A)
+        Vk = np.einsum("smpa,smparb->rsmpb", pik, Q)
+        if method == "dr":
+            sl = slice(log.bounds[k], log.bounds[k + 1])
+            if sl.start < sl.stop:
+                e, s, a = log.ep[sl], log.s[sl], log.a[sl]
+                mm = m[:, sl].T  # (n_t, P)
+                q = Q[s[:, None], mm, iP[0], a[:, None], 0]  # (n_t, P, B)
+                v = Vk[0][s[:, None], mm, iP[0]]  # (n_t, P, B)
+                run[e] = v + ratios(sl, k) * (log.r[sl][:, None, None] + run[e] - q)
+        V[:, :S] = Vk
+    if method == "dr":
+        return (C[:, None, :] * run).sum(axis=0) / N
+    start = V[:, log.s0, 0]  # (R, N, P, B) at flag 0
+    values = (C[None, :, None, :] * start).sum(axis=1) / N  # (R, P, B)
+    return values if reward is not None else values[0]
+
+
+def _resample_counts(seed: int, first: int, size: int, N: int) -> np.ndarray:
+    """(N, size) episode multiplicities of resamples ``first .. first + size - 1`` (one generator each)."""
+    children = np.random.SeedSequence(seed).spawn(first + size)[first:]
+    idx = np.stack([np.random.default_rng(c).integers(0, N, size=N) for c in children])
+    return np.stack([np.bincount(row, minlength=N) for row in idx], axis=1).astype(np.float64)
+
+
+def resample_indices(seed: int, n_boot: int, n_episodes: int) -> np.ndarray:
+    """The (n_boot, N) episode indices of the bootstrap resamples :func:`estimate` draws for ``seed``.
+
+    ``estimate(...).replicates[b]`` is the estimate on ``dataset.select(resample_indices(...)[b])``.
+    """
+    children = np.random.SeedSequence(seed).spawn(n_boot)
+    return np.stack([np.random.default_rng(c).integers(0, n_episodes, size=n_episodes) for c in children])
+
+
+@dataclass
+class _Prepared:
+    log: _Logged
+    ev: _Evaluated
+    m: np.ndarray
+    mu: np.ndarray | None
+    behavior: str
+
+
+def _prepare(
+    dataset: Any, target_policy: Any, expert_policy: Any, rules: list[Any], behavior_policy: Any, method: str
+) -> _Prepared:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    log = _logged(dataset)
+    shape = (log.T, log.S, log.A)
+    start = int(dataset.observation_space.start)
+    target = policy_table_for(target_policy, "target_policy", shape, start)
+    expert = policy_table_for(expert_policy, "expert_policy", shape, start)
+    ev, gs = evaluated_policies(rules, target, expert, start)
+    m = _flags(log, ev, gs)
+    mu, behavior = _behavior(behavior_policy, expert, shape, start)
+    if mu is not None:
+        _check_behavior(log, mu)
+    if method in IS_METHODS:
+        if mu is None:
+            counts = np.asarray(log.key_counts.sum(axis=1)).reshape(shape)
+            mu_support = counts
+        else:
+            mu_support = mu
+        _check_support(log, ev, m, mu_support, method)
+    return _Prepared(log, ev, m, mu, behavior)
+
+
+def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float) -> list[OPEResult]:
+    """The :class:`OPEResult` of every evaluated policy (common resamples)."""
+    log, ev, m, mu = prep.log, prep.ev, prep.m, prep.mu
+    P, N = len(ev.permanent), log.N
+    ones = np.ones((N, 1))
+    W = _trajectory_weights(log, ev, m, mu)  # (N, P) on the full data
+    if method in ("wis", "pdwis") and not np.all(W.max(axis=0) > 0):
+        p = int(np.flatnonzero(~(W.max(axis=0) > 0))[0])
+        raise ValueError(
+            f"method {method!r}: every logged episode has importance weight 0 under evaluated policy {p} "
+            "(each takes an action the evaluated policy never takes), so the self-normalised estimate is 0/0; "
+            "use method='dr' or 'fqe', or log with a behaviour policy closer to the evaluated one"
+        )
+    point = _run(log, ev, m, mu, method, ones)[:, 0]
+    if not np.all(np.isfinite(point)):
+        raise ValueError(f"method {method!r} gave a non-finite estimate (importance weights overflow)")
+    ess = np.where(np.any(W > 0, axis=0), W.sum(axis=0) ** 2 / np.maximum((W**2).sum(axis=0), 1e-300), 0.0)
+    # Coverage: expected covered steps / expected steps under the fitted model.
+    logged1 = (np.asarray(log.key_counts.sum(axis=1)).reshape(log.T, log.S, log.A) > 0).astype(np.float64)
+    logged2 = np.broadcast_to(logged1.any(axis=0), logged1.shape).astype(np.float64)
+    steps, cov1, cov2 = _run(log, ev, m, mu, "fqe", ones, reward=(np.ones_like(logged1), logged1, logged2))[..., 0]
+    coverage = np.divide(cov1, steps, out=np.ones(P), where=steps > 0)
+    coverage_pooled = np.divide(cov2, steps, out=np.ones(P), where=steps > 0)
+    reps = np.empty((P, n_boot))
+    chunk = _chunk_size(log, P, ev.pi.shape[3], n_boot)
+    for b0 in range(0, n_boot, chunk):
+        size = min(chunk, n_boot - b0)
+        reps[:, b0 : b0 + size] = _run(log, ev, m, mu, method, _resample_counts(seed, b0, size, N))
+    if not np.all(np.isfinite(reps)):
+        raise ValueError(f"method {method!r} gave non-finite bootstrap estimates (importance weights overflow)")
+    alpha = (1 - level) / 2
+    lows, highs = np.quantile(reps, [alpha, 1 - alpha], axis=1)
+    se = reps.std(axis=1, ddof=1) if n_boot > 1 else np.zeros(P)
+    return [
+        OPEResult(
+            value=float(point[p]),
+            low=float(lows[p]),
+            high=float(highs[p]),
+            method=method,
+            ess=float(ess[p]),
+            coverage=float(coverage[p]),
+            coverage_pooled=float(coverage_pooled[p]),
+            n_episodes=N,
+            n_boot=n_boot,
+            level=level,
+            se=float(se[p]),
+            behavior=prep.behavior,
+            replicates=reps[p].copy(),
+        )
+        for p in range(P)
+    ]
+
+
+def _trajectory_weights(log: _Logged, ev: _Evaluated, m: np.ndarray, mu: np.ndarray | None) -> np.ndarray:
+    """(N, P) full-trajectory importance weights on the logged data."""
+    P = len(ev.permanent)
+    pi_log = ev.pi[np.arange(P)[:, None], log.t, log.s, m, log.a].T  # (n, P)
+    if mu is None:
+        counts = np.asarray(log.key_counts.sum(axis=1)).reshape(log.T, log.S, log.A)
+        mu_log = counts[log.t, log.s, log.a] / counts[log.t, log.s].sum(axis=1)
+    else:
+        mu_log = mu[log.t, log.s, log.a]
+    W = np.ones((log.N, P))
+    np.multiply.at(W, log.ep, pi_log / mu_log[:, None])
+    return W
+
+
+def _check_run_args(n_boot: Any, level: Any, seed: Any) -> tuple[int, float, int]:
+    level = check_real(level, "level")
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    n_boot = check_count(n_boot, "n_boot")
+    need = int(np.ceil(2 / (1 - level)))
+    if n_boot < need:
+        # Fewer resamples leave no replicate beyond a percentile of the interval.
+        raise ValueError(f"n_boot must be >= {need} for a {100 * level:g}% interval, got {n_boot}")
+    return n_boot, level, check_seed(seed)
+
+
+def estimate(
+    dataset: Any,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policy: Any,
+    method: str = "dr",
+    behavior_policy: Any = None,
+    seed: int = 0,
+    n_boot: int = 2000,
+    *,
+    level: float = 0.95,
+) -> OPEResult:
+    """Estimate a deferral policy's value from logged episodes, with a bootstrap interval.
+
+    The evaluated policy acts, at step t in state s, with the expert where the rule
+    defers and with the acting policy (``deferral_policy.acting_policy`` when the rule has
+    one, else the target) elsewhere; after a permanent rule's first deferral, with the
+    expert for good. See the module docstring for the estimators, the fitted model and
+    the interval.
+
+    Args:
+        dataset: An :class:`agents.EpisodeDataset` with Discrete observations, logged by
+            the behaviour policy; every episode terminates or runs to the horizon.
+        target_policy, expert_policy: A :class:`~sltd_envs.core.policies.TabularPolicy`,
+            a (T, S, A) or (S, A) array, or an object with ``action_probs(obs, t)``, with
+            the dataset's horizon, states and actions.
+        deferral_policy: A :class:`agents.DeferralPolicy` (or a (T, S) array of decisions,
+            or of deferral probabilities for a stochastic per-step rule).
+        method: One of :data:`METHODS`; ``"dr"`` by default.
+        behavior_policy: The logging policy ``mu``: ``None`` (the expert's probabilities),
+            ``"estimate"`` (counts per (t, s), refitted on every resample) or a policy.
+        seed: Seeds the bootstrap resamples.
+        n_boot: Bootstrap resamples, at least ``2 / (1 - level)`` (40 at 95%).
+        level: Confidence level of the interval.
+
+    Returns:
+        An :class:`OPEResult`.
+
+    Raises:
+        TypeError: for a dataset, policy or rule of an unknown kind.
+        ValueError: for an unknown method or behaviour, a policy or rule whose horizon,
+            states or actions differ from the dataset's, behaviour probabilities of 0 on a
+            logged action, (IS methods) evaluated-policy mass on actions the behaviour
+            policy never takes at a logged state (the cells are named), a censored
+            episode, or too few resamples.
+    """
+    n_boot, level, seed = _check_run_args(n_boot, level, seed)
+    prep = _prepare(dataset, target_policy, expert_policy, [deferral_policy], behavior_policy, method)
+    return _results(prep, method, seed, n_boot, level)[0]
+
+
+def estimate_many(
+    dataset: Any,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policies: list[Any],
+    method: str = "dr",
+    behavior_policy: Any = None,
+    seed: int = 0,
+    n_boot: int = 2000,
+    *,
+    level: float = 0.95,
+) -> list[OPEResult]:
+    """:func:`estimate` for several rules at once, on common resamples (one vectorized pass).
+
+    ``estimate_many(..., rules, ...)[j]`` equals ``estimate(..., rules[j], ...)`` (up to
+    floating-point summation order); the rules share every resample, so their
+    differences are paired.
+    """
+    n_boot, level, seed = _check_run_args(n_boot, level, seed)
+    rules = list(deferral_policies)
+    if not rules:
+        raise ValueError("deferral_policies must hold at least one rule")
+    prep = _prepare(dataset, target_policy, expert_policy, rules, behavior_policy, method)
+    return _results(prep, method, seed, n_boot, level)
