@@ -6,6 +6,8 @@ from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.identifiability import identifiability, identifiable_share
+from agents.ope import OPEResult
+from agents.selection import Selection, select
 from agents.sltd import SLTD
 from agents.uncertainty import UncertaintyDecomposition, decompose_uncertainty
 
@@ -22,7 +24,9 @@ __all__ = [
     "EvalResult",
     "MadrasDefer",
     "MozannarDefer",
+    "OPEResult",
     "OnlineDeferral",
+    "Selection",
     "UncertaintyDecomposition",
     "collect",
     "decompose_uncertainty",
@@ -31,4 +35,5 @@ __all__ = [
     "exact_value",
     "identifiability",
     "identifiable_share",
+    "select",
 ]

@@ -66,7 +66,7 @@ from sltd_envs.core.checks import check_count, check_real, check_seed
 from sltd_envs.core.tabular import validate_policy_table
 
 #: The estimators :func:`estimate` knows.
-METHODS = ("is", "wis", "pdis", "pdwis", "dr", "fqe")
+METHODS = ("is", "wis", "pdis", "pdwis", "dr", "wdr", "fqe")
 #: The importance-weighted ones, which need the behaviour policy to cover the evaluated one.
 IS_METHODS = ("is", "wis", "pdis", "pdwis")
 #: At most this many float64 entries in one chunk's largest working array (about 40 MB).
@@ -353,9 +353,15 @@ def _check_support(log: _Logged, ev: _Evaluated, m: np.ndarray, mu: np.ndarray, 
 
 
 # --- the vectorized core ----------------------------------------------------------------
-def _chunk_size(log: _Logged, P: int, M: int, n_boot: int) -> int:
+def _chunk_size(log: _Logged, P: int, M: int, n_boot: int, fixed: bool) -> int:
     """Resamples per chunk, so that the largest working array stays within :data:`CHUNK_ENTRIES`."""
-    per_resample = max(log.N * P, log.T * log.S * log.A, log.S * log.A * M * P, 1)
+    n = len(log.t)
+    per_resample = max(
+        log.T * log.S * log.A,  # the (t, s, a) counts
+        log.S * log.A * M * P * 3,  # Q, with up to three reward tables
+        min(n, log.T * log.S * M * log.A) * P if fixed else 3 * n * P,  # aggregated or per-resample weights
+        log.N * P,
+    )
     return int(max(1, min(n_boot, CHUNK_ENTRIES // per_resample)))
 
 
@@ -368,11 +374,146 @@ def _select(n1: np.ndarray, n2: np.ndarray, n3: np.ndarray, x1: np.ndarray, x2: 
     return out
 
 
+def _pi_logged(log: _Logged, ev: _Evaluated, m: np.ndarray) -> np.ndarray:
+    """(n, P) probability of each logged action under each evaluated policy."""
+    return ev.pi[np.arange(len(ev.permanent))[:, None], log.t, log.s, m, log.a].T
+
+
+class _FixedWeights:
+    """Importance weights of a known behaviour policy: the same on every resample.
+
+    Every per-step sum the estimators need is linear in the episode multiplicities, so it
+    is a sparse matrix (rows: step x policy, or logged augmented cells) times the (N, B)
+    multiplicities: one pass in compiled code per chunk, whatever the number of resamples.
+    """
+
+    def __init__(self, log: _Logged, ev: _Evaluated, m: np.ndarray, mu: np.ndarray) -> None:
+        T, S, A, N = log.T, log.S, log.A, log.N
+        P, M = len(ev.permanent), ev.pi.shape[3]
+        rho = _pi_logged(log, ev, m) / mu[log.t, log.s, log.a][:, None]
+        w, wprev, state = np.empty_like(rho), np.empty_like(rho), np.ones((N, P))
+        for k in range(T):
+            sl = slice(log.bounds[k], log.bounds[k + 1])
+            e = log.ep[sl]
+            wprev[sl] = state[e]
+            state[e] = state[e] * rho[sl]
+            w[sl] = state[e]
+        self.W = state  # (N, P): a terminated episode keeps its final weight (the sink's ratio is 1)
+        G = np.bincount(log.ep, weights=log.r, minlength=N)
+        self.WG = state * G[:, None]
+        self.Gw = np.zeros((N, P))
+        np.add.at(self.Gw, log.ep, w * log.r[:, None])
+        ep = np.repeat(log.ep, P)
+        rows = (log.t[:, None] * P + np.arange(P)).ravel()
+        self.num = sp.csr_matrix(((w * log.r[:, None]).ravel(), (rows, ep)), shape=(T * P, N))
+        self.dden = sp.csr_matrix(((w - state[log.ep]).ravel(), (rows, ep)), shape=(T * P, N))
+        # Logged augmented cells (t, p, s, m, a), sorted by t and then p: the DR sums.
+        key = (((log.t[:, None] * P + np.arange(P)) * S + log.s[:, None]) * M + m.T) * A + log.a[:, None]
+        cells, inv = np.unique(key.ravel(), return_inverse=True)
+        self.zq = sp.csr_matrix((w.ravel(), (inv, ep)), shape=(len(cells), N))
+        self.zv = sp.csr_matrix((wprev.ravel(), (inv, ep)), shape=(len(cells), N))
+        self.a_k, rest = cells % A, cells // A
+        self.m_k, rest = rest % M, rest // M
+        self.s_k, rest = rest % S, rest // S
+        self.p_k, self.t_k = rest % P, rest // P
+        self.cell_bounds = np.searchsorted(self.t_k, np.arange(T + 1))
+        self.P, self.T = P, T
+
+    def chunk(self, C: np.ndarray) -> None:
+        """Multiply the sparse sums by this chunk's multiplicities (N, B)."""
+        B = C.shape[1]
+        self.numC = (self.num @ C).reshape(self.T, self.P, B)
+        self.denC = (self.dden @ C).reshape(self.T, self.P, B) + (self.W.T @ C)[None]
+        self.C = C
+        self._zq, self._zv = None, None
+
+    def den(self, k: int) -> np.ndarray:
+        """(P, B) normaliser sum_i c_i w_ik of step k (terminated episodes keep their final weight)."""
+        return self.denC[k]
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(P, B) sums of c_i W_i G_i, c_i W_i and c_i sum_t w_it r_it."""
+        return self.WG.T @ self.C, self.W.T @ self.C, self.Gw.T @ self.C
+
+    def step(self, k: int, Q: np.ndarray | None = None, V: np.ndarray | None = None) -> tuple:
+        """Step k: reward sum and normaliser (P, B); with Q (S, M, P, A, B) and V (S, M, P, B), the DR sums."""
+        if Q is None:
+            return self.numC[k], self.denC[k]
+        if self._zq is None:
+            self._zq, self._zv = self.zq @ self.C, self.zv @ self.C
+        lo, hi = self.cell_bounds[k], self.cell_bounds[k + 1]
+        out = np.zeros((2, self.P, self.C.shape[1]))
+        if lo < hi:
+            s, mm, p, a = self.s_k[lo:hi], self.m_k[lo:hi], self.p_k[lo:hi], self.a_k[lo:hi]
+            terms = np.stack([Q[s, mm, p, a] * self._zq[lo:hi], V[s, mm, p] * self._zv[lo:hi]])
+            first = np.flatnonzero(np.r_[True, p[1:] != p[:-1]])  # cells are sorted by p within a step
+            out[:, p[first]] = np.add.reduceat(terms, first, axis=1)
+        return self.numC[k], self.denC[k], out[0], out[1]
+
+
+class _ResampledWeights:
+    """Importance weights of a behaviour policy estimated by counts per (t, s), refitted per resample."""
+
+    def __init__(self, log: _Logged, ev: _Evaluated, m: np.ndarray) -> None:
+        self.log, self.P = log, len(ev.permanent)
+        self.pi_log = _pi_logged(log, ev, m)
+        self.m = m
+
+    def chunk(self, C: np.ndarray, n1: np.ndarray) -> None:
+        log, P, B = self.log, self.P, C.shape[1]
+        T, S, A = log.T, log.S, log.A
+        flat = n1.reshape(T * S, A, B)
+        ts = log.t * S + log.s
+        hit, total = flat[ts, log.a], flat[ts].sum(axis=1)  # (n, B)
+        # A transition a resample leaves out may meet 0/0; its multiplicity 0 drops it.
+        mu_hat = np.divide(hit, total, out=np.ones_like(hit), where=hit > 0)
+        self.c = C[log.ep]  # (n, B) multiplicity of each transition's episode
+        self.w, self.wprev = np.empty((len(log.t), P, B)), np.empty((len(log.t), P, B))
+        state = np.ones((log.N, P, B))
+        for k in range(T):
+            sl = slice(log.bounds[k], log.bounds[k + 1])
+            e = log.ep[sl]
+            self.wprev[sl] = state[e]
+            state[e] = state[e] * (self.pi_log[sl][:, :, None] / mu_hat[sl][:, None, :])
+            self.w[sl] = state[e]
+        self.W = state
+        self.C = C
+        self.den_t = np.empty((T, P, B))
+        den = np.broadcast_to(C.sum(axis=0), (P, B)).copy()
+        for k in range(T):
+            sl = slice(log.bounds[k], log.bounds[k + 1])
+            den = den + np.einsum("jb,jpb->pb", self.c[sl], self.w[sl] - self.wprev[sl])
+            self.den_t[k] = den
+
+    def den(self, k: int) -> np.ndarray:
+        """(P, B) normaliser sum_i c_i w_ik of step k (terminated episodes keep their final weight)."""
+        return self.den_t[k]
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        log = self.log
+        G = np.bincount(log.ep, weights=log.r, minlength=log.N)
+        cw = np.einsum("ib,ipb->pb", self.C, self.W)
+        return np.einsum("ib,ipb,i->pb", self.C, self.W, G), cw, np.einsum("jb,jpb,j->pb", self.c, self.w, log.r)
+
+    def step(self, k: int, Q: np.ndarray | None = None, V: np.ndarray | None = None) -> tuple:
+        log = self.log
+        sl = slice(log.bounds[k], log.bounds[k + 1])
+        c, w = self.c[sl], self.w[sl]
+        num = np.einsum("jb,jpb,j->pb", c, w, log.r[sl])
+        if Q is None:
+            return num, self.den_t[k]
+        s, a, mm = log.s[sl][:, None], log.a[sl][:, None], self.m[:, sl].T
+        p = np.arange(self.P)[None, :]
+        q = np.einsum("jb,jpb,jpb->pb", c, w, Q[s, mm, p, a])
+        v = np.einsum("jb,jpb,jpb->pb", c, self.wprev[sl], V[s, mm, p])
+        return num, self.den_t[k], q, v
+
+
 def _run(
     log: _Logged,
     ev: _Evaluated,
     m: np.ndarray,
-    mu: np.ndarray | None,
+    weights: _FixedWeights | _ResampledWeights | None,
     method: str,
     C: np.ndarray,
     reward: tuple[np.ndarray, ...] | None = None,
@@ -382,47 +523,27 @@ def _run(
     ``reward`` replaces the fitted rewards of the FQE pass by fixed (T, S, A) tables
     (one estimate per table, stacked on the first axis; for the coverage shares).
     """
-    T, S, A, N = log.T, log.S, log.A, log.N
+    T, S, A = log.T, log.S, log.A
     P, B = len(ev.permanent), C.shape[1]
     n1 = (log.key_counts @ C).reshape(T, S, A, B)
-    pi_log = ev.pi[np.arange(P)[:, None], log.t, log.s, m, log.a].T  # (n, P)
-
-    def ratios(sl: slice, k: int) -> np.ndarray:
-        """(n_t, P, B) importance ratios of the transitions at step k."""
-        if mu is not None:
-            return (pi_log[sl] / mu[k, log.s[sl], log.a[sl]][:, None])[:, :, None]
-        counts = n1[k, log.s[sl]]  # (n_t, A, B)
-        hit, total = counts[np.arange(sl.stop - sl.start), log.a[sl]], counts.sum(axis=1)
-        # An episode a resample leaves out may meet mu_hat = 0/0; its multiplicity 0 drops it.
-        mu_hat = np.divide(hit, total, out=np.ones_like(hit), where=hit > 0)
-        return pi_log[sl][:, :, None] / mu_hat[:, None, :]
-
+    if weights is not None:
+        if isinstance(weights, _ResampledWeights):
+            weights.chunk(C, n1)
+        else:
+            weights.chunk(C)
+    n_total = C.sum(axis=0)  # N on every resample
     if method in IS_METHODS:
-        w = np.ones((N, P, B))
-        G = np.zeros((N, P, B)) if method in ("is", "wis") else None
+        if method in ("is", "wis", "pdis"):
+            wg, cw, pd = weights.trajectory()
+            if method == "is":
+                return wg / n_total
+            if method == "pdis":
+                return pd / n_total
+            return np.divide(wg, cw, out=np.zeros_like(wg), where=cw > 0)  # 0/0 only off the full data
         total = np.zeros((P, B))
-        den = np.broadcast_to(C.sum(axis=0), (P, B)).copy()  # sum_i c_i w_i with every w_i = 1
         for k in range(T):
-            sl = slice(log.bounds[k], log.bounds[k + 1])
-            if sl.start == sl.stop:
-                break
-            e, c = log.ep[sl], C[log.ep[sl]][:, None, :]  # (n_t, 1, B)
-            old = w[e]
-            w[e] = old * ratios(sl, k)
-            r = log.r[sl][:, None, None]
-            if G is not None:
-                G[e] += r
-            elif method == "pdis":
-                total += (c * w[e] * r).sum(axis=0) / N
-            else:
-                den += (c * (w[e] - old)).sum(axis=0)  # terminated episodes keep their weight: padding
-                num = (c * w[e] * r).sum(axis=0)
-                total += np.divide(num, den, out=np.zeros_like(num), where=den > 0)
-        if method == "is":
-            return (C[:, None, :] * w * G).sum(axis=0) / N
-        if method == "wis":
-            num, d = (C[:, None, :] * w * G).sum(axis=0), (C[:, None, :] * w).sum(axis=0)
-            return np.divide(num, d, out=np.zeros_like(num), where=d > 0)
+            num, den = weights.step(k)
+            total += np.divide(num, den, out=np.zeros_like(num), where=den > 0)
         return total
 
     # The fitted model, pooled levels (counts and reward sums per resample).
@@ -434,8 +555,8 @@ def _run(
     M = ev.pi.shape[3]
     n_rewards = 1 if reward is None else len(reward)
     V = np.zeros((n_rewards, S + 1, M, P, B))  # V_{t+1}; the sink's row stays 0
-    run = np.zeros((N, P, B))  # the DR recursion, per episode
     iS, iP = np.arange(S)[:, None, None], np.arange(P)[None, None, :]
+    total = np.zeros((P, B))
 
     def expect(cells: tuple, cnt: np.ndarray, Vn: np.ndarray, n_keys: int) -> np.ndarray:
         """Sum over cells of count * V(s2), per key: (n_keys, n_rewards, M, P, B)."""
@@ -459,21 +580,21 @@ def _run(
         nxt = ev.nxt[:, k].transpose(1, 2, 0)  # (S, M, P)
         Enext = E.transpose(0, 3, 4, 1, 2, 5)[iS, nxt, iP]  # (S, M, P, A, R, B)
         Q = Rk[:, None, None] + Enext  # (S, 1, 1, A, R, B) + (S, M, P, A, R, B)
-        pik = ev.pi[:, k].transpose(1, 2, 0, 3)  # (S, M, P, A)
-        Vk = np.einsum("smpa,smparb->rsmpb", pik, Q)
-        if method == "dr":
-            sl = slice(log.bounds[k], log.bounds[k + 1])
-            if sl.start < sl.stop:
-                e, s, a = log.ep[sl], log.s[sl], log.a[sl]
-                mm = m[:, sl].T  # (n_t, P)
-                q = Q[s[:, None], mm, iP[0], a[:, None], 0]  # (n_t, P, B)
-                v = Vk[0][s[:, None], mm, iP[0]]  # (n_t, P, B)
-                run[e] = v + ratios(sl, k) * (log.r[sl][:, None, None] + run[e] - q)
+        Vk = np.einsum("smpa,smparb->rsmpb", ev.pi[:, k].transpose(1, 2, 0, 3), Q)
+        if method in ("dr", "wdr"):
+            num, den, q, v = weights.step(k, Q[..., 0, :], Vk[0])
+            if method == "dr":
+                total += (num - q + v) / n_total
+            else:
+                # Weighted DR: w_t normalised by sum_i w_it (den_t), w_{t-1} by den_{t-1} (N at t = 0).
+                den_before = weights.den(k - 1) if k > 0 else np.broadcast_to(n_total, (P, B))
+                total += np.divide(num - q, den, out=np.zeros_like(num), where=den > 0)
+                total += np.divide(v, den_before, out=np.zeros_like(v), where=den_before > 0)
         V[:, :S] = Vk
-    if method == "dr":
-        return (C[:, None, :] * run).sum(axis=0) / N
+    if method in ("dr", "wdr"):
+        return total
     start = V[:, log.s0, 0]  # (R, N, P, B) at flag 0
-    values = (C[None, :, None, :] * start).sum(axis=1) / N  # (R, P, B)
+    values = (C[None, :, None, :] * start).sum(axis=1) / n_total  # (R, P, B)
     return values if reward is not None else values[0]
 
 
@@ -533,28 +654,34 @@ def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float)
     P, N = len(ev.permanent), log.N
     ones = np.ones((N, 1))
     W = _trajectory_weights(log, ev, m, mu)  # (N, P) on the full data
-    if method in ("wis", "pdwis") and not np.all(W.max(axis=0) > 0):
+    if method in ("wis", "pdwis", "wdr") and not np.all(W.max(axis=0) > 0):
         p = int(np.flatnonzero(~(W.max(axis=0) > 0))[0])
         raise ValueError(
             f"method {method!r}: every logged episode has importance weight 0 under evaluated policy {p} "
             "(each takes an action the evaluated policy never takes), so the self-normalised estimate is 0/0; "
             "use method='dr' or 'fqe', or log with a behaviour policy closer to the evaluated one"
         )
-    point = _run(log, ev, m, mu, method, ones)[:, 0]
+    if method == "fqe":
+        weights = None
+    elif mu is not None:
+        weights = _FixedWeights(log, ev, m, mu)
+    else:
+        weights = _ResampledWeights(log, ev, m)
+    point = _run(log, ev, m, weights, method, ones)[:, 0]
     if not np.all(np.isfinite(point)):
         raise ValueError(f"method {method!r} gave a non-finite estimate (importance weights overflow)")
     ess = np.where(np.any(W > 0, axis=0), W.sum(axis=0) ** 2 / np.maximum((W**2).sum(axis=0), 1e-300), 0.0)
     # Coverage: expected covered steps / expected steps under the fitted model.
     logged1 = (np.asarray(log.key_counts.sum(axis=1)).reshape(log.T, log.S, log.A) > 0).astype(np.float64)
     logged2 = np.broadcast_to(logged1.any(axis=0), logged1.shape).astype(np.float64)
-    steps, cov1, cov2 = _run(log, ev, m, mu, "fqe", ones, reward=(np.ones_like(logged1), logged1, logged2))[..., 0]
+    steps, cov1, cov2 = _run(log, ev, m, None, "fqe", ones, reward=(np.ones_like(logged1), logged1, logged2))[..., 0]
     coverage = np.divide(cov1, steps, out=np.ones(P), where=steps > 0)
     coverage_pooled = np.divide(cov2, steps, out=np.ones(P), where=steps > 0)
     reps = np.empty((P, n_boot))
-    chunk = _chunk_size(log, P, ev.pi.shape[3], n_boot)
+    chunk = _chunk_size(log, P, ev.pi.shape[3], n_boot, fixed=not isinstance(weights, _ResampledWeights))
     for b0 in range(0, n_boot, chunk):
         size = min(chunk, n_boot - b0)
-        reps[:, b0 : b0 + size] = _run(log, ev, m, mu, method, _resample_counts(seed, b0, size, N))
+        reps[:, b0 : b0 + size] = _run(log, ev, m, weights, method, _resample_counts(seed, b0, size, N))
     if not np.all(np.isfinite(reps)):
         raise ValueError(f"method {method!r} gave non-finite bootstrap estimates (importance weights overflow)")
     alpha = (1 - level) / 2

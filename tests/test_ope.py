@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import sltd_envs  # noqa: F401  (registers the envs)
-from agents import DeferralPolicy, EpisodeDataset, collect, ope
+from agents import DeferralPolicy, EpisodeDataset, collect, exact_value, ope
 from sltd_envs.core.policies import TabularPolicy, epsilon_soft
 from sltd_envs.core.tabular import tabular_model
 from sltd_envs.synthetic.model import transition_model
@@ -178,6 +178,23 @@ def loop_dr(data, pi, mu):
     return total / len(data)
 
 
+def loop_wdr(data, pi, mu):
+    """Weighted per-decision DR (Thomas & Brunskill 2016): w_t over sum_i w_it, terminated episodes padded."""
+    Q, V = loop_q(*loop_model(data), pi)
+    eps = loop_weights(data, pi, mu)
+    N = len(eps)
+
+    def den(t):  # sum_i w_it, a terminated episode keeping its final weight; N before the first step
+        return N if t < 0 else sum(rows[min(t, len(rows) - 1)][7] for rows in eps)
+
+    total = 0.0
+    for rows in eps:
+        for k, (t, s, a, r, _, _, _, w, h) in enumerate(rows):
+            w_before = rows[k - 1][7] if k > 0 else 1.0
+            total += w / den(t) * (r - Q[(t, s, h)][a]) + w_before / den(t - 1) * V[(t, s, h)]
+    return total
+
+
 def loop_fqe(data, pi):
     """Fitted Q evaluation as a regression loop: each cell's Q is the mean of r + V_{t+1}(s') over its level."""
     T, S, A = data.horizon, data.n_states, data.n_actions
@@ -259,6 +276,8 @@ def test_dr_and_fqe_match_plain_loops(problem, request):
         pi = loop_pi(rule, tar, exp)
         dr = ope.estimate(data, tar, exp, rule, method="dr", n_boot=40)
         assert dr.value == pytest.approx(loop_dr(data, pi, lambda t, s: exp.table[t, s]), rel=1e-9, abs=1e-12)
+        wdr = ope.estimate(data, tar, exp, rule, method="wdr", n_boot=40)
+        assert wdr.value == pytest.approx(loop_wdr(data, pi, lambda t, s: exp.table[t, s]), rel=1e-9, abs=1e-12)
         fqe = ope.estimate(data, tar, exp, rule, method="fqe", n_boot=40)
         assert fqe.value == pytest.approx(loop_fqe(data, pi), rel=1e-9, abs=1e-12)
 
@@ -291,6 +310,27 @@ def test_estimated_behavior_and_acting_policy_match_loops(fl_small):
     a = ope.estimate(data, tar, exp, rule, method="pdis", behavior_policy=exp, n_boot=40)
     b = ope.estimate(data, tar, exp, rule, method="pdis", n_boot=40)
     assert a.value == b.value and a.behavior == "given" and b.behavior == "expert"
+
+
+def test_fixed_and_refitted_weights_agree_on_the_full_data(fl_small):
+    """The known-behaviour path (sparse sums) and the refitted one (dense per resample) share no code."""
+    data, tar, exp = fl_small
+    T, S, A = tar.table.shape
+    counts = np.zeros((T, S, A))
+    tr = data.transitions()
+    np.add.at(counts, (tr["t"], tr["obs"], tr["action"]), 1.0)
+    mu_hat = np.where(counts.sum(-1, keepdims=True) > 0, counts / np.maximum(counts.sum(-1, keepdims=True), 1), 1 / A)
+    covered, never = most_logged(data), DeferralPolicy.never(T, S)
+    for method in ("is", "pdis", "dr"):
+        a = ope.estimate(data, covered, exp, never, method=method, behavior_policy=mu_hat, n_boot=40)
+        b = ope.estimate(data, covered, exp, never, method=method, behavior_policy="estimate", n_boot=40)
+        assert a.value == pytest.approx(b.value, rel=1e-9, abs=1e-12) and a.ess == pytest.approx(b.ess)
+    rule = rule_set(tar, exp)["random0"]
+    for method in ("dr", "wdr"):
+        a = ope.estimate(data, tar, exp, rule, method=method, behavior_policy=mu_hat, n_boot=40)
+        b = ope.estimate(data, tar, exp, rule, method=method, behavior_policy="estimate", n_boot=40)
+        assert a.value == pytest.approx(b.value, rel=1e-9, abs=1e-12)
+        assert not np.allclose(a.replicates, b.replicates)  # resamples refit mu_hat: other intervals
 
 
 def test_weights_one_when_evaluating_the_behaviour_policy(syn_small):
@@ -475,6 +515,51 @@ def test_format_ope(syn_small):
     data, tar, exp = syn_small
     res = ope.estimate(data, tar, exp, DeferralPolicy.always(15, 8), method="dr", n_boot=40)
     line = ope.format_ope(res)
-    assert line.startswith("dr ") and "95%" in line and "40 resamples" in line and f"coverage {res.coverage:.3f}" in line
+    assert (
+        line.startswith("dr ") and "95%" in line and "40 resamples" in line and f"coverage {res.coverage:.3f}" in line
+    )
     assert str(res) == line and "\n" not in line
     assert np.isfinite([res.value, res.low, res.high, res.se, res.ess]).all() and res.low <= res.high
+
+
+# --- calibration against exact values -------------------------------------------------------
+def coverage_study(problem, n_seeds, n_episodes, n_boot, methods=ope.METHODS, first_seed=0):
+    """Per method: (hits, errors) of the intervals and estimates over the rule set x seeds.
+
+    Dataset ``k`` is ``collect(env, expert, n_episodes, seed=1000 + k)``; its bootstrap seed is ``k``.
+    """
+    env, P, R, p0, tar, exp = problem
+    rules = rule_set(tar, exp)
+    exact = np.array([exact_value(P, R, tar, exp, rule, p0).value_mean for rule in rules.values()])
+    out = {m: {"hits": [], "errors": []} for m in methods}
+    for k in range(first_seed, first_seed + n_seeds):
+        data = collect(env, exp, n_episodes, seed=1000 + k)
+        for m in methods:
+            try:
+                res = ope.estimate_many(data, tar, exp, list(rules.values()), method=m, seed=k, n_boot=n_boot)
+            except ValueError:  # all weights 0 (self-normalised IS undefined): a miss, recorded as such
+                res = None
+            if res is None:
+                out[m]["hits"].append(np.zeros(len(rules), dtype=bool))
+                out[m]["errors"].append(np.full(len(rules), np.nan))
+                continue
+            out[m]["hits"].append(np.array([r.low <= v <= r.high for r, v in zip(res, exact, strict=True)]))
+            out[m]["errors"].append(np.array([r.value for r in res]) - exact)
+    return {m: {k: np.array(v) for k, v in d.items()} for m, d in out.items()}, list(rules), exact
+
+
+def summarize(study):
+    """Per method: coverage over all intervals, RMSE over all estimates (NaN-free) and per rule."""
+    res, names, _ = study
+    rows = {}
+    for m, d in res.items():
+        rows[m] = {
+            "coverage": float(d["hits"].mean()),
+            "rmse": float(np.sqrt(np.nanmean(d["errors"] ** 2))),
+            "n": int(d["hits"].size),
+            "coverage_by_rule": dict(zip(names, d["hits"].mean(axis=0).round(3).tolist(), strict=True)),
+            "rmse_by_rule": dict(
+                zip(names, np.sqrt(np.nanmean(d["errors"] ** 2, axis=0)).round(4).tolist(), strict=True)
+            ),
+        }
+    return rows
