@@ -425,7 +425,10 @@ class _FixedWeights:
         self.numC = (self.num @ C).reshape(self.T, self.P, B)
         self.denC = (self.dden @ C).reshape(self.T, self.P, B) + (self.W.T @ C)[None]
         self.C = C
-        self._zq, self._zv = None, None
+
+    def set_eval(self, Ce: np.ndarray) -> None:
+        """The multiplicities (N, B) of the episodes whose DR terms the next :meth:`cell_sums` add."""
+        self._zq, self._zv, self._B = self.zq @ Ce, self.zv @ Ce, Ce.shape[1]
 
     def den(self, k: int) -> np.ndarray:
         """(P, B) normaliser sum_i c_i w_ik of step k (terminated episodes keep their final weight)."""
@@ -435,20 +438,23 @@ class _FixedWeights:
         """(P, B) sums of c_i W_i G_i, c_i W_i and c_i sum_t w_it r_it."""
         return self.WG.T @ self.C, self.W.T @ self.C, self.Gw.T @ self.C
 
-    def step(self, k: int, Q: np.ndarray | None = None, V: np.ndarray | None = None) -> tuple:
-        """Step k: reward sum and normaliser (P, B); with Q (S, M, P, A, B) and V (S, M, P, B), the DR sums."""
-        if Q is None:
-            return self.numC[k], self.denC[k]
-        if self._zq is None:
-            self._zq, self._zv = self.zq @ self.C, self.zv @ self.C
+    def step(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Step k: the sum of c w r and the normaliser sum_i c_i w_ik, (P, B) each."""
+        return self.numC[k], self.denC[k]
+
+    def cell_sums(self, k: int, Q: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step k's DR sums c w_t Q(x, a) and c w_{t-1} V(x) over the evaluation episodes, (P, B) each.
+
+        ``Q`` is (S, M, P, A, B) and ``V`` (S, M, P, B).
+        """
         lo, hi = self.cell_bounds[k], self.cell_bounds[k + 1]
-        out = np.zeros((2, self.P, self.C.shape[1]))
+        out = np.zeros((2, self.P, self._B))
         if lo < hi:
             s, mm, p, a = self.s_k[lo:hi], self.m_k[lo:hi], self.p_k[lo:hi], self.a_k[lo:hi]
             terms = np.stack([Q[s, mm, p, a] * self._zq[lo:hi], V[s, mm, p] * self._zv[lo:hi]])
             first = np.flatnonzero(np.r_[True, p[1:] != p[:-1]])  # cells are sorted by p within a step
             out[:, p[first]] = np.add.reduceat(terms, first, axis=1)
-        return self.numC[k], self.denC[k], out[0], out[1]
+        return out[0], out[1]
 
 
 class _ResampledWeights:
@@ -495,18 +501,23 @@ class _ResampledWeights:
         cw = np.einsum("ib,ipb->pb", self.C, self.W)
         return np.einsum("ib,ipb,i->pb", self.C, self.W, G), cw, np.einsum("jb,jpb,j->pb", self.c, self.w, log.r)
 
-    def step(self, k: int, Q: np.ndarray | None = None, V: np.ndarray | None = None) -> tuple:
+    def step(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         log = self.log
         sl = slice(log.bounds[k], log.bounds[k + 1])
-        c, w = self.c[sl], self.w[sl]
-        num = np.einsum("jb,jpb,j->pb", c, w, log.r[sl])
-        if Q is None:
-            return num, self.den_t[k]
+        return np.einsum("jb,jpb,j->pb", self.c[sl], self.w[sl], log.r[sl]), self.den_t[k]
+
+    def set_eval(self, Ce: np.ndarray) -> None:
+        self.c_eval = Ce[self.log.ep]
+
+    def cell_sums(self, k: int, Q: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        log = self.log
+        sl = slice(log.bounds[k], log.bounds[k + 1])
+        c = self.c_eval[sl]
         s, a, mm = log.s[sl][:, None], log.a[sl][:, None], self.m[:, sl].T
         p = np.arange(self.P)[None, :]
-        q = np.einsum("jb,jpb,jpb->pb", c, w, Q[s, mm, p, a])
+        q = np.einsum("jb,jpb,jpb->pb", c, self.w[sl], Q[s, mm, p, a])
         v = np.einsum("jb,jpb,jpb->pb", c, self.wprev[sl], V[s, mm, p])
-        return num, self.den_t[k], q, v
+        return q, v
 
 
 def _run(
@@ -517,8 +528,12 @@ def _run(
     method: str,
     C: np.ndarray,
     reward: tuple[np.ndarray, ...] | None = None,
+    folds: np.ndarray | None = None,
+    n_folds: int = 1,
 ) -> np.ndarray:
     """The (P, B) estimates of ``method`` for episode multiplicities ``C`` (N, B).
+
+    ``folds`` (N,) assigns each episode to one of ``n_folds`` cross-fitting folds (DR, WDR).
 
     ``reward`` replaces the fitted rewards of the FQE pass by fixed (T, S, A) tables
     (one estimate per table, stacked on the first axis; for the coverage shares).
@@ -546,17 +561,51 @@ def _run(
             total += np.divide(num, den, out=np.zeros_like(num), where=den > 0)
         return total
 
-    # The fitted model, pooled levels (counts and reward sums per resample).
+    if method in ("dr", "wdr"):
+        # Cross-fitting: fold f's DR terms use the model fitted on the other folds, so that the
+        # model is independent of the episodes it corrects (with one fold: the same episodes).
+        total = np.zeros((P, B))
+        for f in range(n_folds):
+            held = (folds == f)[:, None] if n_folds > 1 else np.ones((log.N, 1), dtype=bool)
+            weights.set_eval(C * held)
+            Cm = C * ~held if n_folds > 1 else C
+            for k, Q, Vk in _backward(log, ev, Cm, None):
+                num, den = weights.step(k)
+                q, v = weights.cell_sums(k, Q[..., 0, :], Vk[0])
+                if f > 0:
+                    num = np.zeros_like(num)  # the reward sums over all episodes: counted once
+                if method == "dr":
+                    total += (num - q + v) / n_total
+                else:
+                    # Weighted DR: w_t normalised by sum_i w_it (den_t), w_{t-1} by den_{t-1} (N at t = 0).
+                    den_before = weights.den(k - 1) if k > 0 else np.broadcast_to(n_total, (P, B))
+                    total += np.divide(num - q, den, out=np.zeros_like(num), where=den > 0)
+                    total += np.divide(v, den_before, out=np.zeros_like(v), where=den_before > 0)
+        return total
+    for k, _, Vk in _backward(log, ev, C, reward):
+        if k == 0:
+            start = Vk[:, log.s0, 0]  # (R, N, P, B) at flag 0
+    values = (C[None, :, None, :] * start).sum(axis=1) / n_total  # (R, P, B)
+    return values if reward is not None else values[0]
+
+
+def _backward(log: _Logged, ev: _Evaluated, C: np.ndarray, reward: tuple[np.ndarray, ...] | None):
+    """The backward pass on the model fitted with multiplicities ``C`` (N, B): yields (k, Q, V_k) for k = T-1..0.
+
+    ``Q`` is (S, M, P, A, R, B) and ``V_k`` (R, S, M, P, B), R reward tables (1: the fitted rewards).
+    """
+    T, S, A = log.T, log.S, log.A
+    P, B = len(ev.permanent), C.shape[1]
+    n1 = (log.key_counts @ C).reshape(T, S, A, B)
     rs1 = (log.key_rewards @ C).reshape(T, S, A, B)
-    n2, rs2 = n1.sum(axis=0), rs1.sum(axis=0)  # (S, A, B)
-    n3, rs3 = n2.sum(axis=1), rs2.sum(axis=1)  # (S, B)
+    n2, rs2 = n1.sum(axis=0), rs1.sum(axis=0)  # (S, A, B): pooled over steps
+    n3, rs3 = n2.sum(axis=1), rs2.sum(axis=1)  # (S, B): pooled over steps and actions
     cnt2 = log.cells2[0] @ C
     cnt3 = log.cells3[0] @ C
     M = ev.pi.shape[3]
     n_rewards = 1 if reward is None else len(reward)
     V = np.zeros((n_rewards, S + 1, M, P, B))  # V_{t+1}; the sink's row stays 0
     iS, iP = np.arange(S)[:, None, None], np.arange(P)[None, None, :]
-    total = np.zeros((P, B))
 
     def expect(cells: tuple, cnt: np.ndarray, Vn: np.ndarray, n_keys: int) -> np.ndarray:
         """Sum over cells of count * V(s2), per key: (n_keys, n_rewards, M, P, B)."""
@@ -581,21 +630,8 @@ def _run(
         Enext = E.transpose(0, 3, 4, 1, 2, 5)[iS, nxt, iP]  # (S, M, P, A, R, B)
         Q = Rk[:, None, None] + Enext  # (S, 1, 1, A, R, B) + (S, M, P, A, R, B)
         Vk = np.einsum("smpa,smparb->rsmpb", ev.pi[:, k].transpose(1, 2, 0, 3), Q)
-        if method in ("dr", "wdr"):
-            num, den, q, v = weights.step(k, Q[..., 0, :], Vk[0])
-            if method == "dr":
-                total += (num - q + v) / n_total
-            else:
-                # Weighted DR: w_t normalised by sum_i w_it (den_t), w_{t-1} by den_{t-1} (N at t = 0).
-                den_before = weights.den(k - 1) if k > 0 else np.broadcast_to(n_total, (P, B))
-                total += np.divide(num - q, den, out=np.zeros_like(num), where=den > 0)
-                total += np.divide(v, den_before, out=np.zeros_like(v), where=den_before > 0)
+        yield k, Q, Vk
         V[:, :S] = Vk
-    if method in ("dr", "wdr"):
-        return total
-    start = V[:, log.s0, 0]  # (R, N, P, B) at flag 0
-    values = (C[None, :, None, :] * start).sum(axis=1) / n_total  # (R, P, B)
-    return values if reward is not None else values[0]
 
 
 def _resample_counts(seed: int, first: int, size: int, N: int) -> np.ndarray:
@@ -648,7 +684,14 @@ def _prepare(
     return _Prepared(log, ev, m, mu, behavior)
 
 
-def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float) -> list[OPEResult]:
+def crossfit_folds(n_episodes: int, n_folds: int, seed: int) -> np.ndarray:
+    """The (N,) cross-fitting fold of every episode: a seeded balanced assignment (all 0 for one fold)."""
+    if n_folds == 1:
+        return np.zeros(n_episodes, dtype=np.int64)
+    return np.random.default_rng([seed, 0x5EED]).permutation(n_episodes) % n_folds
+
+
+def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float, n_folds: int) -> list[OPEResult]:
     """The :class:`OPEResult` of every evaluated policy (common resamples)."""
     log, ev, m, mu = prep.log, prep.ev, prep.m, prep.mu
     P, N = len(ev.permanent), log.N
@@ -667,7 +710,10 @@ def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float)
         weights = _FixedWeights(log, ev, m, mu)
     else:
         weights = _ResampledWeights(log, ev, m)
-    point = _run(log, ev, m, weights, method, ones)[:, 0]
+    if n_folds > N:
+        raise ValueError(f"folds must be <= the number of episodes {N}, got {n_folds}")
+    folds = crossfit_folds(N, n_folds, seed)
+    point = _run(log, ev, m, weights, method, ones, folds=folds, n_folds=n_folds)[:, 0]
     if not np.all(np.isfinite(point)):
         raise ValueError(f"method {method!r} gave a non-finite estimate (importance weights overflow)")
     ess = np.where(np.any(W > 0, axis=0), W.sum(axis=0) ** 2 / np.maximum((W**2).sum(axis=0), 1e-300), 0.0)
@@ -681,7 +727,8 @@ def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float)
     chunk = _chunk_size(log, P, ev.pi.shape[3], n_boot, fixed=not isinstance(weights, _ResampledWeights))
     for b0 in range(0, n_boot, chunk):
         size = min(chunk, n_boot - b0)
-        reps[:, b0 : b0 + size] = _run(log, ev, m, weights, method, _resample_counts(seed, b0, size, N))
+        counts = _resample_counts(seed, b0, size, N)
+        reps[:, b0 : b0 + size] = _run(log, ev, m, weights, method, counts, folds=folds, n_folds=n_folds)
     if not np.all(np.isfinite(reps)):
         raise ValueError(f"method {method!r} gave non-finite bootstrap estimates (importance weights overflow)")
     alpha = (1 - level) / 2
@@ -744,6 +791,7 @@ def estimate(
     n_boot: int = 2000,
     *,
     level: float = 0.95,
+    folds: int = 2,
 ) -> OPEResult:
     """Estimate a deferral policy's value from logged episodes, with a bootstrap interval.
 
@@ -767,6 +815,13 @@ def estimate(
         seed: Seeds the bootstrap resamples.
         n_boot: Bootstrap resamples, at least ``2 / (1 - level)`` (40 at 95%).
         level: Confidence level of the interval.
+        folds: Cross-fitting folds of DR and WDR (ignored by the others): each fold's
+            correction terms use the model fitted on the other folds, which keeps DR
+            unbiased under a known behaviour policy (a model fitted on the very episodes
+            it corrects cancels the correction: evaluating the behaviour policy, in-sample
+            tabular DR equals FQE exactly). Episodes are assigned by a permutation seeded
+            with ``seed``; on a resample an episode's copies share its fold. ``folds=1``
+            fits and corrects on the same episodes.
 
     Returns:
         An :class:`OPEResult`.
@@ -780,8 +835,9 @@ def estimate(
             episode, or too few resamples.
     """
     n_boot, level, seed = _check_run_args(n_boot, level, seed)
+    folds = check_count(folds, "folds")
     prep = _prepare(dataset, target_policy, expert_policy, [deferral_policy], behavior_policy, method)
-    return _results(prep, method, seed, n_boot, level)[0]
+    return _results(prep, method, seed, n_boot, level, folds)[0]
 
 
 def estimate_many(
@@ -795,6 +851,7 @@ def estimate_many(
     n_boot: int = 2000,
     *,
     level: float = 0.95,
+    folds: int = 2,
 ) -> list[OPEResult]:
     """:func:`estimate` for several rules at once, on common resamples (one vectorized pass).
 
@@ -803,8 +860,9 @@ def estimate_many(
     differences are paired.
     """
     n_boot, level, seed = _check_run_args(n_boot, level, seed)
+    folds = check_count(folds, "folds")
     rules = list(deferral_policies)
     if not rules:
         raise ValueError("deferral_policies must hold at least one rule")
     prep = _prepare(dataset, target_policy, expert_policy, rules, behavior_policy, method)
-    return _results(prep, method, seed, n_boot, level)
+    return _results(prep, method, seed, n_boot, level, folds)

@@ -61,6 +61,7 @@ def select(
     seed: int = 0,
     n_boot: int = 2000,
     level: float = 0.95,
+    folds: int = 2,
 ) -> Selection:
     """Rank a grid of deferral policies by off-policy evaluation on logged data.
 
@@ -78,7 +79,7 @@ def select(
             :func:`agents.ope.estimate` accepts.
         by: The OPE method (:data:`agents.ope.METHODS`).
         criterion: ``"low"`` (the default: the lower bound of the interval) or ``"value"``.
-        behavior_policy, seed, n_boot, level: As for :func:`agents.ope.estimate`.
+        behavior_policy, seed, n_boot, level, folds: As for :func:`agents.ope.estimate`.
 
     Returns:
         A :class:`Selection`.
@@ -111,7 +112,7 @@ def select(
         where.append(index[ident])
     res = estimate_many(
         dataset, target, expert, distinct, method=by, behavior_policy=behavior_policy, seed=seed, n_boot=n_boot,
-        level=level,
+        level=level, folds=folds,
     )  # fmt: skip
     results = {key: res[j] for key, j in zip(keys, where, strict=True)}
     score = {key: (r.low if criterion == "low" else r.value) for key, r in results.items()}

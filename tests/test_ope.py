@@ -167,8 +167,9 @@ def loop_q(Ph, Rh, pi):
     return Q, V
 
 
-def loop_dr(data, pi, mu):
-    Q, V = loop_q(*loop_model(data), pi)
+def loop_dr(data, pi, mu, model_data=None):
+    """Jiang & Li's per-decision DR, the model fitted on ``model_data`` (default: the same episodes)."""
+    Q, V = loop_q(*loop_model(data if model_data is None else model_data), pi)
     total = 0.0
     for rows in loop_weights(data, pi, mu):
         run = 0.0  # Jiang & Li's recursion V_DR = V(x) + rho (r + V_DR' - Q(x, a)), backwards
@@ -274,10 +275,20 @@ def test_dr_and_fqe_match_plain_loops(problem, request):
     data, tar, exp = request.getfixturevalue(problem)
     for rule in _rules_for_oracle(tar, exp)[1:]:
         pi = loop_pi(rule, tar, exp)
-        dr = ope.estimate(data, tar, exp, rule, method="dr", n_boot=40)
-        assert dr.value == pytest.approx(loop_dr(data, pi, lambda t, s: exp.table[t, s]), rel=1e-9, abs=1e-12)
-        wdr = ope.estimate(data, tar, exp, rule, method="wdr", n_boot=40)
-        assert wdr.value == pytest.approx(loop_wdr(data, pi, lambda t, s: exp.table[t, s]), rel=1e-9, abs=1e-12)
+        mu = lambda t, s: exp.table[t, s]  # noqa: E731
+        dr = ope.estimate(data, tar, exp, rule, method="dr", n_boot=40, folds=1)
+        assert dr.value == pytest.approx(loop_dr(data, pi, mu), rel=1e-9, abs=1e-12)
+        wdr = ope.estimate(data, tar, exp, rule, method="wdr", n_boot=40, folds=1)
+        assert wdr.value == pytest.approx(loop_wdr(data, pi, mu), rel=1e-9, abs=1e-12)
+        # Cross-fitted DR: each fold corrected with the model of the other folds.
+        for n_folds in (2, 3):
+            fold = ope.crossfit_folds(data.n_episodes, n_folds, seed=5)
+            want = sum(
+                loop_dr(data.select(np.flatnonzero(fold == f)), pi, mu, data.select(np.flatnonzero(fold != f)))
+                * np.sum(fold == f) for f in range(n_folds)
+            ) / data.n_episodes  # fmt: skip
+            got = ope.estimate(data, tar, exp, rule, method="dr", n_boot=40, folds=n_folds, seed=5).value
+            assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
         fqe = ope.estimate(data, tar, exp, rule, method="fqe", n_boot=40)
         assert fqe.value == pytest.approx(loop_fqe(data, pi), rel=1e-9, abs=1e-12)
 
@@ -293,19 +304,22 @@ def test_estimated_behavior_and_acting_policy_match_loops(fl_small):
     logged_best = most_logged(data)
     rule = DeferralPolicy.never(T, S)
     for method in ope.IS_METHODS + ("dr",):
-        got = ope.estimate(data, logged_best, exp, rule, method=method, behavior_policy="estimate", n_boot=40).value
+        got = ope.estimate(data, logged_best, exp, rule, method=method, behavior_policy="estimate", n_boot=40, folds=1)
+        got = got.value
         pi = loop_pi(rule, logged_best, exp)
         want = loop_dr(data, pi, mu_hat) if method == "dr" else loop_is(data, pi, mu_hat, method)
         assert got == pytest.approx(want, rel=1e-9)
     # DR needs no support: the expert's mass on unlogged actions goes through the model alone.
-    got = ope.estimate(data, tar, exp, DeferralPolicy.always(T, S), method="dr", behavior_policy="estimate", n_boot=40)
+    got = ope.estimate(
+        data, tar, exp, DeferralPolicy.always(T, S), method="dr", behavior_policy="estimate", n_boot=40, folds=1
+    )
     assert got.value == pytest.approx(loop_dr(data, loop_pi(DeferralPolicy.always(T, S), tar, exp), mu_hat), rel=1e-9)
     # A rule with its own acting policy (another target) is evaluated with it, not with the target.
     other = TabularPolicy(np.roll(tar.table, 1, axis=-1) * 0.5 + 0.5 * exp.table, "other")
     rule = DeferralPolicy(rule_set(tar, exp)["random1"].probabilities)
     rule.acting_policy = other
     want = loop_dr(data, loop_pi(rule, tar, exp, acting=other), lambda t, s: exp.table[t, s])
-    assert ope.estimate(data, tar, exp, rule, method="dr", n_boot=40).value == pytest.approx(want, rel=1e-9)
+    assert ope.estimate(data, tar, exp, rule, method="dr", n_boot=40, folds=1).value == pytest.approx(want, rel=1e-9)
     # A given behaviour policy equal to the expert is the default.
     a = ope.estimate(data, tar, exp, rule, method="pdis", behavior_policy=exp, n_boot=40)
     b = ope.estimate(data, tar, exp, rule, method="pdis", n_boot=40)
@@ -350,14 +364,14 @@ def test_bootstrap_replicates_refit_on_each_resample(fl_small, monkeypatch):
     never = DeferralPolicy.never(*tar.table.shape[:2])
     for method, behavior in (("dr", None), ("fqe", None), ("pdis", "estimate"), ("dr", "estimate")):
         tar_, rule_ = (covered, never) if behavior else (tar, rule)
-        res = ope.estimate(data, tar_, exp, rule_, method=method, behavior_policy=behavior, seed=7, n_boot=40)
+        res = ope.estimate(data, tar_, exp, rule_, method=method, behavior_policy=behavior, seed=7, n_boot=40, folds=1)
         idx = ope.resample_indices(7, 40, data.n_episodes)
         # A resample may leave out the only logged visit of a covered action: the replicate then
         # reads the formula as it stands (the public call would refuse the resample's support).
         monkeypatch.setattr(ope, "_check_support", lambda *args: None)
         for b in (0, 13, 39):
             sub = ope.estimate(
-                data.select(idx[b]), tar_, exp, rule_, method=method, behavior_policy=behavior, n_boot=40
+                data.select(idx[b]), tar_, exp, rule_, method=method, behavior_policy=behavior, n_boot=40, folds=1
             )
             assert res.replicates[b] == pytest.approx(sub.value, rel=1e-9, abs=1e-12)
         assert res.low == pytest.approx(np.quantile(res.replicates, 0.025))
