@@ -11,11 +11,19 @@ simulator. Six estimators, all over the finite, undiscounted horizon T of the da
   per step (Precup et al. 2000);
 * ``"dr"``: the per-decision doubly robust estimator of Jiang & Li (2016),
   ``V_DR = sum_t w_t (r_t - Q(x_t, a_t)) + w_{t-1} V(x_t)``, with ``Q``/``V`` from a
-  tabular model fitted to the data (:ref:`the fallback <fallback>` below);
+  tabular model fitted to the data (:ref:`the fallback <fallback>` below), cross-fitted:
+  with ``folds=K`` (2 by default) the episodes of each fold are corrected with the model
+  fitted on the other folds. A tabular model fitted on the very episodes it corrects
+  cancels the correction: for the behaviour policy itself in-sample DR equals FQE exactly,
+  bias included;
+* ``"wdr"``: weighted (self-normalised per step) DR, Thomas & Brunskill (2016), with the
+  ``"pdwis"`` normalisers and the same cross-fitted model: consistent rather than
+  unbiased, far less variable where the weights are heavy-tailed;
 * ``"fqe"``: fitted Q evaluation with one tabular cell per (t, s, a), i.e. the value of
   the evaluated policy in the fitted model (the direct method).
 
-Here ``w_t = prod_{k<=t} pi(a_k | x_k) / mu(a_k | t, s_k)``.
+Here ``w_t = prod_{k<=t} pi(a_k | x_k) / mu(a_k | t, s_k)``. Undiscounted, as the
+paper's values are.
 
 **Permanent hand-over rules.** After a permanent rule's first deferral the expert acts
 for the rest of the episode, so the evaluated policy depends on the history. Because the
@@ -40,15 +48,20 @@ stationary there), to s pooled over steps and actions (the unlogged action is as
 act like the logged ones: the same assumption as SLTD's ``support="observed"``), and for
 a state never logged at all to ending the episode with reward 0 (the model claims
 nothing). DR stays unbiased whatever the fallback, where ``mu`` covers the evaluated
-policy; FQE inherits the fallback's bias. Both report :attr:`OPEResult.coverage`, the
+policy; FQE inherits the fallback's bias (on Taxi, where an unlogged illegal pick-up
+costs 10 points and the logged moves 1, the action fallback is optimistic). Both report :attr:`OPEResult.coverage`, the
 share of the evaluated policy's action mass (its expected steps under the fitted model)
 that falls on (t, s, a) cells logged at least once, and refuse nothing.
 
 **Intervals.** A percentile bootstrap over whole episodes (``n_boot`` resamples, 2000 by
-default): every resample refits the model (DR, FQE) and, with
+default): every resample refits the model (DR, WDR, FQE; an episode's copies stay in its
+cross-fitting fold) and, with
 ``behavior_policy="estimate"``, the behaviour policy, so the interval includes their
 estimation error. Resample ``b`` is drawn by its own generator, spawned from ``seed``,
-so a replicate does not depend on how the work is chunked. All resamples and policies are
+so a replicate does not depend on how the work is chunked. Self-normalised estimates
+are refused (ValueError) when every logged episode has weight 0; a *resample* whose
+episodes all have weight 0 at a step adds 0 for that step (0/0 read as "no evidence"),
+which only happens when the full-data ESS is tiny. All resamples and policies are
 evaluated in vectorized chunks (a Python loop runs over the horizon, never over
 resamples).
 """
@@ -644,7 +657,8 @@ def _resample_counts(seed: int, first: int, size: int, N: int) -> np.ndarray:
 def resample_indices(seed: int, n_boot: int, n_episodes: int) -> np.ndarray:
     """The (n_boot, N) episode indices of the bootstrap resamples :func:`estimate` draws for ``seed``.
 
-    ``estimate(...).replicates[b]`` is the estimate on ``dataset.select(resample_indices(...)[b])``.
+    With ``folds=1`` (and for the non-DR methods), ``estimate(...).replicates[b]`` is the
+    estimate on ``dataset.select(resample_indices(...)[b])``.
     """
     children = np.random.SeedSequence(seed).spawn(n_boot)
     return np.stack([np.random.default_rng(c).integers(0, n_episodes, size=n_episodes) for c in children])

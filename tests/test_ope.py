@@ -577,3 +577,28 @@ def summarize(study):
             ),
         }
     return rows
+
+
+def _band(n):
+    """The calibration band [0.90, 0.99], widened by two binomial s.e. at 0.95 for n intervals."""
+    half = 2 * np.sqrt(0.95 * 0.05 / n)
+    return 0.90 - half, 0.99 + half
+
+
+def test_intervals_cover_exact_values_on_synthetic_small():
+    """The default-run version: 6 datasets x 7 rules, 500 episodes, 200 resamples (band widened for n = 42)."""
+    rows = summarize(coverage_study(synthetic_problem(), 6, 500, 200, methods=("wis", "pdwis", "dr")))
+    lo, hi = _band(rows["dr"]["n"])
+    for m in ("dr", "pdwis"):
+        assert lo <= rows[m]["coverage"] <= hi, (m, rows[m])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "n_seeds"), [("synthetic", 60), ("frozenlake", 20)])
+def test_intervals_cover_exact_values_calibrated(name, n_seeds):
+    """The declared study (declare_G.md): 1000 expert episodes, 400 resamples, 7 rules x n_seeds datasets."""
+    problem = synthetic_problem() if name == "synthetic" else frozenlake_problem()
+    rows = summarize(coverage_study(problem, n_seeds, 1000, 400, methods=("is", "wis", "pdwis", "dr")))
+    for m in ("dr", "pdwis"):
+        assert 0.90 <= rows[m]["coverage"] <= 0.99, (m, rows[m])
+    assert rows["dr"]["rmse"] <= rows["wis"]["rmse"], rows  # IS and WIS coverage are reported, not asserted
