@@ -6,6 +6,8 @@ from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy, acting_table
 from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
 from agents.identifiability import identifiability, identifiable_share
+from agents.ope import OPEResult
+from agents.selection import Selection, select
 from agents.sltd import SLTD
 from agents.uncertainty import ExactDecomposition, UncertaintyDecomposition, decompose_uncertainty, exact_decomposition
 
@@ -24,7 +26,9 @@ __all__ = [
     "ExpertClone",
     "MadrasDefer",
     "MozannarDefer",
+    "OPEResult",
     "OnlineDeferral",
+    "Selection",
     "UncertaintyDecomposition",
     "acting_table",
     "collect",
@@ -35,4 +39,5 @@ __all__ = [
     "exact_value",
     "identifiability",
     "identifiable_share",
+    "select",
 ]
