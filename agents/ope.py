@@ -76,6 +76,7 @@ import scipy.sparse as sp
 from gymnasium import spaces
 
 from sltd_envs.core.checks import check_count, check_real, check_seed
+from sltd_envs.core.policies import SB3Policy, is_sb3_model, tabulate
 from sltd_envs.core.tabular import validate_policy_table
 
 #: The estimators :func:`estimate` knows.
@@ -145,7 +146,8 @@ def policy_table_for(policy: Any, name: str, shape: tuple[int, int, int], start:
     Accepted: an object with a ``.table`` (a :class:`~sltd_envs.core.policies.TabularPolicy`),
     a (T, S, A) array, an (S, A) array (a stationary policy, tiled over T), an object with
     ``action_probs(obs, t)`` or a callable ``f(obs, t) -> probabilities`` (tabulated at
-    every step and state; ``obs = start + s``).
+    every step and state; ``obs = start + s``), or a stable-baselines3 model (its action
+    distribution, or a greedy one-hot for DQN; :class:`~sltd_envs.core.policies.SB3Policy`).
 
     Raises:
         TypeError: for anything else.
@@ -153,6 +155,8 @@ def policy_table_for(policy: Any, name: str, shape: tuple[int, int, int], start:
             count differs from ``shape`` (the dataset's).
     """
     T, S, A = shape
+    if is_sb3_model(policy) or isinstance(policy, SB3Policy):
+        policy = tabulate(policy, T, S, start=start, name=name)  # one batched forward pass
     table = getattr(policy, "table", policy)
     if isinstance(table, np.ndarray | list):
         table = np.asarray(table, dtype=np.float64)

@@ -337,7 +337,8 @@ POLICY_FORMS = (
 )
 
 
-def _is_sb3_model(obj: Any) -> bool:
+def is_sb3_model(obj: Any) -> bool:
+    """Whether ``obj`` looks like a stable-baselines3 model (duck-typed: SB3 stays optional)."""
     return all(hasattr(obj, k) for k in ("predict", "policy", "action_space", "learn"))
 
 
@@ -366,7 +367,7 @@ def as_policy(policy: Any, *, horizon: int | None = None, n_actions: int | None 
                 raise ValueError(f"the stationary (S, A) {name} table needs the horizon T: pass horizon=")
             return TabularPolicy.stationary(table, horizon, name=name)
         raise ValueError(f"a {name} table must have shape (S, A) or (T, S, A), got {table.shape}")
-    if _is_sb3_model(policy):
+    if is_sb3_model(policy):
         return SB3Policy(policy)
     if callable(getattr(policy, "action_probs", None)) or callable(getattr(policy, "predict", None)):
         return policy  # ours, or another SB3-style PolicyPredictor (sampled through its predict)
@@ -410,7 +411,7 @@ def tabulate(policy: Any, horizon: int, n_states: int, *, start: int = 0, name: 
     (t, s). The table is validated like any other.
     """
     horizon, n_states = check_count(horizon, "horizon"), check_count(n_states, "n_states")
-    if isinstance(policy, SB3Policy) or _is_sb3_model(policy):
+    if isinstance(policy, SB3Policy) or is_sb3_model(policy):
         pol = policy if isinstance(policy, SB3Policy) else SB3Policy(policy)
         probs = pol.batch_probs(np.arange(start, start + n_states))
         return TabularPolicy(np.tile(probs, (horizon, 1, 1)), name=pol.name)
@@ -443,7 +444,7 @@ def policy_table(
         return TabularPolicy.stationary(table, horizon, name=name).table
     if isinstance(table, np.ndarray):
         return validate_policy_table(table, name)
-    if horizon is not None and n_states is not None and (callable(policy) or _is_sb3_model(policy)):
+    if horizon is not None and n_states is not None and (callable(policy) or is_sb3_model(policy)):
         pol = as_policy(policy, horizon=horizon, n_actions=n_actions, name=name)
         return tabulate(pol, horizon, n_states, start=start, name=name).table
     raise TypeError(f"{name} must be {POLICY_FORMS}; got {type(policy).__name__}")
