@@ -260,7 +260,70 @@ def _load_policy(path: str) -> Any:
     return (DiscretizedDeferralPolicy if "discretizer" in meta else DeferralPolicy).load(path)
 
 
+def _data_env(args: argparse.Namespace, data: Any) -> Any:
+    """The env of ``--env``, else the one the dataset was collected on (None when neither is known)."""
+    name = args.env or data.metadata.get("env_id")
+    if name is None:
+        return None
+    args.env = name
+    return _make_env(name, _kind(data.observation_space) if _is_sltd(name) else None)
+
+
+def _data_policies(args: argparse.Namespace, data: Any) -> tuple[Any, Any]:
+    """Target and expert for logged data: ``--target``/``--expert`` files, else the env's own."""
+    env = _data_env(args, data)
+    if env is None:
+        if not (args.target and args.expert):
+            raise ValueError("a dataset without an env needs --target and --expert .npz tables")
+        return load_policy_table(args.target, "target"), load_policy_table(args.expert, "expert")
+    return _policies(args, env)
+
+
+def _behavior(args: argparse.Namespace) -> Any:
+    if args.behavior in (None, "expert"):
+        return None
+    if args.behavior == "estimate":
+        return "estimate"
+    return load_policy_table(args.behavior, "behavior")
+
+
+def cmd_ope(args: argparse.Namespace) -> int:
+    """``sltd evaluate --data D --ope METHOD``: an off-policy estimate from logged data alone."""
+    from agents import EpisodeDataset
+    from agents.ope import estimate, format_ope
+
+    data = EpisodeDataset.load(args.data)
+    policy = _load_policy(args.policy)
+    tar, exp = _data_policies(args, data)
+    res = estimate(data, tar, exp, policy, method=args.ope, behavior_policy=_behavior(args), seed=args.seed)
+    print(f"off-policy estimate from {data.n_episodes} logged episodes: {format_ope(res)}")
+    return 0
+
+
+def cmd_select(args: argparse.Namespace) -> int:
+    """``sltd select``: fit a method's grid on logged data and choose its point by OPE."""
+    from agents import EpisodeDataset
+    from agents.experiments.registry import COSTS, THRESHOLDS, fit_method_grid, make_agent
+    from agents.selection import format_selection, select
+
+    data = EpisodeDataset.load(args.data)
+    tar, exp = _data_policies(args, data)
+    agent = make_agent(args.method, n_samples=args.samples, n_bootstraps=args.bootstraps, seed=args.seed)
+    grid = {"costs": args.costs or list(COSTS), "thresholds": args.thresholds or list(THRESHOLDS), "alphas": [1.0]}
+    fitted = fit_method_grid(agent, data, tar, exp, **grid)
+    policies = {tuple(sorted(p.items())): g for p, g in fitted}
+    sel = select(policies, data, tar, exp, by=args.by, criterion=args.criterion, behavior_policy=_behavior(args))
+    print(format_selection(sel, top=args.top))
+    path = sel.policy.save(args.out)
+    print(f"wrote the chosen {sel.policy} ({dict(sel.best_key)}) to {path}")
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.ope:
+        return cmd_ope(args)
+    if not args.env:
+        raise ValueError("sltd evaluate needs --env (Monte-Carlo) or --data with --ope (off-policy)")
     from agents import evaluate, exact_value
     from agents.experiments.registry import check_requirements
     from agents.sltd import DiscretizedDeferralPolicy
@@ -417,6 +480,17 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun", action="store_true", help="recompute tasks the results hold under another configuration")
 
 
+#: The OPE methods of ``sltd evaluate --ope`` and ``sltd select --by`` (agents.ope.METHODS).
+OPE_METHODS = ("is", "wis", "pdis", "pdwis", "dr", "wdr", "fqe")
+
+
+def _behavior_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--behavior",
+        help="the logging policy: 'expert' (default), 'estimate' (fitted from the data) or an .npz table",
+    )
+
+
 def _policy_options(p: argparse.ArgumentParser) -> None:
     for role in ("target", "expert"):
         p.add_argument(
@@ -483,14 +557,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output .npz of the DeferralPolicy")
     p.set_defaults(func=cmd_fit)
 
-    p = add("evaluate", "evaluate a saved DeferralPolicy (Monte-Carlo, and exact when possible)")
-    p.add_argument("--env", type=_env_arg, required=True, help="short name or env id")
+    p = add(
+        "evaluate",
+        "evaluate a saved DeferralPolicy: Monte-Carlo on an env (and exact when possible), or off-policy "
+        "from logged data (--data, --ope)",
+    )
+    p.add_argument("--env", type=_env_arg, help="short name or env id (with --data: default the data's env)")
     _observation_option(p, "default: box for a policy fitted on box data, else the sweep's")
     p.add_argument("--policy", required=True, help="a DeferralPolicy .npz")
     _policy_options(p)
+    p.add_argument("--data", help="logged episodes (an EpisodeDataset .npz) for --ope")
+    p.add_argument("--ope", choices=OPE_METHODS, help="off-policy estimate with a 95%% bootstrap interval")
+    _behavior_option(p)
     p.add_argument("--episodes", type=_positive(int), default=1000, help="Monte-Carlo episodes")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
     p.set_defaults(func=cmd_evaluate)
+
+    p = add("select", "fit a method's (c, tau) grid on logged data and choose the point by OPE")
+    p.add_argument("--data", required=True, help="logged episodes (an EpisodeDataset .npz)")
+    p.add_argument("--env", type=_env_arg, help="env whose policies to use (default: the data's)")
+    _policy_options(p)
+    p.add_argument("--method", default="SLTD", help="a registered method (see sltd fit)")
+    p.add_argument("--costs", type=float, nargs="+", help="the grid of c (default: the paper's)")
+    p.add_argument("--thresholds", type=float, nargs="+", help="the grid of tau (default: the paper's)")
+    p.add_argument("--by", choices=OPE_METHODS, default="dr", help="the OPE method")
+    p.add_argument(
+        "--criterion", choices=["low", "value"], default="low", help="rank by the lower bound or the estimate"
+    )
+    _behavior_option(p)
+    p.add_argument("--samples", type=_positive(int), default=200, help="SLTD's K posterior samples")
+    p.add_argument("--bootstraps", type=_positive(int), default=5, help="SLTD's bootstraps")
+    p.add_argument("--top", type=_positive(int), help="print only the best rows")
+    p.add_argument("--seed", type=int, default=0, help="seed of the method and the OPE resamples")
+    p.add_argument("--out", required=True, help="output .npz of the chosen DeferralPolicy")
+    p.set_defaults(func=cmd_select)
 
     p = add("sweep", "sweep the paper's grids: one task per (env, seed, method), resumable")
     p.add_argument("--env", nargs="+", default=["synthetic"], help="short names, or 'all'")

@@ -385,3 +385,23 @@ def test_cli_on_a_gymnasium_env_with_policy_files(tmp_path, capsys):
         main(["collect", "--env", "FrozenLake-v1", "--out", data, "--target", str(tmp_path / "two.npz")])
     with pytest.raises(SystemExit, match="CartPole-v1 has a Box observation space; sltd needs Discrete"):
         main(["collect", "--env", "CartPole-v1", "--out", data])
+
+
+def test_cli_off_policy_evaluation_and_selection_from_logged_data(tmp_path, capsys):
+    """sltd evaluate --data D --ope dr and sltd select, on a dataset alone (policies from files)."""
+    rng = np.random.default_rng(1)
+    expert = 0.8 * rng.dirichlet(np.ones(4), size=16) + 0.05
+    np.savez(tmp_path / "expert.npz", table=expert)
+    np.savez(tmp_path / "target.npz", table=np.roll(expert, 1, axis=1))
+    pol = ["--target", str(tmp_path / "target.npz"), "--expert", str(tmp_path / "expert.npz")]
+    data, rule = str(tmp_path / "d.npz"), str(tmp_path / "g.npz")
+    assert main(["collect", "--env", "FrozenLake-v1", "--episodes", "200", "--out", data, *pol]) == 0
+    sel = ["select", "--data", data, "--method", "SLTD-stationary", "--costs", "0", "0.1", "--thresholds", "0.5"]
+    assert main([*sel, "--samples", "3", "--bootstraps", "1", "--by", "wdr", "--out", rule, *pol]) == 0
+    out = capsys.readouterr().out
+    assert "wrote the chosen" in out and out.count("*") >= 1
+    assert main(["evaluate", "--data", data, "--policy", rule, "--ope", "dr", *pol]) == 0
+    line = capsys.readouterr().out
+    assert line.startswith("off-policy estimate from 200 logged episodes: dr ") and "95%" in line
+    with pytest.raises(SystemExit, match="needs --env .* or --data with --ope"):
+        main(["evaluate", "--policy", rule])
