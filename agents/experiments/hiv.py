@@ -17,10 +17,13 @@ HIV Data" and Appendix "Value and Deferral Frequency Evaluation"):
 
 1. **Batch data** (low-data regime): ``n_episodes`` patients (default
    :data:`DEFAULT_BATCH` = 20) with continuous (Box) observations, collected with the
-   env's expert. 20 patients × 28 visits = 560 transitions for 100 cells × 25 actions ×
-   28 steps: most (t, cell, action) triples are never seen, which is the regime in which
-   the paper reports the K=1 ablation clearly worse on HIV (modeling uncertainty). The
-   default was 50 until measured (K=50, 3 bootstraps, SLTD − SLTD (K=1) ± 2 s.e. over
+   env's declared logging policy ``env.unwrapped.logging_policy`` (π_b; with the paper's
+   roles the clinical records of :class:`sltd_envs.hiv.policies.SwitchOnFailure`: the
+   target's regimen until virologic failure, the expert's after). 20 patients × 28
+   visits = 560 transitions for 100 cells × 25 actions × 28 steps: most (t, cell,
+   action) triples are never seen, which is the regime in which the paper reports the K=1
+   ablation clearly worse on HIV (modeling uncertainty). The default was 50 until
+   measured (under the 0.1.0 roles and expert-logged data; K=50, 3 bootstraps, SLTD − SLTD (K=1) ± 2 s.e. over
    1000 episodes, seeds 0/1/2): Case I +0.47 ± 0.28, +0.59 ± 0.28, +0.20 ± 0.29 with 20
    patients against −0.16 ± 0.27, +1.00 ± 0.27, +0.22 ± 0.27 with 50; Case II +3.3 to
    +4.8 at both sizes. K=1 is worse on average at both sizes in Case I, and clearly so
@@ -45,6 +48,13 @@ HIV Data" and Appendix "Value and Deferral Frequency Evaluation"):
    ranking's score ("MLE" or "screen"). Target and expert are the never- and
    always-deferring rules. Our reward scale differs from the paper's, so compare
    orderings, not values.
+
+Roles (``roles=``, passed to the env): ``"paper"`` (default) — Case I expert = the
+guideline second line at every visit, Case II target = the subtype-C first line, expert =
+the subtype-M first line, every patient subtype M — or ``"0.1.0"``, the roles, population
+and expert-logged data of sltd 0.1.0 (see :mod:`sltd_envs.hiv.policies`). Figures in
+this module and its tests that predate the paper's roles were measured under ``"0.1.0"``
+and say so. :func:`premise` is the paired expert − target test of the roles themselves.
 """
 
 from __future__ import annotations
@@ -59,7 +69,7 @@ import numpy as np
 from agents._rollout import rollout_blocks
 from agents.data import collect
 from agents.deferral import DeferralPolicy
-from agents.evaluation import EvalResult
+from agents.evaluation import EvalResult, evaluate_many
 from agents.experiments.ranking import Ranking, mle_model
 from agents.experiments.registry import COSTS, THRESHOLDS, sltd_method
 from agents.experiments.study import Reproduction, fit_methods, run_study
@@ -90,6 +100,8 @@ def reproduce_hiv(
     screen: str = "mle",
     n_screen: int = 200,
     seed: int = 0,
+    roles: str = "paper",
+    logging: str | None = None,
 ) -> Reproduction:
     """The continuous protocol: Box batch data, ContinuousSLTD on the grid, ranked, evaluated.
 
@@ -109,6 +121,9 @@ def reproduce_hiv(
             on the simulator itself.
         n_screen: Episodes per grid point of the ``"mc"`` screen.
         seed: Seeds data, model, fits and evaluation through distinct children.
+        roles: The env's role set, ``"paper"`` or ``"0.1.0"`` (module docstring).
+        logging: The env's logging policy (``"clinical"``, ``"expert"``, ``"mixture"``);
+            ``None`` takes the role set's default (``"clinical"`` for the paper's roles).
     """
     if case not in ENV_IDS:
         raise ValueError(f"unknown case {case!r}; expected one of {sorted(ENV_IDS)}")
@@ -116,17 +131,17 @@ def reproduce_hiv(
         raise ValueError(f"screen must be 'mle' or 'mc', got {screen!r}")
     data_seed, model_seed, fit_seed, eval_seed = (int(s) for s in np.random.SeedSequence(seed).generate_state(4))
     screen_seed = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])  # apart from the four above
-    env = gym.make(ENV_IDS[case])
+    env = gym.make(ENV_IDS[case], roles=roles, logging=logging)
     u = env.unwrapped
     tar, exp = u.target_policy.tabular, u.expert_policy.tabular
-    data = collect(env, u.expert_policy, n_episodes=n_episodes, seed=data_seed)
-    model = mle_model(ENV_IDS[case], n_model, model_seed, observation="grid") if screen == "mle" else None
+    data = collect(env, u.logging_policy, n_episodes=n_episodes, seed=data_seed)
+    model = mle_model(ENV_IDS[case], n_model, model_seed, observation="grid", roles=roles) if screen == "mle" else None
     sltd = [sltd_method(v, k1) for v in variants for k1 in ((False, True) if ablations else (False,))]
     budget = {"n_samples": n_samples, "n_bootstraps": n_bootstraps, "seed": fit_seed % 2**31}
     budget["discretizer"] = u.discretizer  # Box data: ContinuousSLTD on the env's grid
     fitted = fit_methods([*sltd, "target", "expert"], data, tar, exp, budget=budget, costs=costs, thresholds=thresholds)
     # Scored and evaluated on the grid env: the same MDP seen through the discretizer.
-    grid_env = gym.make(ENV_IDS[case], observation="grid")
+    grid_env = gym.make(ENV_IDS[case], observation="grid", roles=roles)
     ranking = Ranking(screen, model, n_screen, screen_seed, 1, n_eval, eval_seed)
     title = f"== {PAPER_KEYS[case]}: HIV Case {case} ({data.n_episodes} batch patients, ranked by {screen})"
     return run_study(grid_env, data, tar, exp, fitted, ranking, paper_key=PAPER_KEYS[case], title=title, model=model)
@@ -146,8 +161,15 @@ class SubtypeDiagnostic:
     defer_frequency: float
 
     def value(self, subtype: int | None = None) -> tuple[float, float]:
-        """(mean return, two standard errors) over one subtype's patients, or all of them."""
-        return _mean_se2(self.returns if subtype is None else self.returns[self.subtype == subtype])
+        """(mean return, two standard errors) over one subtype's patients, or all of them.
+
+        Raises:
+            ValueError: if fewer than two patients have that subtype (no standard error).
+        """
+        x = self.returns if subtype is None else self.returns[self.subtype == subtype]
+        if len(x) < 2:
+            raise ValueError(f"{len(x)} patients of subtype {subtype} in {self.name!r}: need at least 2")
+        return _mean_se2(x)
 
 
 def case2_rules(horizon: int, discretizer: GridDiscretizer) -> dict[str, np.ndarray]:
@@ -167,15 +189,18 @@ def case2_rules(horizon: int, discretizer: GridDiscretizer) -> dict[str, np.ndar
     }
 
 
-def case2_diagnostics(n_episodes: int = 1000, seed: int = 0) -> dict[str, SubtypeDiagnostic]:
+def case2_diagnostics(n_episodes: int = 1000, seed: int = 0, roles: str = "paper") -> dict[str, SubtypeDiagnostic]:
     """Per-subtype values of :func:`case2_rules` in ``sltd/HIV-CaseII-v0`` (grid observations).
 
     One batched rollout per rule through the native vector env, the same patients
     (``seed``) and action draws for every rule; the subtype is read from
-    ``info["subtype"]``. The design of Case II was chosen from these numbers, before any
-    SLTD fit (see the env docstring).
+    ``info["subtype"]``. Under ``roles="0.1.0"`` (the B/C mix) the 0.1.0 design of Case
+    II was chosen from these numbers, before any SLTD fit; under the paper's roles every
+    patient is subtype M (= B), so only the overall and subtype-0 values exist.
     """
-    envs = gym.make_vec(ENV_IDS["II"], num_envs=n_episodes, vectorization_mode="vector_entry_point", observation="grid")
+    envs = gym.make_vec(
+        ENV_IDS["II"], num_envs=n_episodes, vectorization_mode="vector_entry_point", observation="grid", roles=roles
+    )
     u = envs.unwrapped
     out = {}
     for name, defer in case2_rules(u.target_policy.table.shape[0], u.discretizer).items():
@@ -186,6 +211,67 @@ def case2_diagnostics(n_episodes: int = 1000, seed: int = 0) -> dict[str, Subtyp
         out[name] = SubtypeDiagnostic(name, roll.returns, subtype, int(roll.deferred[0]) / int(roll.steps[0]))
     envs.close()
     return out
+
+
+@dataclass
+class Premise:
+    """The paired premise test of a case: the expert alone against the target alone.
+
+    Attributes:
+        case: ``"I"`` or ``"II"``.
+        target, expert: Monte-Carlo results of "never defer" and "always defer".
+        difference: Mean of expert − target over the common episodes.
+        se2: Two standard errors of that paired difference.
+    """
+
+    case: str
+    target: EvalResult
+    expert: EvalResult
+    difference: float
+    se2: float
+
+    @property
+    def holds(self) -> bool:
+        """The premise: expert > target by more than two standard errors of the paired difference."""
+        return self.difference > self.se2
+
+    def __str__(self) -> str:
+        verdict = "holds" if self.holds else "does NOT hold"
+        return (
+            f"HIV Case {self.case}, {self.target.n_episodes} paired episodes: target "
+            f"{self.target.value_mean:.3f} ± {self.target.value_se2:.3f}, expert "
+            f"{self.expert.value_mean:.3f} ± {self.expert.value_se2:.3f}; expert − target "
+            f"{self.difference:+.3f} ± {self.se2:.3f} (paired 2 s.e.): the premise {verdict}"
+        )
+
+
+def premise(case: str, n_episodes: int = 1000, seed: int = 0, roles: str = "paper") -> Premise:
+    """The premise of a case (the paper: expert 14.12 > target 5.84 in Case I, 5.63 > 3.29 in II).
+
+    "Never defer" and "always defer" are rolled out on common random numbers
+    (:func:`agents.evaluate_many`: the same patients, the same action uniforms) in the grid
+    env, and the per-episode differences give the paired standard error.
+
+    Args:
+        case: ``"I"`` or ``"II"``.
+        n_episodes: Paired episodes, in [2, 1000] (one batch of the vector env).
+        seed: Seed of the patients and the action draws.
+        roles: ``"paper"`` or ``"0.1.0"``.
+
+    Raises:
+        ValueError: for an unknown case, or ``n_episodes`` outside [2, 1000].
+    """
+    if case not in ENV_IDS:
+        raise ValueError(f"unknown case {case!r}; expected one of {sorted(ENV_IDS)}")
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int | np.integer) or not 2 <= n_episodes <= 1000:
+        raise ValueError(f"n_episodes must be an integer in [2, 1000] (one paired batch), got {n_episodes!r}")
+    env = gym.make(ENV_IDS[case], observation="grid", roles=roles)
+    u = env.unwrapped
+    T, S = u.target_policy.table.shape[:2]
+    rules = [DeferralPolicy.never(T, S), DeferralPolicy.always(T, S)]
+    tar, exp = evaluate_many(env, u.target_policy, u.expert_policy, rules, n_episodes=int(n_episodes), seed=seed)
+    diff, se2 = paired_difference(exp, tar)
+    return Premise(case, tar, exp, diff, se2)
 
 
 def paired_difference(a: EvalResult, b: EvalResult) -> tuple[float, float]:
@@ -206,11 +292,13 @@ def ablation_gap(rep: Reproduction, variant: str = "full") -> tuple[float, float
 
 __all__ = [
     "ENV_IDS",
+    "Premise",
     "SubtypeDiagnostic",
     "ablation_gap",
     "case2_diagnostics",
     "case2_rules",
     "mle_model",
     "paired_difference",
+    "premise",
     "reproduce_hiv",
 ]

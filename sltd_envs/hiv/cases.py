@@ -69,11 +69,17 @@ class Subtype:
     resistance: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-#: Subtype B (the commonest subtype in European cohorts; the paper's "subtype M"
-#: patients): protease polymorphisms lower the activity of lopinavir and atazanavir
-#: (illustrative); darunavir, developed against subtype B, keeps its full activity, so the
-#: B first line TDF+FTC+DRV/r suppresses every strain.
+#: Subtype B, the commonest subtype in European cohorts such as EuResist, and our reading of
+#: the paper's "subtype M" (Section "Real-world: HIV Data"): strictly, HIV-1 group M is the
+#: pandemic group that contains every subtype (B and C included), so the paper's contrast
+#: "subtype C" against "subtype M" can only mean C against the other, non-C group-M
+#: subtypes; our model has exactly one non-C subtype, B (:data:`SUBTYPE_M`). Protease
+#: polymorphisms lower the activity of lopinavir and atazanavir (illustrative); darunavir,
+#: developed against subtype B, keeps its full activity, so the B first line TDF+FTC+DRV/r
+#: suppresses every strain.
 SUBTYPE_B = Subtype("B", {"LPV/r": 0.35, "ATV/r": 0.5}, (1.0, 1.0))
+#: The paper's "subtype M" patients of Case II: our non-C subtype, B (see :data:`SUBTYPE_B`).
+SUBTYPE_M = SUBTYPE_B
 #: Subtype C: the RT resistance allele also carries K65R, which subtype C selects fast under
 #: tenofovir (template-dependent pausing at codons 64-66) and which lowers tenofovir and
 #: abacavir (illustrative φ); NNRTI resistance emerges about 10 times faster (V106M needs one
@@ -81,10 +87,17 @@ SUBTYPE_B = Subtype("B", {"LPV/r": 0.35, "ATV/r": 0.5}, (1.0, 1.0))
 #: therefore fail in C, and the C first line is the TDF-sparing 3TC+AZT+LPV/r (AZT stays
 #: active, hypersusceptible under M184V).
 SUBTYPE_C = Subtype("C", {}, (10.0, 2.0), {"RT": {"TDF": 0.3, "ABC": 0.6}})
-#: Share of subtype B in Case II: the majority of a European cohort, C the largest non-B
-#: subtype. Chosen from the per-subtype diagnostics (env docstring): with half and half the
-#: rule "target, expert in failing cells" only ties the expert.
-CASE2_SUBTYPE_B_SHARE = 0.6
+#: Share of subtype B (= "M") among the Case II patients. The paper's Case II asks whether
+#: deferring to the clinicians' subtype-M first line helps "patients of subtype M", so every
+#: patient is subtype M: the share is taken from the paper's text, not from any outcome.
+#: Subtype C stays in the case with probability 0, so the subtype index in ``info`` keeps
+#: its meaning (0 = B, 1 = C) and each patient consumes the same random draws as under the
+#: 0.1.0 mix (common random numbers between the two populations).
+CASE2_SUBTYPE_B_SHARE = 1.0
+#: The 0.1.0 Case II mix (``roles="0.1.0"``): 60% B, 40% C. It was chosen from the
+#: per-subtype diagnostics (with half and half the rule "target, expert in failing cells"
+#: only tied the expert), i.e. on outcomes; kept only to reproduce 0.1.0.
+LEGACY_CASE2_SUBTYPE_B_SHARE = 0.6
 #: The reference virus of Case I.
 SUBTYPE_REF = Subtype("ref", {}, (1.0, 1.0))
 
@@ -112,19 +125,28 @@ CASES: dict[str, Case] = {
     "I": Case("I", ((SUBTYPE_REF, 1.0),)),
     "II": Case("II", ((SUBTYPE_B, CASE2_SUBTYPE_B_SHARE), (SUBTYPE_C, 1.0 - CASE2_SUBTYPE_B_SHARE))),
 }
+#: The populations of sltd 0.1.0 (``roles="0.1.0"``): Case I is unchanged, Case II 60% B, 40% C.
+LEGACY_CASES: dict[str, Case] = {
+    "I": CASES["I"],
+    "II": Case("II", ((SUBTYPE_B, LEGACY_CASE2_SUBTYPE_B_SHARE), (SUBTYPE_C, 1.0 - LEGACY_CASE2_SUBTYPE_B_SHARE))),
+}
+#: The role sets of the envs: the paper's (default) and those of sltd 0.1.0.
+ROLES: tuple[str, ...] = ("paper", "0.1.0")
 
 
-def get_case(case: str | Case) -> Case:
-    """Look a case up by name.
+def get_case(case: str | Case, roles: str = "paper") -> Case:
+    """Look a case up by name, in the population of ``roles`` (``"paper"`` or ``"0.1.0"``).
 
     Raises:
-        ValueError: for an unknown case name.
+        ValueError: for an unknown case name or role set.
     """
     if isinstance(case, Case):
         return case
+    if not isinstance(roles, str) or roles not in ROLES:
+        raise ValueError(f"roles must be one of {ROLES}, got {roles!r}")
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; expected one of {sorted(CASES)}")
-    return CASES[case]
+    return (CASES if roles == "paper" else LEGACY_CASES)[case]
 
 
 #: Inner bin edges of the HIV grid: log10 viral load [log10 copies/mL] and CD4 [cells/µL].

@@ -18,31 +18,67 @@ from sltd_envs.hiv.drugs import N_REGIMENS, regimen_name
 OBSERVATIONS = ("box", "grid")
 
 
-def make_policies(case: str, observation: str, discretizer: GridDiscretizer) -> tuple[Any, Any]:
-    """The env's ``(target, expert)``: tabular on the grid, discretizing for the Box."""
-    target, expert = policies.tabular_policies(case)
-    if observation == "grid":
-        return target, expert
-    return policies.DiscretizedPolicy(target, discretizer), policies.DiscretizedPolicy(expert, discretizer)
+#: What the reward of a visit depends on (see ``agents.collect``'s metadata and
+#: ``agents.SLTD(reward_inputs=...)``): the regimen's toxicity and the viral load and CD4
+#: averaged over the 180 days *after* the visit, i.e. the state at the visit, the action and
+#: the interval the action governs. It is neither a function of s_t alone nor of s_{t+1}
+#: alone (the toxicity needs the action; the interval's mean is not the end point), so
+#: "state_action": r_t is modelled per (t, s_t, a_t).
+REWARD_INPUTS = "state_action"
+
+
+def make_policies(
+    case: str, observation: str, discretizer: GridDiscretizer, roles: str = "paper", logging: str = "clinical"
+) -> tuple[Any, Any, Any]:
+    """The env's ``(target, expert, logging)``: tabular on the grid, discretizing for the Box."""
+    target, expert = policies.tabular_policies(case, roles)
+    box = observation == "box"
+    pi_b = policies.logging_policy(case, target, expert, logging, discretizer if box else None)
+    if not box:
+        return target, expert, pi_b
+    return policies.DiscretizedPolicy(target, discretizer), policies.DiscretizedPolicy(expert, discretizer), pi_b
 
 
 class HIVTask(StampsEnvId):
     """What :class:`HIVEnv` and its vector env build alike: the case, discretizer and policies."""
 
-    def _init_task(self, case: str, observation: str, mutation: bool) -> tuple[spaces.Space, spaces.Discrete]:
-        """Check and set the case, observation kind and mutation; return the single-env spaces."""
-        self.case = get_case(case)
+    def _init_task(
+        self, case: str, observation: str, mutation: bool, roles: str = "paper", logging: str | None = None
+    ) -> tuple[spaces.Space, spaces.Discrete]:
+        """Check and set the case, observation kind, mutation, roles and logging; return the single-env spaces."""
+        self.case = get_case(case, roles)
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
         self.observation = observation
         self.mutation = check_bool(mutation, "mutation")
+        self.roles = roles
+        if logging is None:
+            logging = policies.DEFAULT_LOGGING[roles]
+        if not isinstance(logging, str) or logging not in policies.LOGGING:
+            raise ValueError(f"logging must be one of {policies.LOGGING}, got {logging!r}")
+        self.logging = logging
+        self.reward_inputs = REWARD_INPUTS
         self.horizon = HORIZON
         self.discretizer = GridDiscretizer()
         self.obs_names = OBS_NAMES
-        self.target_policy, self.expert_policy = make_policies(self.case.name, self.observation, self.discretizer)
+        self.target_policy, self.expert_policy, self.logging_policy = make_policies(
+            self.case.name, self.observation, self.discretizer, roles, logging
+        )
         if self.observation == "box":
             return spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32), spaces.Discrete(N_REGIMENS)
         return spaces.Discrete(self.discretizer.n_states), spaces.Discrete(N_REGIMENS)
+
+    @property
+    def spec(self) -> Any:
+        """The env's spec; setting it also stamps the logging policy with the env id."""
+        return StampsEnvId.spec.fget(self)
+
+    @spec.setter
+    def spec(self, value: Any) -> None:
+        StampsEnvId.spec.fset(self, value)
+        pol = self.__dict__.get("logging_policy")
+        if pol is not None and pol is not self.__dict__.get("expert_policy") and hasattr(pol, "env_id"):
+            pol.env_id = getattr(value, "id", None)
 
 
 class HIVEnv(HIVTask, gym.Env):
@@ -204,12 +240,18 @@ class HIVEnv(HIVTask, gym.Env):
     metadata = {"render_modes": ["ansi"], "render_fps": 1}
 
     def __init__(
-        self, render_mode: str | None = None, case: str = "I", observation: str = "box", mutation: bool = True
+        self,
+        render_mode: str | None = None,
+        case: str = "I",
+        observation: str = "box",
+        mutation: bool = True,
+        roles: str = "paper",
+        logging: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
-        self.observation_space, self.action_space = self._init_task(case, observation, mutation)
+        self.observation_space, self.action_space = self._init_task(case, observation, mutation, roles, logging)
         self._cohort = Cohort(self.case, 1, mutation=self.mutation)
         self._t = 0
         self._regimen = ""

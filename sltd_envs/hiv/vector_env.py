@@ -29,7 +29,7 @@ class HIVVectorEnv(HIVTask, BatchVectorEnv):
         num_envs: Number of sub-envs (patients).
         max_episode_steps: Truncation horizon, at most 28 (``make_vec`` passes 28).
         render_mode: Only ``None``; render single envs instead.
-        case, observation, mutation: As for ``HIVEnv``.
+        case, observation, mutation, roles, logging: As for ``HIVEnv``.
 
     Autoreset follows Gymnasium's default ``AutoresetMode.NEXT_STEP``: a finished sub-env
     resets on the next call, ignoring that call's action (its reward is 0).
@@ -53,8 +53,11 @@ class HIVVectorEnv(HIVTask, BatchVectorEnv):
         case: str = "I",
         observation: str = "box",
         mutation: bool = True,
+        roles: str = "paper",
+        logging: str | None = None,
     ) -> None:
-        self._init_batch(num_envs, max_episode_steps, render_mode, self._init_task(case, observation, mutation))
+        spaces_ = self._init_task(case, observation, mutation, roles, logging)
+        self._init_batch(num_envs, max_episode_steps, render_mode, spaces_)
         self._cohort = Cohort(self.case, self.num_envs, mutation=self.mutation)
         self._rngs: list[np.random.Generator] = []
         self._t = np.zeros(self.num_envs, dtype=np.int64)
