@@ -2,9 +2,12 @@
 
 The Case I target is learned by finite-horizon Q-learning on patients whose virus cannot
 mutate (``sltd_envs.hiv.learn.q_learning_table``), so it is blind to resistance. The
-other three policies are rule-based tables computed at import. With the defaults this
-writes ``sltd_envs/hiv/data/case1_target.npz`` (a few minutes on one core) and prints the
-returns of the target and expert in both cases under mutation.
+other policies are rule-based tables computed at import (the paper's roles: Case I expert
+= the second line at every visit; Case II target = the subtype-C first line, expert = the
+subtype-M first line). With the defaults this writes ``sltd_envs/hiv/data/case1_target.npz``
+(a few minutes on one core) and prints the returns of the target, the expert and the
+declared logging policy (``env.unwrapped.logging_policy``, the clinical switch on failure)
+in both cases under mutation.
 
 Run:
     python examples/hiv_policies.py                      # regenerate the shipped file
@@ -20,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 import sltd_envs  # noqa: F401  (registers the envs)
+from agents import collect
 from sltd_envs.core.io import save_npz
 from sltd_envs.hiv import learn, policies
 
@@ -64,7 +68,13 @@ def main() -> None:
     for env_id in ("sltd/HIV-CaseI-v0", "sltd/HIV-CaseII-v0"):
         for which in ("target", "expert"):
             value = evaluate(env_id, which, args.eval_episodes, seed=args.seed + 1)
-            print(f"{env_id:20s} {which:6s} mean return {value:8.3f} ({args.eval_episodes} episodes)")
+            print(f"{env_id:20s} {which:7s} mean return {value:8.3f} ({args.eval_episodes} episodes)")
+        # The logging policy is history-dependent (no table): roll it out through collect.
+        env = gym.make(env_id, observation="grid")
+        data = collect(env, env.unwrapped.logging_policy, args.eval_episodes, seed=args.seed + 1)
+        value = float(data.rewards.sum() / data.n_episodes)
+        name = data.metadata["policy"]
+        print(f"{env_id:20s} logging mean return {value:8.3f} ({args.eval_episodes} episodes, {name})")
 
 
 if __name__ == "__main__":

@@ -57,12 +57,14 @@ def test_grid_variant_and_policies():
     )
 
 
-def test_expert_switches_to_second_line_on_failure():
-    _, expert = tabular_policies("I")
+def test_expert_is_the_second_line_and_the_old_switch_stays_available():
     d = GridDiscretizer()
     suppressed, failing = d(np.array([1.7, 500.0])), d(np.array([4.5, 300.0]))
-    assert expert.greedy(suppressed, 3) == 0  # TDF+FTC+EFV
-    assert expert.greedy(failing, 3) == 2  # 3TC+AZT+LPV/r
+    _, expert = tabular_policies("I")  # the paper's "second line course of therapy"
+    assert expert.greedy(suppressed, 3) == expert.greedy(failing, 3) == 2  # 3TC+AZT+LPV/r
+    _, old = tabular_policies("I", roles="0.1.0")  # 0.1.0: the memoryless switch
+    assert old.greedy(suppressed, 3) == 0  # TDF+FTC+EFV
+    assert old.greedy(failing, 3) == 2
 
 
 def test_bad_arguments_raise():

@@ -9,6 +9,11 @@ checks the K=1 ablation in Case II at a reduced budget and the Case II design on
 per-subtype Monte-Carlo diagnostics (300 episodes). The full protocol (both cases, the
 paper's grid, 1000 episodes) is marked slow. Claims that did not hold when measured are
 strict xfails with the measured numbers, not tuned away.
+
+Roles: the paper's (the default, issue 12 item 5: Case I expert = the second line at every
+visit, Case II target = the subtype-C first line, expert = the subtype-M first line, every
+patient subtype M; batch data from the clinical logging policy). Numbers marked "0.1.0"
+were measured under ``roles="0.1.0"``, and the tests that check them pass that role set.
 """
 
 from __future__ import annotations
@@ -112,37 +117,58 @@ def _clearly_better(res, a: str, b: str) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("which", ["small", "small_default"])
-def test_sltd_beats_target_and_expert_held_out(which, request):
-    # Ranked on the MLE model, judged on 1000 held-out episodes (paired). Measured (seed 0):
-    # 50 patients: SLTD - target +1.050 +- 0.177, SLTD - expert +3.430 +- 0.168 (c=0, tau=0.4);
-    # 20 patients: +0.419 +- 0.188 and +2.800 +- 0.188. A pick of tau = 1 (never defers) would
-    # be the target itself: a zero difference.
+def test_sltd_beats_target_and_the_expert_beats_the_target_held_out(which, request):
+    # Ranked on the MLE model, judged on 1000 held-out episodes (paired). Measured (seed 0,
+    # the paper's roles, c=0, tau=0.4 at both sizes): 20 patients SLTD - target +4.531 +- 0.174,
+    # 50 patients +4.296 +- 0.176; expert - target +4.491 +- 0.180 (the premise). A pick of
+    # tau = 1 (never defers) would be the target itself: a zero difference.
     res = request.getfixturevalue(which).results
     assert 0.1 < res["SLTD"].mc.defer_frequency < 0.9
     _clearly_better(res, "SLTD", "target")
-    _clearly_better(res, "SLTD", "expert")
-    # Neither base policy dominates in the redesigned Case I: the target is better overall
-    # (measured +2.380 +- 0.191).
-    _clearly_better(res, "target", "expert")
+    _clearly_better(res, "expert", "target")
 
 
-def test_k1_ablation_worse_held_out(small):
-    # Measured (50 patients, K=10, seed 0): SLTD - SLTD (K=1) +0.251 +- 0.160 on the held-out
-    # episodes (20 patients: +0.232 +- 0.178), although the MLE model that ranked the grids
-    # scores K=1 higher (4.03 against 3.73): it is judged on the model that picked it.
-    _clearly_better(small.results, "SLTD", "SLTD (K=1)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured (seed 0, paper's roles, K=10, small grid): SLTD - expert +0.040 +- 0.073 with 20 "
+    "patients, -0.195 +- 0.114 with 50 (0.1.0 roles: +2.800 +- 0.188 and +3.430 +- 0.168): with the "
+    "second line as the expert, SLTD at best ties it",
+)
+@pytest.mark.parametrize("which", ["small", "small_default"])
+def test_sltd_beats_the_expert_held_out(which, request):
+    _clearly_better(request.getfixturevalue(which).results, "SLTD", "expert")
+
+
+@pytest.mark.parametrize(
+    "which",
+    [
+        pytest.param(
+            "small",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="measured (50 patients, K=10, seed 0, paper's roles): SLTD - SLTD (K=1) +0.056 +- 0.096",
+            ),
+        ),
+        "small_default",
+    ],
+)
+def test_k1_ablation_worse_held_out(which, request):
+    # Measured (K=10, seed 0, paper's roles): 20 patients SLTD - SLTD (K=1) +0.656 +- 0.131 on the
+    # held-out episodes; 50 patients +0.056 +- 0.096 (not clear: the xfail). Under the 0.1.0 roles
+    # +0.232 +- 0.178 and +0.251 +- 0.160.
+    _clearly_better(request.getfixturevalue(which).results, "SLTD", "SLTD (K=1)")
 
 
 def test_k1_ablation_clearly_worse_in_case2_small_budget():
-    # Case II's hidden subtype: measured (20 patients, K=10, 300 held-out episodes, seed 0)
-    # SLTD - SLTD (K=1) +3.127 +- 0.587 (1000 episodes: +3.130 +- 0.324).
+    # Measured (20 patients, K=10, 300 held-out episodes, seed 0, paper's roles): SLTD - SLTD (K=1)
+    # +0.906 +- 0.235 (0.1.0 roles, hidden subtype: +3.127 +- 0.587). SLTD - expert there: -0.467 +- 0.072.
     rep = _small(DEFAULT_BATCH, "II", n_eval=300)
     _clearly_better(rep.results, "SLTD", "SLTD (K=1)")
 
 
 def test_case2_is_a_deferral_problem():
-    """Case II design: each first line suits its subtype, and deferring where the target fails beats both."""
-    diag = case2_diagnostics(n_episodes=300, seed=0)
+    """The 0.1.0 Case II design: each first line suits its subtype, and deferring where the target fails beats both."""
+    diag = case2_diagnostics(n_episodes=300, seed=0, roles="0.1.0")
     tar, exp, rule = diag["target"], diag["expert"], diag["failing after visit 0"]
     b, c = 0, 1  # subtype indices of CASES["II"]
     assert tar.value(b)[0] - exp.value(b)[0] > 5.0  # the B first line is the better policy for B ...

@@ -128,7 +128,8 @@ class HIVEnv(HIVTask, gym.Env):
     Untreated chronic infection: the Adams et al. "unhealthy" equilibrium with each
     compartment perturbed by `exp(N(0, 0.1²))`, per-patient parameters (λ1, k1, k2, bE)
     multiplied by `exp(N(0, 0.1²))`, resistant strains at mutation–selection balance,
-    and (Case II) the viral subtype drawn, all from the env's `np_random`.
+    and (Case II) the viral subtype drawn (always B under the paper's roles; the draw is
+    made either way), all from the env's `np_random`.
 
     ## Episode End
 
@@ -151,62 +152,80 @@ class HIVEnv(HIVTask, gym.Env):
 
     Resistant strains, present at mutation–selection balance at the start, take over
     under the drugs they escape, so the transition kernel over the observed cells drifts
-    with the treatment history. Under TDF+FTC+EFV the RT strain (K103N+M184V, lumped)
-    reaches its set point within the first 180-day visit: in this deterministic ODE a
-    strain that can grow at all grows at rates of order 0.1/day, and a slower one has a
-    set point below the 1000 copies/mL failure threshold, so virologic failure arrives at
-    the first follow-up visit, not after several (a known limit of the design: a delay of
-    years would need stochastic emergence or a two-step mutational path). The floor
-    influx of 1e-12 per mL per day (`sltd_envs.hiv.model.FLOOR_INFLUX`) seeds every
+    with the treatment history (the paper: "the virus evolves in response to drug
+    pressure"). Under TDF+FTC+EFV the RT strain (K103N+M184V, lumped) reaches its set
+    point within the first 180-day visit: in this deterministic ODE a strain that can grow
+    at all grows at rates of order 0.1/day, and a slower one has a set point below the
+    1000 copies/mL failure threshold, so virologic failure arrives at the first follow-up
+    visit, not after several (a known limit of the design: a delay of years would need
+    stochastic emergence or a two-step mutational path). Under the greedy Case I
+    clinical rule (the target's regimen, the second line from the first failing visit) 93%
+    of patients fail at visit 1 and 96% by visit 2 (200 patients, seed 0). The
+    floor influx of 1e-12 per mL per day (`sltd_envs.hiv.model.FLOOR_INFLUX`) seeds every
     compartment, but it is 10 orders of magnitude below the mutation supply (μ = 3e-5 per
     infection) and does not set the timing. For the same reason mutation rates barely
     matter here; what a subtype changes is which strains a regimen can suppress (its
-    genetic barrier). In Case II a hidden subtype, 60% B and 40% C
-    (`cases.CASE2_SUBTYPE_B_SHARE`), changes drug susceptibility: subtype-B protease
+    genetic barrier). Subtype-B (= the paper's "subtype M", `cases.SUBTYPE_M`) protease
     polymorphisms lower lopinavir (φ 0.35) and atazanavir (0.5); in subtype C the RT
     resistance allele also carries K65R (tenofovir φ 0.3, abacavir 0.6), and its NNRTI
     and protease mutation rates are 10 and 2 times higher (`cases.SUBTYPE_B`, `SUBTYPE_C`).
+    The policies below are Markov in (visit, cell), so over the observed cells the process
+    is a non-stationary MDP only approximately: the strain mix is hidden state.
 
-    ## Case design (target vs expert)
+    ## Roles: target, expert, population (`roles="paper"`, the default)
 
-    Case I: the guideline second line 3TC+AZT+LPV/r *does* suppress the evolved RT
-    strain (M184V re-sensitizes to AZT, `drugs.SUSCEPTIBILITY`; boosted LPV potency
-    0.85), so the expert (first line, second line in failing cells) is better than the
-    resistance-blind target where resistance matters (failing cells after visit 0),
-    while the target, which prefers boosted-PI regimens that the RT strain does not
-    escape, is better in suppressed cells, where the memoryless expert returns to the
-    failing first line. Neither dominates: Monte-Carlo returns over 1000 episodes (grid
-    variant, seed-dependent) are target 2.56 ± 0.21, expert 0.18 ± 0.20, and "expert in
-    failing cells, target elsewhere" ≈ 5 (150 patients; see `agents.experiments.hiv`).
+    In the paper's experiment sections "behaviour policy" means the target π_tar, the
+    policy deferral starts from; the expert π_0 is the clinician deferred to.
 
-    Case II is a deferral problem between two first lines, each suited to one subtype.
-    The target, the B first line TDF+FTC+DRV/r at every visit, suppresses every strain
-    of subtype B, but in subtype C tenofovir selects the K65R strain, which the regimen
-    does not suppress: the viral load rebounds within the first visits. The expert, the
-    TDF-sparing C first line 3TC+AZT+LPV/r, controls subtype C (AZT stays active,
-    hypersusceptible under M184V) but leaves subtype B, whose polymorphisms weaken
-    lopinavir, viremic. The subtype is hidden; the response reveals it (a subtype-C
-    patient on the target lands in failing cells, a subtype-B patient does not).
-    Monte-Carlo returns over 1000 episodes (grid variant, seed 0,
-    `python examples/hiv_case2_diagnostics.py`; value ± 2 s.e.):
+    * Case I: target = the first line "estimated using Q-learning" (learned on patients
+      whose virus cannot mutate, so blind to resistance; it mostly gives boosted-PI
+      regimens); expert = "a second line course of therapy": the guideline second line
+      3TC+AZT+LPV/r at every visit of the episode (ε-soft). The second line suppresses the
+      evolved RT strain (M184V re-sensitizes to AZT, `drugs.SUSCEPTIBILITY`; boosted LPV
+      potency 0.85). Reference virus, one subtype.
+    * Case II: target = "a first line therapy typically used for treating patients of
+      subtype C", the TDF-sparing 3TC+AZT+LPV/r at every visit; expert = the clinicians'
+      first line for "patients of subtype M", TDF+FTC+DRV/r at every visit. Population:
+      every patient subtype M (our non-C subtype B; HIV-1 group M contains every subtype, so
+      the paper's "subtype C" against "subtype M" can only mean C against the others),
+      taken from the paper's text (`cases.CASE2_SUBTYPE_B_SHARE = 1.0`).
 
-    | policy                            | subtype B    | subtype C    | all (agents.evaluate) | defer |
-    |-----------------------------------|--------------|--------------|-----------------------|-------|
-    | target                            | 15.91 ± 0.28 | −8.19 ± 0.70 | 6.10 ± 0.83           | 0     |
-    | expert                            | 4.68 ± 0.20  | 5.83 ± 0.27  | 5.07 ± 0.17           | 1     |
-    | target, expert in failing cells   | 15.21 ± 0.29 | −3.13 ± 0.38 | 7.77 ± 0.62           | 0.238 |
-    | same, target at visit 0           | 15.57 ± 0.29 | −3.25 ± 0.39 | 7.94 ± 0.63           | 0.207 |
+    Premise (the expert alone beats the target alone; the paper: 14.12 vs 5.84 and 5.63
+    vs 3.29), measured once on 1000 paired episodes (grid variant, seed 0,
+    `agents.experiments.hiv.premise`): Case I target 2.700 ± 0.207, expert 7.058 ± 0.156,
+    expert − target +4.358 ± 0.182 (paired 2 s.e.); Case II target 4.652 ± 0.161, expert
+    15.880 ± 0.219, expert − target +11.228 ± 0.191.
 
-    The simple rule beats both because it keeps the target for B and moves C off it, but
-    it is memoryless: a subtype-C patient suppressed by the expert returns to the target
-    and rebounds, so it recovers only part of the expert's value for C (−3.1 against
-    5.8). With half B and half C the rule only ties the expert (≈ 5.3 against 5.3 in a
-    300-episode screen), which is why B is the majority, as in European cohorts.
+    `roles="0.1.0"` restores sltd 0.1.0: Case I expert = first line TDF+FTC+EFV with the
+    second line in cells with viral load ≥ 1000 (a memoryless switch that returns to the
+    failing first line once suppressed; target 2.56 ± 0.21 beat it, 0.18 ± 0.20, on 1000
+    episodes); Case II target = the subtype-B first line, expert = the subtype-C first line
+    (the paper's roles swapped), 60% B / 40% C (a mix chosen from per-subtype outcomes,
+    `examples/hiv_case2_diagnostics.py --roles 0.1.0`); logging by the expert.
+
+    ## Who logs the data (`logging=`)
+
+    `env.unwrapped.logging_policy` is the declared logging policy π_b of the batch data
+    (`agents.collect(env, env.unwrapped.logging_policy, ...)`). `logging="clinical"` (the
+    default of the paper's roles): records as clinicians write them — they start on the
+    target's regimen and, at the first visit after the untreated visit 0 whose viral load is
+    ≥ 1000 copies/mL, switch to the expert's regimen for good (Case I: the second line after
+    a failing first line; Case II: the subtype-M first line after a failing subtype-C one),
+    ε-soft throughout (`sltd_envs.hiv.policies.SwitchOnFailure`, history-dependent: a memory
+    of failure). The target's actions appear at every visit before failure, the expert's
+    after. `logging="expert"`: π_b = π_0 (the default of `roles="0.1.0"`);
+    `logging="mixture"`: ½ π_tar + ½ π_0 at every visit (a TabularPolicy).
+
+    `env.unwrapped.reward_inputs = "state_action"`: the reward of visit t depends on the
+    regimen a_t (toxicity) and on the 180 days it governs, not on s_t or s_{t+1} alone.
 
     ## Units
 
-    Viral load in copies/mL (log10 in observations), CD4 in cells/µL, time in days
-    (one step = 180 days); model state in cells or copies per mL (`sltd_envs.hiv.model`).
+    Viral load in copies/mL (log10 copies/mL in observations), CD4 in cells/µL, time in
+    days (one step = one visit = 180 days; `info["day"]`); model state in cells or copies
+    per mL (`sltd_envs.hiv.model`); rewards in points per visit (about −2 to 1, see
+    Rewards); drug potencies, residual susceptibilities φ and fitness costs are
+    dimensionless.
 
     ## Arguments
 
@@ -216,25 +235,27 @@ class HIVEnv(HIVTask, gym.Env):
     env = gym.make("sltd/HIV-CaseI-v0")                       # Box observations
     env = gym.make("sltd/HIV-CaseII-v0", observation="grid")  # 100 tabular states
     env = gym.make("sltd/HIV-CaseI-v0", mutation=False)       # the target's training patients
+    env = gym.make("sltd/HIV-CaseII-v0", roles="0.1.0")       # sltd 0.1.0's roles and population
     envs = gym.make_vec("sltd/HIV-CaseI-v0", num_envs=1000, vectorization_mode="vector_entry_point")
     ```
 
     * `case`: `"I"` or `"II"` (set by the registered id).
     * `observation`: `"box"` (default) or `"grid"`.
     * `mutation` (default True): False gives one wild-type strain that never mutates.
+    * `roles`: `"paper"` (default) or `"0.1.0"` (see Roles).
+    * `logging`: `"clinical"`, `"expert"` or `"mixture"`; `None` (default) takes the role
+      set's (`"clinical"` for the paper's, `"expert"` for 0.1.0's).
     * `render_mode`: `"ansi"` (a one-line text summary) or None.
 
-    Target and expert policies (`env.unwrapped.target_policy`, `.expert_policy`,
-    `action_probs(obs, t)`): Case I target Q-learned on non-mutating patients (blind to
-    resistance), expert = guideline second line on virologic failure; Case II target =
-    the subtype-B first line TDF+FTC+DRV/r, expert = the rule-based subtype-C first line
-    3TC+AZT+LPV/r, each at every visit (see `sltd_envs.hiv.policies`). With
-    `observation="grid"` they are `TabularPolicy` objects with `.table` of shape
-    (28, 100, 25); with the Box they discretize internally.
+    Target, expert and logging policies: `env.unwrapped.target_policy`, `.expert_policy`
+    (`action_probs(obs, t)`; with `observation="grid"` `TabularPolicy` objects with `.table`
+    of shape (28, 100, 25), with the Box they discretize internally) and `.logging_policy`
+    (see `sltd_envs.hiv.policies`).
 
     ## Version History
 
-    * v0: initial release.
+    * v0: initial release. Issue 12: the paper's roles by default (`roles="0.1.0"` keeps
+      the old ones), `logging_policy`, `reward_inputs`.
     """
 
     metadata = {"render_modes": ["ansi"], "render_fps": 1}
