@@ -252,3 +252,13 @@ def test_premise_expert_beats_target_200_paired_episodes(case):
 @pytest.mark.parametrize("case", ["I", "II"])
 def test_premise_expert_beats_target_1000_paired_episodes(case):
     _check_premise(case, 1000)
+
+
+def test_box_and_grid_logging_give_the_same_records():
+    """The Box env seen through the grid is the same MDP: the same seed logs the same actions and cells."""
+    box, grid = (gym.make(IDS["I"], observation=o) for o in ("box", "grid"))
+    a = collect(box, box.unwrapped.logging_policy, 4, seed=21, batch_size=4)
+    b = collect(grid, grid.unwrapped.logging_policy, 4, seed=21, batch_size=4)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(GridDiscretizer().transform(a.observations), b.observations)
+    np.testing.assert_array_equal(a.rewards, b.rewards)

@@ -8,12 +8,15 @@
 * :mod:`sltd_envs.hiv.integrate` — batched adaptive log-space Rosenbrock 2(3) integrator
   (analytic Jacobian) for many patients.
 * :mod:`sltd_envs.hiv.env` / :mod:`sltd_envs.hiv.vector_env` — `sltd/HIV-CaseI-v0` and
-  `sltd/HIV-CaseII-v0`, single and native vector envs; :mod:`sltd_envs.hiv.policies`.
+  `sltd/HIV-CaseII-v0`, single and native vector envs; :mod:`sltd_envs.hiv.policies`: the
+  target, expert and logging policies of the paper's roles (``roles="paper"``, default) or
+  of sltd 0.1.0 (``roles="0.1.0"``), and the history-dependent clinical logging policy
+  :class:`~sltd_envs.hiv.policies.SwitchOnFailure`.
 * :mod:`sltd_envs.hiv.cases` / :mod:`sltd_envs.hiv.cohort` — the Case I / II patient
   populations, the reward, the 100-state :class:`GridDiscretizer` and the batched engine.
 """
 
-from sltd_envs.hiv.cases import CASES, Case, GridDiscretizer, RewardWeights, get_case
+from sltd_envs.hiv.cases import CASES, ROLES, Case, GridDiscretizer, RewardWeights, get_case
 from sltd_envs.hiv.model import (
     EARLY_INFECTION_STATE,
     EPS1_MAX,
@@ -31,6 +34,7 @@ __all__ = [
     "EPS1_MAX",
     "EPS2_MAX",
     "HEALTHY_STATE",
+    "ROLES",
     "STATE_NAMES",
     "UNHEALTHY_STATE",
     "Adams2004",
