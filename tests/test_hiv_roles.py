@@ -8,6 +8,8 @@ definition. The 1000-episode premise test is slow; a 200-episode one runs by def
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -262,3 +264,29 @@ def test_box_and_grid_logging_give_the_same_records():
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(GridDiscretizer().transform(a.observations), b.observations)
     np.testing.assert_array_equal(a.rewards, b.rewards)
+
+
+GOLDEN_0_1_0 = Path(__file__).parent / "data" / "hiv_roles_0_1_0.npz"
+
+
+def test_old_roles_reproduce_0_1_0_bitwise():
+    """roles="0.1.0" is sltd 0.1.0's env: tables and expert-logged data (both collect paths) bit for bit.
+
+    ``tests/data/hiv_roles_0_1_0.npz`` was written by the 0.1.0 code (the main tree before issue
+    12, ``PYTHONPATH=/work/main``) with the loop below; nothing here is recomputed from the new code.
+    """
+    golden = np.load(GOLDEN_0_1_0)
+    for case in ("I", "II"):
+        for obs in ("grid", "box"):
+            env = gym.make(IDS[case], observation=obs, roles="0.1.0")
+            u = env.unwrapped
+            for vec in (None, False) if obs == "grid" else (None,):  # (the golden also holds the box loop)
+                d = collect(env, u.expert_policy, 3, seed=3, batch_size=3, vectorized=vec)
+                for name in ("actions", "rewards", "observations"):
+                    np.testing.assert_array_equal(np.asarray(getattr(d, name)), golden[f"{case}.{obs}.{vec}.{name}"])
+        tar, exp = tabular_policies(case, roles="0.1.0")
+        np.testing.assert_array_equal(tar.table, golden[f"{case}.target.table"])
+        np.testing.assert_array_equal(exp.table, golden[f"{case}.expert.table"])
+    # Power: the paper's roles are another env (Case I expert, Case II target, expert and population).
+    assert not np.array_equal(tabular_policies("I")[1].table, golden["I.expert.table"])
+    assert not np.array_equal(tabular_policies("II")[0].table, golden["II.target.table"])
