@@ -180,11 +180,16 @@ def test_case2_is_a_deferral_problem():
 
 
 @functools.cache
-def full(case: str, screen: str = "mle"):
+def full(case: str, screen: str = "mle", roles: str = "paper"):
     """The full protocol (the paper's grid, K=50, 3 bootstraps, 1000 episodes), once per case."""
-    return reproduce_hiv(case, screen=screen, seed=0)
+    return reproduce_hiv(case, screen=screen, seed=0, roles=roles)
 
 
+# Measured once (20 patients, seed 0, the paper's roles, MLE ranking; 769 s and 415 s on the shared
+# 2 cores): Case I SLTD 7.274 +- 0.154 (defer 0.936, c=0.01, tau=0.4), target 2.561 +- 0.211, expert
+# 7.052 +- 0.158; paired SLTD - target +4.713 +- 0.176, SLTD - expert +0.222 +- 0.027; SLTD-stationary
+# 9.014 +- 0.187 beats SLTD. Case II SLTD defers at every visit (c=0, tau=0): it is the expert,
+# 15.875 +- 0.221, against the target 4.674 +- 0.162; SLTD - expert exactly 0.
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "case",
@@ -194,27 +199,26 @@ def full(case: str, screen: str = "mle"):
             "II",
             marks=pytest.mark.xfail(
                 strict=True,
-                reason="measured (20 patients, seed 0): Case II SLTD 5.413 +- 0.229 beats the expert "
-                "5.120 +- 0.169 but not the target 5.735 +- 0.831 (SLTD defers 83% of visits; the MLE model, "
-                "Markov over cells with a hidden subtype, values the target at -2.82); seeds 1, 2: "
-                "5.083 / 5.439 against target 5.779 / 5.843",
+                reason="measured (20 patients, seed 0, paper's roles): Case II SLTD defers at every visit and "
+                "equals the expert (15.875 +- 0.221; paired SLTD - expert 0.000): with every patient subtype M "
+                "the subtype-M first line dominates. (0.1.0 roles: SLTD 5.413 +- 0.229 below the target 5.735)",
             ),
         ),
     ],
 )
 def test_full_protocol_sltd_beats_target_and_expert(case):
-    res = full(case).results
-    sltd = res["SLTD"].mc
+    res = full(case).results  # paired differences over the same held-out patients (issue 12, item 8)
     for other in ("target", "expert"):
-        o = res[other].mc
-        assert sltd.value_mean - o.value_mean > np.hypot(sltd.value_se2, o.value_se2), other
+        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
+        assert diff > se2, f"SLTD - {other}: {diff:+.3f} +- {se2:.3f}"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["I", "II"])
 def test_full_protocol_k1_ablation_clearly_worse(case):
-    # Measured at the default (20 patients, seed 0): Case I +0.465 +- 0.279, Case II +3.346 +- 0.561.
-    # Case I is seed-dependent: +0.585 +- 0.279 (seed 1), +0.198 +- 0.288 (seed 2, not clear).
+    # Measured at the default (20 patients, seed 0, paper's roles): Case I +1.034 +- 0.242, Case II
+    # +1.083 +- 0.317 (unpaired). 0.1.0 roles: +0.465 +- 0.279 and +3.346 +- 0.561; Case I was
+    # seed-dependent there (+0.585 +- 0.279 seed 1, +0.198 +- 0.288 seed 2).
     gap, se2 = ablation_gap(full(case))
     assert gap > se2  # K=1 clearly worse in the low-data regime
 
