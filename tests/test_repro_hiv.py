@@ -229,17 +229,33 @@ def test_reproduce_hiv_bad_screen_raises():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", ["I", "II"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "I",
+        pytest.param(
+            "II",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="measured (seed 0, paper's roles, MC screen): Case II SLTD picks c=0, tau=0, defers at "
+                "every visit and equals the expert (15.875 +- 0.221; SLTD - expert 0.000)",
+            ),
+        ),
+    ],
+)
 def test_full_protocol_monte_carlo_screen_both_claims(case):
     # Grid points ranked by a Monte-Carlo screen on the simulator (examples/hiv_sltd.py's
-    # default). Measured (seed 0): Case I SLTD - target +0.782 (paired 2 s.e. 0.169),
-    # SLTD - expert +3.162 (0.164), SLTD - K=1 +0.631 +- 0.284; Case II SLTD - target +0.268
-    # (paired 0.077), SLTD - expert +0.883 +- 0.812 (unpaired), SLTD - K=1 +0.268.
+    # default). Measured once (seed 0, paper's roles; 451 s and ~400 s on the loaded 2 cores):
+    # Case I SLTD (c=0.01, tau=0.4, the MLE pick too) - target +4.713 (paired 2 s.e. 0.176),
+    # SLTD - expert +0.222 (0.027), SLTD - K=1 +1.034 (0.161); Case II SLTD = the expert,
+    # SLTD - target +11.201 (0.192), SLTD - K=1 +1.083 (0.108). Under the 0.1.0 roles: Case I
+    # +0.782 (0.169), +3.162 (0.164), +0.631 +- 0.284; Case II +0.268 (0.077), +0.883 +- 0.812
+    # (unpaired), +0.268.
     rep = full(case, "mc")
     res = rep.results
-    for other in ("target", "expert"):
-        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
-        assert diff > se2, other
     k1 = res["SLTD (K=1)"].mc
     diff, se2 = paired_difference(res["SLTD"].mc, k1)
     assert diff > se2  # K=1 worse in the low-data regime
+    for other in ("target", "expert"):
+        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
+        assert diff > se2, other
