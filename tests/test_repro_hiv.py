@@ -245,7 +245,7 @@ def test_reproduce_hiv_bad_screen_raises():
 )
 def test_full_protocol_monte_carlo_screen_both_claims(case):
     # Grid points ranked by a Monte-Carlo screen on the simulator (examples/hiv_sltd.py's
-    # default). Measured once (seed 0, paper's roles; 451 s and ~400 s on the loaded 2 cores):
+    # default). Measured once (seed 0, paper's roles; 451 s and 272 s on the loaded 2 cores):
     # Case I SLTD (c=0.01, tau=0.4, the MLE pick too) - target +4.713 (paired 2 s.e. 0.176),
     # SLTD - expert +0.222 (0.027), SLTD - K=1 +1.034 (0.161); Case II SLTD = the expert,
     # SLTD - target +11.201 (0.192), SLTD - K=1 +1.083 (0.108). Under the 0.1.0 roles: Case I
