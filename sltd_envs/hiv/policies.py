@@ -84,7 +84,11 @@ def first_line(action: int, discretizer: GridDiscretizer | None = None) -> np.nd
 
 
 def switch_rule(first: int, second: int, discretizer: GridDiscretizer | None = None) -> np.ndarray:
-    """Greedy (T, S) actions: ``first`` in non-failing cells, ``second`` where viral load ≥ 1000."""
+    """Greedy (T, S) actions: ``first`` in non-failing cells, ``second`` where viral load ≥ 1000.
+
+    Memoryless (it returns to ``first`` once the load is suppressed): the Case I expert of
+    ``roles="0.1.0"``. :class:`SwitchOnFailure` is the switch with a memory of failure.
+    """
     failing = (discretizer or GridDiscretizer()).failing()
     return np.tile(np.where(failing, second, first), (HORIZON, 1))
 
@@ -109,7 +113,7 @@ def tabular_policies(case: str, roles: str = "paper") -> tuple[TabularPolicy, Ta
     Raises:
         ValueError: for an unknown case or role set.
     """
-    if roles not in DEFAULT_LOGGING:
+    if not isinstance(roles, str) or roles not in DEFAULT_LOGGING:
         raise ValueError(f"roles must be one of {tuple(DEFAULT_LOGGING)}, got {roles!r}")
     if case == "I":
         target = TabularPolicy(_case1_target_table(), name="hiv-I-target-qlearning")
