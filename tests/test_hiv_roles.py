@@ -219,6 +219,10 @@ def test_bad_role_arguments_raise():
         gym.make(IDS["II"], logging="doctor")
     with pytest.raises(ValueError, match="roles must be one of"):
         tabular_policies("I", roles="0.2.0")
+    with pytest.raises(ValueError, match="roles must be one of"):
+        gym.make(IDS["II"], roles=["paper"])
+    with pytest.raises(ValueError, match="logging must be one of"):
+        gym.make(IDS["II"], logging=1)
     with pytest.raises(ValueError, match=r"n_episodes must be an integer in \[2, 1000\]"):
         premise("I", n_episodes=1)
     with pytest.raises(ValueError, match="unknown case"):
