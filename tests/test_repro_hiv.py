@@ -9,6 +9,11 @@ checks the K=1 ablation in Case II at a reduced budget and the Case II design on
 per-subtype Monte-Carlo diagnostics (300 episodes). The full protocol (both cases, the
 paper's grid, 1000 episodes) is marked slow. Claims that did not hold when measured are
 strict xfails with the measured numbers, not tuned away.
+
+Roles: the paper's (the default, issue 12 item 5: Case I expert = the second line at every
+visit, Case II target = the subtype-C first line, expert = the subtype-M first line, every
+patient subtype M; batch data from the clinical logging policy). Numbers marked "0.1.0"
+were measured under ``roles="0.1.0"``, and the tests that check them pass that role set.
 """
 
 from __future__ import annotations
@@ -112,37 +117,58 @@ def _clearly_better(res, a: str, b: str) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("which", ["small", "small_default"])
-def test_sltd_beats_target_and_expert_held_out(which, request):
-    # Ranked on the MLE model, judged on 1000 held-out episodes (paired). Measured (seed 0):
-    # 50 patients: SLTD - target +1.050 +- 0.177, SLTD - expert +3.430 +- 0.168 (c=0, tau=0.4);
-    # 20 patients: +0.419 +- 0.188 and +2.800 +- 0.188. A pick of tau = 1 (never defers) would
-    # be the target itself: a zero difference.
+def test_sltd_beats_target_and_the_expert_beats_the_target_held_out(which, request):
+    # Ranked on the MLE model, judged on 1000 held-out episodes (paired). Measured (seed 0,
+    # the paper's roles, c=0, tau=0.4 at both sizes): 20 patients SLTD - target +4.531 +- 0.174,
+    # 50 patients +4.296 +- 0.176; expert - target +4.491 +- 0.180 (the premise). A pick of
+    # tau = 1 (never defers) would be the target itself: a zero difference.
     res = request.getfixturevalue(which).results
     assert 0.1 < res["SLTD"].mc.defer_frequency < 0.9
     _clearly_better(res, "SLTD", "target")
-    _clearly_better(res, "SLTD", "expert")
-    # Neither base policy dominates in the redesigned Case I: the target is better overall
-    # (measured +2.380 +- 0.191).
-    _clearly_better(res, "target", "expert")
+    _clearly_better(res, "expert", "target")
 
 
-def test_k1_ablation_worse_held_out(small):
-    # Measured (50 patients, K=10, seed 0): SLTD - SLTD (K=1) +0.251 +- 0.160 on the held-out
-    # episodes (20 patients: +0.232 +- 0.178), although the MLE model that ranked the grids
-    # scores K=1 higher (4.03 against 3.73): it is judged on the model that picked it.
-    _clearly_better(small.results, "SLTD", "SLTD (K=1)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured (seed 0, paper's roles, K=10, small grid): SLTD - expert +0.040 +- 0.073 with 20 "
+    "patients, -0.195 +- 0.114 with 50 (0.1.0 roles: +2.800 +- 0.188 and +3.430 +- 0.168): with the "
+    "second line as the expert, SLTD at best ties it",
+)
+@pytest.mark.parametrize("which", ["small", "small_default"])
+def test_sltd_beats_the_expert_held_out(which, request):
+    _clearly_better(request.getfixturevalue(which).results, "SLTD", "expert")
+
+
+@pytest.mark.parametrize(
+    "which",
+    [
+        pytest.param(
+            "small",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="measured (50 patients, K=10, seed 0, paper's roles): SLTD - SLTD (K=1) +0.056 +- 0.096",
+            ),
+        ),
+        "small_default",
+    ],
+)
+def test_k1_ablation_worse_held_out(which, request):
+    # Measured (K=10, seed 0, paper's roles): 20 patients SLTD - SLTD (K=1) +0.656 +- 0.131 on the
+    # held-out episodes; 50 patients +0.056 +- 0.096 (not clear: the xfail). Under the 0.1.0 roles
+    # +0.232 +- 0.178 and +0.251 +- 0.160.
+    _clearly_better(request.getfixturevalue(which).results, "SLTD", "SLTD (K=1)")
 
 
 def test_k1_ablation_clearly_worse_in_case2_small_budget():
-    # Case II's hidden subtype: measured (20 patients, K=10, 300 held-out episodes, seed 0)
-    # SLTD - SLTD (K=1) +3.127 +- 0.587 (1000 episodes: +3.130 +- 0.324).
+    # Measured (20 patients, K=10, 300 held-out episodes, seed 0, paper's roles): SLTD - SLTD (K=1)
+    # +0.906 +- 0.235 (0.1.0 roles, hidden subtype: +3.127 +- 0.587). SLTD - expert there: -0.467 +- 0.072.
     rep = _small(DEFAULT_BATCH, "II", n_eval=300)
     _clearly_better(rep.results, "SLTD", "SLTD (K=1)")
 
 
 def test_case2_is_a_deferral_problem():
-    """Case II design: each first line suits its subtype, and deferring where the target fails beats both."""
-    diag = case2_diagnostics(n_episodes=300, seed=0)
+    """The 0.1.0 Case II design: each first line suits its subtype, and deferring where the target fails beats both."""
+    diag = case2_diagnostics(n_episodes=300, seed=0, roles="0.1.0")
     tar, exp, rule = diag["target"], diag["expert"], diag["failing after visit 0"]
     b, c = 0, 1  # subtype indices of CASES["II"]
     assert tar.value(b)[0] - exp.value(b)[0] > 5.0  # the B first line is the better policy for B ...
@@ -154,9 +180,52 @@ def test_case2_is_a_deferral_problem():
 
 
 @functools.cache
-def full(case: str, screen: str = "mle"):
+def full(case: str, screen: str = "mle", roles: str = "paper"):
     """The full protocol (the paper's grid, K=50, 3 bootstraps, 1000 episodes), once per case."""
-    return reproduce_hiv(case, screen=screen, seed=0)
+    return reproduce_hiv(case, screen=screen, seed=0, roles=roles)
+
+
+# Measured once (20 patients, seed 0, the paper's roles, MLE ranking; 769 s and 415 s on the shared
+# 2 cores): Case I SLTD 7.274 +- 0.154 (defer 0.936, c=0.01, tau=0.4), target 2.561 +- 0.211, expert
+# 7.052 +- 0.158; paired SLTD - target +4.713 +- 0.176, SLTD - expert +0.222 +- 0.027; SLTD-stationary
+# 9.014 +- 0.187 beats SLTD. Case II SLTD defers at every visit (c=0, tau=0): it is the expert,
+# 15.875 +- 0.221, against the target 4.674 +- 0.162; SLTD - expert exactly 0.
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "case",
+    [
+        "I",
+        pytest.param(
+            "II",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="measured (20 patients, seed 0, paper's roles): Case II SLTD defers at every visit and "
+                "equals the expert (15.875 +- 0.221; paired SLTD - expert 0.000): with every patient subtype M "
+                "the subtype-M first line dominates. (0.1.0 roles: SLTD 5.413 +- 0.229 below the target 5.735)",
+            ),
+        ),
+    ],
+)
+def test_full_protocol_sltd_beats_target_and_expert(case):
+    res = full(case).results  # paired differences over the same held-out patients (issue 12, item 8)
+    for other in ("target", "expert"):
+        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
+        assert diff > se2, f"SLTD - {other}: {diff:+.3f} +- {se2:.3f}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["I", "II"])
+def test_full_protocol_k1_ablation_clearly_worse(case):
+    # Measured at the default (20 patients, seed 0, paper's roles): Case I +1.034 +- 0.242, Case II
+    # +1.083 +- 0.317 (unpaired). 0.1.0 roles: +0.465 +- 0.279 and +3.346 +- 0.561; Case I was
+    # seed-dependent there (+0.585 +- 0.279 seed 1, +0.198 +- 0.288 seed 2).
+    gap, se2 = ablation_gap(full(case))
+    assert gap > se2  # K=1 clearly worse in the low-data regime
+
+
+def test_reproduce_hiv_bad_screen_raises():
+    with pytest.raises(ValueError, match="screen must be 'mle' or 'mc'"):
+        reproduce_hiv("I", screen="exact")
 
 
 @pytest.mark.slow
@@ -168,48 +237,25 @@ def full(case: str, screen: str = "mle"):
             "II",
             marks=pytest.mark.xfail(
                 strict=True,
-                reason="measured (20 patients, seed 0): Case II SLTD 5.413 +- 0.229 beats the expert "
-                "5.120 +- 0.169 but not the target 5.735 +- 0.831 (SLTD defers 83% of visits; the MLE model, "
-                "Markov over cells with a hidden subtype, values the target at -2.82); seeds 1, 2: "
-                "5.083 / 5.439 against target 5.779 / 5.843",
+                reason="measured (seed 0, paper's roles, MC screen): Case II SLTD picks c=0, tau=0, defers at "
+                "every visit and equals the expert (15.875 +- 0.221; SLTD - expert 0.000)",
             ),
         ),
     ],
 )
-def test_full_protocol_sltd_beats_target_and_expert(case):
-    res = full(case).results
-    sltd = res["SLTD"].mc
-    for other in ("target", "expert"):
-        o = res[other].mc
-        assert sltd.value_mean - o.value_mean > np.hypot(sltd.value_se2, o.value_se2), other
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("case", ["I", "II"])
-def test_full_protocol_k1_ablation_clearly_worse(case):
-    # Measured at the default (20 patients, seed 0): Case I +0.465 +- 0.279, Case II +3.346 +- 0.561.
-    # Case I is seed-dependent: +0.585 +- 0.279 (seed 1), +0.198 +- 0.288 (seed 2, not clear).
-    gap, se2 = ablation_gap(full(case))
-    assert gap > se2  # K=1 clearly worse in the low-data regime
-
-
-def test_reproduce_hiv_bad_screen_raises():
-    with pytest.raises(ValueError, match="screen must be 'mle' or 'mc'"):
-        reproduce_hiv("I", screen="exact")
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("case", ["I", "II"])
 def test_full_protocol_monte_carlo_screen_both_claims(case):
     # Grid points ranked by a Monte-Carlo screen on the simulator (examples/hiv_sltd.py's
-    # default). Measured (seed 0): Case I SLTD - target +0.782 (paired 2 s.e. 0.169),
-    # SLTD - expert +3.162 (0.164), SLTD - K=1 +0.631 +- 0.284; Case II SLTD - target +0.268
-    # (paired 0.077), SLTD - expert +0.883 +- 0.812 (unpaired), SLTD - K=1 +0.268.
+    # default). Measured once (seed 0, paper's roles; 451 s and 272 s on the loaded 2 cores):
+    # Case I SLTD (c=0.01, tau=0.4, the MLE pick too) - target +4.713 (paired 2 s.e. 0.176),
+    # SLTD - expert +0.222 (0.027), SLTD - K=1 +1.034 (0.161); Case II SLTD = the expert,
+    # SLTD - target +11.201 (0.192), SLTD - K=1 +1.083 (0.108). Under the 0.1.0 roles: Case I
+    # +0.782 (0.169), +3.162 (0.164), +0.631 +- 0.284; Case II +0.268 (0.077), +0.883 +- 0.812
+    # (unpaired), +0.268.
     rep = full(case, "mc")
     res = rep.results
-    for other in ("target", "expert"):
-        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
-        assert diff > se2, other
     k1 = res["SLTD (K=1)"].mc
     diff, se2 = paired_difference(res["SLTD"].mc, k1)
     assert diff > se2  # K=1 worse in the low-data regime
+    for other in ("target", "expert"):
+        diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
+        assert diff > se2, other
