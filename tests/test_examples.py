@@ -26,6 +26,7 @@ TINY_ARGS = {
         *("--finalists", "1", "--eval-episodes", "20", "--no-baselines", "--no-ablations", "--variants", "full"),
     ],
     "synthetic_sltd.py": ["--episodes", "100", "--samples", "8", "--bootstraps", "2", "--eval-episodes", "20"],
+    "own_env.py": ["--episodes", "200", "--samples", "3", "--bootstraps", "1", "--resamples", "50"],
     "uncertainty_decomposition.py": ["--sizes", "20", "200", "--models", "20", "--samples", "10", "--bootstraps", "1"],
 }
 

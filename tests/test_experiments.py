@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agents.cli import main
@@ -471,3 +472,20 @@ def test_sensitivity_runs_the_declared_grid(tmp_path):
     rows = load_results(tmp_path / "sensitivity" / "synthetic_epsilon_0p3.jsonl")
     final = next(r for r in rows if r["stage"] == "final")
     assert final["config"]["logging_epsilon"] == 0.3
+
+
+def test_sensitivity_mixes_a_history_dependent_logging_policy():
+    """HIV's clinicians switch on failure; the ε-mix asks them once per step and keeps their memory."""
+    import gymnasium as gym
+
+    from agents import collect
+    from agents.experiments.tasks import UniformMix, logging_policy
+
+    env = gym.make("sltd/HIV-CaseI-v0", observation="grid")
+    mixed = logging_policy(env, 0.3)
+    assert isinstance(mixed, UniformMix) and mixed.name.endswith("+uniform(0.3)")
+    data = collect(env, mixed, n_episodes=6, seed=0, vectorized=False)
+    plain = collect(env, logging_policy(env), n_episodes=6, seed=0, vectorized=False)
+    assert data.n_transitions == 6 * 28 and not np.array_equal(data.actions, plain.actions)
+    with pytest.raises(ValueError, match=r"logging_epsilon must lie in \[0, 1\], got 1.5"):
+        logging_policy(env, 1.5)

@@ -188,11 +188,28 @@ def logging_policy(env: Any, epsilon: float = 0.0) -> Any:
         raise ValueError(f"logging_epsilon must lie in [0, 1], got {epsilon}")
     if epsilon == 0:
         return policy
-    table = getattr(policy, "table", None)
-    if table is None:
-        raise ValueError(f"logging_epsilon > 0 needs a tabular logging policy, got {type(policy).__name__}")
     name = f"{getattr(policy, 'name', 'policy')}+uniform({epsilon:g})"
+    table = getattr(policy, "table", None)
+    if table is None:  # e.g. HIV's history-dependent clinicians: mixed call by call
+        return UniformMix(policy, epsilon, name)
     return TabularPolicy((1.0 - epsilon) * table + epsilon / table.shape[-1], name=name)
+
+
+class UniformMix:
+    """``(1 - ε)·pi + ε/A`` for a policy without a table, asking ``pi`` once per call, in order.
+
+    History-dependent logging policies (:class:`sltd_envs.hiv.policies.SwitchOnFailure`)
+    keep their memory: every call reaches them exactly as an unmixed rollout would.
+    """
+
+    def __init__(self, policy: Any, epsilon: float, name: str) -> None:
+        self.policy, self.epsilon, self.name = policy, float(epsilon), name
+        self.n_actions = int(policy.n_actions)
+
+    def action_probs(self, obs: Any, t: int) -> np.ndarray:
+        """The mixed probabilities (A,)."""
+        p = np.asarray(self.policy.action_probs(obs, t), dtype=np.float64)
+        return (1.0 - self.epsilon) * p + self.epsilon / self.n_actions
 
 
 @functools.cache
