@@ -319,7 +319,14 @@ N_EPISODES = 1000
 SEEDS = (0, 1, 2)
 #: The methods that look no further than the first reward an action affects, as they exist
 #: today (their reward labels are the immediate reward; see the report for the labels to add).
-MYOPIC = ("SLTD-one_step", "Madras", "Mozannar", "DisagreementDefer")
+from agents.baselines._common import MYOPIC_LABELS  # noqa: E402
+
+#: Every myopic method: the one-step variant, both supervised baselines under every myopic label, the data-free rule.
+MYOPIC = (
+    "SLTD-one_step",
+    *(f"{b} ({lab})" for b in ("Madras", "Mozannar") for lab in MYOPIC_LABELS),
+    "DisagreementDefer",
+)
 _LEARNED: dict[int, dict[str, float]] = {}
 
 
@@ -338,8 +345,12 @@ def learned_best(seed: int) -> dict[str, float]:
     agents = {
         "SLTD": SLTD(n_samples=200, n_bootstraps=5, seed=seed),
         "SLTD-one_step": SLTD(n_samples=200, n_bootstraps=5, variant="one_step", seed=seed),
-        "Madras": MadrasDefer(),
-        "Mozannar": MozannarDefer(),
+        # Every myopic label of the supervised baselines (return_to_go is not myopic).
+        **{f"Madras ({lab})": MadrasDefer(label=lab) for lab in MYOPIC_LABELS},
+        # As deferral rules beside the fixed target (act="target"): with act="recommender"
+        # Mozannar replaces the target by its own recommender, a different policy class that
+        # the optimal *deferral* rule does not bound (it reaches 11.9 here; see the README).
+        **{f"Mozannar ({lab})": MozannarDefer(label=lab, act="target") for lab in MYOPIC_LABELS},
         "DisagreementDefer": DisagreementDefer(),
     }
     best = {}
