@@ -103,10 +103,11 @@ def test_save_load_round_trip(synthetic_batch, tmp_path):
     np.testing.assert_array_equal(back.decisions, g.decisions)
 
 
-def test_registered_but_not_in_the_default_methods(synthetic_batch):
+def test_a_row_of_every_table(synthetic_batch):
+    """The data-free rule is in the default methods: no claim stands unless SLTD beats it."""
     _, tar, exp, data = synthetic_batch
-    assert "DisagreementDefer" in METHODS and "DisagreementDefer" not in DEFAULT_METHODS
-    assert "DisagreementDefer" in OPT_IN_METHODS
+    assert "DisagreementDefer" in METHODS and "DisagreementDefer" in DEFAULT_METHODS
+    assert "DisagreementDefer" not in OPT_IN_METHODS
     assert list(DEFAULT_METHODS) == [m for m in METHODS if m not in OPT_IN_METHODS]
     [(params, policy)] = fit_method_grid(make_agent("DisagreementDefer"), data, tar, exp)
     assert params == {} and policy == DisagreementDefer().fit(data, tar, exp)
