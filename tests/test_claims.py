@@ -65,3 +65,17 @@ def test_claim_without_gate_row_is_unchecked_and_unpaired_returns_raise():
     with pytest.raises(ValueError, match="seed 0: 10 and 9 returns are not paired episodes"):
         paired_difference({0: np.zeros(10)}, {0: np.zeros(9)})
     assert check_claims([], ["synthetic"], [Claim("x", "a", "b")])[0].verdict == "not run"
+
+
+def test_paired_table_against_expert_and_target():
+    from agents.experiments.claims import format_paired
+
+    base = np.arange(20.0)
+    returns = {"SLTD": [base + 2.0, base + 4.0], "expert": [base + 1.0, base + 1.0], "target": [base, base]}
+    text = format_paired(_rows("hiv1", returns), "hiv1", ["SLTD", "expert", "target", "Madras"])
+    lines = text.splitlines()
+    sltd = next(line for line in lines if line.startswith("SLTD"))
+    # SLTD − expert: seed means 1 and 3 -> +2.000, per-episode s.e. 0, across seeds 2·1 = 2.000.
+    assert sltd.split()[1:4] == ["+2.000", "0.000", "2.000"] and sltd.split()[4] == "+3.000"
+    assert not any(line.startswith("Madras") for line in lines)  # not run: no row
+    assert not any(line.startswith(("expert ", "target ")) for line in lines[3:])

@@ -217,3 +217,29 @@ def format_claims(results: Iterable[ClaimResult], title: str = "== claims") -> s
             f"  {r.verdict}"
         )
     return "\n".join(lines)
+
+
+def format_paired(rows: Iterable[dict[str, Any]], env: str, methods: Iterable[str] | None = None) -> str:
+    """Every method's paired difference against the expert and the target on ``env``.
+
+    Per row: ``method - expert`` and ``method - target`` on the common reporting episodes,
+    each with two per-episode standard errors and two across-seed standard errors.
+    """
+    returns = reported_returns(rows)
+    names = [m for (e, m) in returns if e == env] if methods is None else list(methods)
+    head = f"{'method':<30}{'− expert':>10}{'2 s.e.':>8}{'seeds':>8}{'− target':>11}{'2 s.e.':>8}{'seeds':>8}"
+    lines = [f"== {env}: paired differences on the reporting episodes (2 s.e. per episode | across seeds)", head]
+    lines.append("-" * len(head))
+    for m in names:
+        if (env, m) not in returns or m in ("expert", "target"):
+            continue
+        cells = []
+        for ref in ("expert", "target"):
+            d = _diff(returns, env, m, ref)
+            if d is None:
+                cells.append(f"{'—':>10}{'—':>8}{'—':>8}")
+                continue
+            seed = "—" if np.isnan(d.se_seed) else f"{2 * d.se_seed:.3f}"
+            cells.append(f"{d.mean:>+10.3f}{2 * d.se_episode:>8.3f}{seed:>8}")
+        lines.append(f"{m:<30}{cells[0]} {cells[1]}")
+    return "\n".join(lines)

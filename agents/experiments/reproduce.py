@@ -14,7 +14,13 @@ from agents.data import collect
 from agents.deferral import DeferralPolicy
 from agents.experiments import plots
 from agents.experiments.backends import run_sweep
-from agents.experiments.claims import check_claims, format_claims, paired_difference, reported_returns
+from agents.experiments.claims import (
+    check_claims,
+    format_claims,
+    format_paired,
+    paired_difference,
+    reported_returns,
+)
 from agents.experiments.paper import SCALE_DIFFERS
 from agents.experiments.registry import DEFAULT_METHODS, ENVS, available_envs, check_requirements, make_env
 from agents.experiments.report import format_table, summarize
@@ -77,7 +83,10 @@ def reproduce(
     rows = run_sweep(tasks, out / "results.jsonl", **sweep)
     summary = summarize(rows)
     at_paper = summarize(rows, stage="paper")
-    tables = {env: _tables(env, summary, at_paper) for env in envs}
+    methods_in_order = [m for m in (methods or list(DEFAULT_METHODS))]
+    tables = {
+        env: _tables(env, summary, at_paper) + "\n\n" + format_paired(rows, env, methods_in_order) for env in envs
+    }
     tables["claims"] = format_claims(check_claims(rows, envs))
     (out / "table.md").write_text("\n\n".join(f"```\n{t}\n```" for t in tables.values()) + "\n")
     for table in tables.values():
