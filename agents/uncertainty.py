@@ -587,17 +587,27 @@ def _drawn_mdps(samplers: list[NumpySampler]) -> tuple[StepModel, int, int]:
             m = post.model_step(t)
             rw = post.rewards
             K = smp.n_samples
+            if getattr(post, "reward_inputs", "state_action") == "next_state":
+                # The realized reward then belongs to the landing state, which the continuation
+                # also depends on: the moment recursion's independence of the two fails.
+                raise ValueError("the exact decomposition needs rewards of (s, a) or s, not reward_inputs='next_state'")
+            # A pooled cell (reward_inputs="state") is drawn once for all actions, as SLTD draws it.
+            cols = slice(0, 1) if getattr(rw, "pooled", False) else slice(None)
             if isinstance(rw, CategoricalRewards):
-                alpha = np.broadcast_to(rw.alpha[m], (K, *rw.alpha[m].shape))
+                a_m = rw.alpha[m][:, cols]
+                alpha = np.broadcast_to(a_m, (K, *a_m.shape))
                 w = dirichlet_from_gammas(smp._rng(1, m).standard_gamma(alpha), alpha, smp._rng(4, m))
                 r1 = w @ rw.values
                 rv = np.einsum("ksav,ksav->ksa", w, (rw.values - r1[..., None]) ** 2)
             else:
                 rng = smp._rng(1, m)
-                tau = rng.standard_gamma(np.broadcast_to(rw.shape[m], (K, *rw.shape[m].shape))) / rw.rate[m]
+                shp, rate, mu, kappa = (x[m][:, cols] for x in (rw.shape, rw.rate, rw.mu, rw.kappa))
+                tau = rng.standard_gamma(np.broadcast_to(shp, (K, *shp.shape))) / rate
                 tau = np.maximum(tau, 1e-300)
-                r1 = rw.mu[m] + rng.standard_normal(tau.shape) / np.sqrt(rw.kappa[m] * tau)
+                r1 = mu + rng.standard_normal(tau.shape) / np.sqrt(kappa * tau)
                 rv = 1.0 / tau
+            A = post.n_actions
+            r1, rv = (np.ascontiguousarray(np.broadcast_to(x, (*x.shape[:-1], A))) for x in (r1, rv))
             Ps.append(smp.transitions(t))
             r1s.append(r1)
             rvs.append(rv)
@@ -684,6 +694,7 @@ def posterior_samplers(
         prior=agent.prior,
         reward_prior=agent.reward_prior,
         reward_model=agent.reward_model,
+        reward_inputs=agent.reward_inputs,  # the dataset's declaration when None, as in fit
         sampler="numpy",
         seed=seed,
     )
