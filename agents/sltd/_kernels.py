@@ -386,6 +386,158 @@ if HAVE_NUMBA:
         return out
 
 
+if HAVE_NUMBA:
+    # --- sparse (support="observed") kernels: rows on a CSR support, one stream per row ---
+    _ROW = np.uint64(0xD6E8FEB86659FD93)
+
+    @njit(inline="always", cache=True)
+    def _row_stream(seed, r):
+        # The stream of row r = s * A + a of sample k: a hash of (the sample's seed, r), so
+        # a row's draws do not depend on which other rows are drawn (exact skipping).
+        st, z = _next(seed ^ (np.uint64(r + 1) * _ROW))
+        st, z = _next(z)
+        return z
+
+    @njit(cache=True)
+    def _sparse_row(state, alpha, off, n, buf, ke, we, fe):
+        # buf[:n] <- a normalised Dir(alpha[off:off + n]) row; tiny rows (sum below
+        # LOG_SPACE_BELOW) and rows whose gammas all underflowed are drawn in log space.
+        asum = 0.0
+        for i in range(n):
+            asum += alpha[off + i]
+        tot = 0.0
+        if asum >= LOG_SPACE_BELOW:
+            for i in range(n):
+                state, g = _gamma(state, alpha[off + i], ke, we, fe)
+                buf[i] = g
+                tot += g
+        if tot > 0.0:
+            inv = 1.0 / tot
+            for i in range(n):
+                buf[i] *= inv
+            return state
+        zmax = -math.inf
+        best = 0
+        best_key = math.inf
+        for i in range(n):
+            x = alpha[off + i]
+            state, g = _gamma(state, 1.0 + x, ke, we, fe)
+            state, u = _uniform(state)
+            e = -math.log1p(-u)
+            z = math.log(g) - e / x
+            buf[i] = z
+            zmax = max(zmax, z)
+            key = math.log(e) - math.log(x)
+            if key < best_key:
+                best_key = key
+                best = i
+        if zmax == -math.inf:
+            for i in range(n):
+                buf[i] = 1.0 if i == best else 0.0
+            return state
+        tot = 0.0
+        for i in range(n):
+            buf[i] = math.exp(buf[i] - zmax)
+            tot += buf[i]
+        for i in range(n):
+            buf[i] /= tot
+        return state
+
+    @njit(cache=True)
+    def _max_len(indptr):
+        m = 1
+        for s in range(len(indptr) - 1):
+            m = max(m, indptr[s + 1] - indptr[s])
+        return m
+
+    @njit(parallel=True, cache=True)
+    def sparse_rows(indptr, indices, alpha, n_a, seeds, out, ke, we, fe):
+        """Dense ``out[k, s, a, j]`` (zeroed by the caller) from the sparse rows' streams."""
+        n_k = out.shape[0]
+        n_s = len(indptr) - 1
+        width = _max_len(indptr)
+        for k in prange(n_k):
+            buf = np.empty(width)
+            for s in range(n_s):
+                lo = indptr[s]
+                n = indptr[s + 1] - lo
+                for a in range(n_a):
+                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    for i in range(n):
+                        out[k, s, a, indices[lo + i]] = buf[i]
+
+    @njit(parallel=True, cache=True)
+    def sparse_expectations(indptr, indices, alpha, n_a, values, seeds, out, ke, we, fe):
+        """``out[g, k, s, a] = sum_i theta_k(i | s, a) * values[g, k, indices[i]]`` on the support."""
+        n_grid, n_k = values.shape[0], values.shape[1]
+        n_s = len(indptr) - 1
+        width = _max_len(indptr)
+        for k in prange(n_k):
+            buf = np.empty(width)
+            for s in range(n_s):
+                lo = indptr[s]
+                n = indptr[s + 1] - lo
+                for a in range(n_a):
+                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    for q in range(n_grid):
+                        acc = 0.0
+                        for i in range(n):
+                            acc += buf[i] * values[q, k, indices[lo + i]]
+                        out[q, k, s, a] = acc
+
+    @njit(parallel=True, cache=True)
+    def sparse_policy_rows(indptr, alpha, n_a, policies, seeds, out, skip, ke, we, fe):
+        """``out[k, p, i] = sum_a policies[p, s, a] * theta_k(i | s, a)`` for support entry i of s.
+
+        With ``skip``, rows (s, a) with probability 0 under every policy are not drawn: they
+        add nothing, and every other row has its own stream, so the result is the same bits.
+        """
+        n_k = out.shape[0]
+        n_p = policies.shape[0]
+        n_s = len(indptr) - 1
+        width = _max_len(indptr)
+        for k in prange(n_k):
+            buf = np.empty(width)
+            for p in range(n_p):
+                for i in range(out.shape[2]):
+                    out[k, p, i] = 0.0
+            for s in range(n_s):
+                lo = indptr[s]
+                n = indptr[s + 1] - lo
+                for a in range(n_a):
+                    if skip:
+                        used = False
+                        for p in range(n_p):
+                            if policies[p, s, a] != 0.0:
+                                used = True
+                        if not used:
+                            continue
+                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    for p in range(n_p):
+                        w = policies[p, s, a]
+                        if w != 0.0:
+                            for i in range(n):
+                                out[k, p, lo + i] += w * buf[i]
+
+    @njit(parallel=True, cache=True)
+    def sparse_contract(indptr, indices, mixed, b, out):
+        """``out[k, p, s, g] = sum_i mixed[k, p, i] * b[k, indices[i], g]`` over the support of s."""
+        n_k, n_p = mixed.shape[0], mixed.shape[1]
+        n_s = len(indptr) - 1
+        n_g = b.shape[2]
+        for k in prange(n_k):
+            for p in range(n_p):
+                for s in range(n_s):
+                    for g in range(n_g):
+                        out[k, p, s, g] = 0.0
+                    for i in range(indptr[s], indptr[s + 1]):
+                        x = mixed[k, p, i]
+                        if x != 0.0:
+                            j = indices[i]
+                            for g in range(n_g):
+                                out[k, p, s, g] += x * b[k, j, g]
+
+
 def set_threads(n: int | None) -> None:
     """Use ``n`` numba threads (all cores when ``None``); a no-op without numba."""
     if HAVE_NUMBA:

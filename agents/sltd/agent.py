@@ -11,6 +11,7 @@ from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
 from agents.sltd import _kernels
 from agents.sltd.planner import VARIANTS, plan
+from agents.sltd.sparse import SUPPORTS, SparseNumbaSampler, SparseNumpySampler, SparsePosterior, Support
 from agents.sltd.posterior import (
     REWARD_PRIORS,
     MeanSampler,
@@ -127,6 +128,18 @@ class SLTD(DeferralAgent):
             Discrete observations (not ContinuousSLTD).
         reward_model: ``"auto"`` (categorical for at most 16 distinct reward values, else
             Normal-Gamma), ``"categorical"`` or ``"normal_gamma"``.
+        support: ``"dense"`` (the default, 0.1.0's): the Dirichlet prior of every row
+            ``P_t(. | s, a)`` is ``prior`` on every next state (and the terminal sink).
+            ``"observed"``: a **structural-zero prior** on the next states observed from
+            ``s`` in the whole dataset (any action, any step) plus the terminal sink:
+            next states never seen from ``s`` are impossible in every sampled model, an
+            action never logged at ``s`` inherits the support of the other actions, and a
+            state never left in the data gets a self-loop (see :mod:`agents.sltd.sparse`).
+            It is stored as CSR and sampled on the support only (about ``A * nnz``
+            gamma variates per step and sample instead of ``A * S * (S + 1)``), and
+            transition rows of actions that neither policy uses are skipped exactly: what
+            makes hundreds of states feasible. It assumes the data have shown every
+            possible move; on small data sets that miss real transitions, keep ``"dense"``.
         charge_future_costs: See above.
         sampler: ``"numba"`` (fused multi-threaded kernels), ``"numpy"`` or ``"auto"``
             (numba when installed). Both draw from the same posterior.
@@ -162,6 +175,7 @@ class SLTD(DeferralAgent):
         seed: int | None = None,
         reward_inputs: str | None = None,
         unidentified: str = "prior",
+        support: str = "dense",
     ) -> None:
         self.cost = check_cost(cost)
         self.threshold = check_real(threshold, "threshold")
@@ -187,6 +201,9 @@ class SLTD(DeferralAgent):
         if not isinstance(unidentified, str) or unidentified not in UNIDENTIFIED:
             raise ValueError(f"unidentified must be one of {UNIDENTIFIED}, got {unidentified!r}")
         self.unidentified = unidentified
+        if not isinstance(support, str) or support not in SUPPORTS:
+            raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
+        self.support = support
         if reward_model not in ("auto", "categorical", "normal_gamma"):
             raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
         self.reward_model = reward_model
@@ -260,6 +277,9 @@ class SLTD(DeferralAgent):
         )
         # One state space for every bootstrap: a resample may miss every terminating episode.
         terminal = bool(dataset.terminations.any())
+        if self.support == "observed":  # one support too, counted on the full dataset
+            support = Support.observed(dataset, terminal)
+            return target, expert, [self._sparse_posterior(d, support) for d in datasets], sample_seq
         return target, expert, [self._posterior(d, terminal) for d in datasets], sample_seq
 
     def _check_inputs(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
@@ -283,6 +303,18 @@ class SLTD(DeferralAgent):
             reward_inputs=resolve_reward_inputs(self.reward_inputs, data),  # resamples keep the metadata
         )
 
+    def _sparse_posterior(self, data: EpisodeDataset, support: Support) -> SparsePosterior:
+        """The structural-zero posterior of one bootstrap resample on the full data's ``support``."""
+        return SparsePosterior.from_dataset(
+            data,
+            support,
+            prior=self.prior,
+            reward_prior=self.reward_prior,
+            reward_model=self.reward_model,
+            stationary=self.variant == "stationary",
+            reward_inputs=resolve_reward_inputs(self.reward_inputs, data),
+        )
+
     def _sampler(self, posterior: Any, b: int, seeds: np.random.SeedSequence):
         """The sampler of bootstrap ``b``: the posterior mean for K = 1, else :meth:`_draw_sampler`."""
         if self.n_samples == 1:
@@ -291,6 +323,11 @@ class SLTD(DeferralAgent):
 
     def _draw_sampler(self, posterior: TabularPosterior, b: int, seed: np.random.SeedSequence):
         """K posterior draws for bootstrap ``b`` from its own ``seed``."""
+        numba = self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA)
+        if isinstance(posterior, SparsePosterior):
+            if numba:
+                return SparseNumbaSampler(posterior, self.n_samples, int(seed.generate_state(1, np.uint64)[0]), b)
+            return SparseNumpySampler(posterior, self.n_samples, seed)
         if self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA):
             return NumbaSampler(posterior, self.n_samples, int(seed.generate_state(1, np.uint64)[0]), b)
         return NumpySampler(posterior, self.n_samples, seed)
@@ -311,5 +348,6 @@ class SLTD(DeferralAgent):
             "charge_future_costs": self.charge_future_costs,
             "reward_inputs": self.reward_inputs,
             "unidentified": self.unidentified,
+            "support": self.support,
             "seed": self.seed,
         }

@@ -343,6 +343,8 @@ class ContinuousSLTD(SLTD):
         if self.unidentified != "prior":
             # agents.identifiability counts Discrete observations; a grid version is not written yet.
             raise ValueError("ContinuousSLTD supports unidentified='prior' only")
+        if self.support != "dense":
+            raise ValueError("ContinuousSLTD supports support='dense' only")
         self.grid = as_box_grid(discretizer)
 
     def _check_inputs(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):

@@ -1,0 +1,441 @@
+"""The structural-zero posterior of ``SLTD(support="observed")``: sparse storage and sampling.
+
+Prior. For each state ``s`` the *support* ``N(s)`` is the set of next states observed
+from ``s`` in the whole dataset (under any action, at any step), plus the absorbing
+terminal sink (index ``S``) when the data has terminations. Every row
+``P_t(. | s, a)`` gets the Dirichlet prior ``prior`` on ``N(s)`` and a **structural zero**
+elsewhere: a next state never seen from ``s`` is impossible in every sampled model. This
+is a modelling assumption, not an approximation of the dense prior: it says "the logged
+data show every transition that can happen", which holds for many real record sets
+(a patient's next state is one of the few seen after the current one) and fails where the
+data are too few to have shown every possible move. An action never logged at ``s``
+*inherits* the support seen under the other actions (the support is per state), with the
+bare prior on it. A state never left in the data (e.g. only seen as the last
+observation of truncated episodes) has no observed next state: its support is the state
+itself (a self-loop) plus the sink, so that its rows are well defined and cheap; its value
+is then its own reward posterior repeated, a choice stated here because no data speak to
+it. The support is counted once on the full dataset, so that every bootstrap resample's
+posterior lives on the same support (as the terminal state, see :class:`agents.SLTD`).
+
+Storage. The support is a CSR structure per state (``indptr`` (S + 1,), ``indices``
+(nnz,), sorted, the sink last); the pseudo-counts are flat, ``alpha[m, A * indptr[s] +
+a * n_s + i]`` for the ``i``-th support state of ``(s, a)`` with ``n_s = |N(s)|``, i.e.
+the dense (s, a, j) order restricted to the support. Nothing of shape (S, S) per (t, s, a)
+is ever formed, and gamma variates are drawn on the support only: ``A * nnz`` per step and
+sample instead of ``A * S * (S + 1)``.
+
+Sampling. :class:`SparseNumpySampler` draws every support gamma of a step with numpy in
+that flat order, so for a fixed generator its gammas are exactly the dense sampler's
+gammas of a dense prior that is 0 off the support (numpy's ``standard_gamma(0)`` is 0 and
+consumes nothing). :class:`SparseNumbaSampler` uses the fused kernels of
+:mod:`agents.sltd._kernels` with one counter-based stream per (sample, state, action)
+row, so a row that neither policy uses (probability 0 under the target and the expert)
+can be skipped without changing any other row's draws (:data:`SKIP_UNUSED_ACTIONS`): its
+transition never enters the DP, so skipping it is exact, bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+
+from agents.data import EpisodeDataset
+from agents.sltd import _kernels
+from agents.sltd.posterior import (
+    LOG_SPACE_BELOW,
+    CategoricalRewards,
+    NormalGammaRewards,
+    NumbaSampler,
+    NumpySampler,
+    StepPosterior,
+    check_pseudo_counts,
+    check_reward_inputs,
+    log_space_dirichlet,
+    reward_posterior,
+    unique_value_rows,
+)
+
+#: Skip the transition rows of actions that neither policy uses (numba sampler only; exact).
+SKIP_UNUSED_ACTIONS = True
+#: The values of ``SLTD(support=...)``.
+SUPPORTS = ("dense", "observed")
+
+
+@dataclass(frozen=True)
+class Support:
+    """The observed next states of every state, as CSR (see the module docstring).
+
+    Attributes:
+        indptr: (S + 1,) row pointers.
+        indices: (nnz,) next-state indices in ``[0, n_next)``, sorted within a row.
+        n_next: S, or S + 1 with the terminal sink.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    n_next: int
+
+    @property
+    def n_states(self) -> int:
+        """S."""
+        return len(self.indptr) - 1
+
+    @property
+    def nnz(self) -> int:
+        """Total support size, summed over states."""
+        return int(self.indptr[-1])
+
+    def lengths(self) -> np.ndarray:
+        """(S,) support size of each state."""
+        return np.diff(self.indptr)
+
+    def dense_mask(self) -> np.ndarray:
+        """(S, n_next) bool, True on the support (tests and diagnostics)."""
+        mask = np.zeros((self.n_states, self.n_next), dtype=bool)
+        rows = np.repeat(np.arange(self.n_states), self.lengths())
+        mask[rows, self.indices] = True
+        return mask
+
+    @classmethod
+    def observed(cls, data: EpisodeDataset, terminal: bool) -> Support:
+        """The support of ``data``: next states seen from each state, the sink if ``terminal``.
+
+        Args:
+            data: Episodes with Discrete observations (the full dataset, not a resample).
+            terminal: Whether the terminal sink (index S) is modeled; it is then in every
+                state's support.
+        """
+        S = data.n_states
+        tr = data.transitions()
+        s = np.asarray(tr["obs"] - data.observation_space.start, dtype=np.int64)
+        s2 = np.asarray(tr["next_obs"] - data.observation_space.start, dtype=np.int64)
+        if terminal:
+            s2 = np.where(tr["terminated"], S, s2)
+        n_next = S + 1 if terminal else S
+        mask = np.zeros((S, n_next), dtype=bool)
+        mask[s, s2] = True
+        empty = ~mask[:, :S].any(axis=1) & ~mask[:, S:].any(axis=1) if terminal else ~mask.any(axis=1)
+        mask[np.flatnonzero(empty), np.flatnonzero(empty)] = True  # never left: a self-loop
+        if terminal:
+            mask[:, S] = True
+        indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=1))]).astype(np.int64)
+        indices = np.nonzero(mask)[1].astype(np.int64)  # row-major: sorted within each row
+        return cls(indptr=indptr, indices=indices, n_next=n_next)
+
+
+@dataclass(frozen=True)
+class SparsePosterior(StepPosterior):
+    """The conjugate posterior of :class:`agents.sltd.TabularPosterior` on a :class:`Support`.
+
+    Attributes:
+        support: The CSR support.
+        alpha: Flat pseudo-counts, shape (Tm, A * nnz), in the order of the module docstring.
+        n_actions_: A.
+        rewards, horizon, stationary, reward_inputs: As in ``TabularPosterior``.
+    """
+
+    _cells = "rewards"
+    support: Support
+    alpha: np.ndarray
+    n_actions_: int
+    rewards: CategoricalRewards | NormalGammaRewards
+    horizon: int
+    stationary: bool
+    reward_inputs: str = "state_action"
+
+    def __post_init__(self) -> None:
+        check_pseudo_counts(self.alpha, "transition pseudo-counts")
+        check_reward_inputs(self.reward_inputs)
+        if self.alpha.shape[1] != self.n_actions_ * self.support.nnz:
+            raise ValueError("alpha must have A * nnz columns")
+
+    @property
+    def n_states(self) -> int:
+        """S."""
+        return self.support.n_states
+
+    @property
+    def n_actions(self) -> int:
+        """A."""
+        return self.n_actions_
+
+    @property
+    def n_next(self) -> int:
+        """S, or S + 1 with the absorbing terminal sink."""
+        return self.support.n_next
+
+    def row_offsets(self) -> np.ndarray:
+        """(S * A + 1,) offsets of the (s, a) rows in the flat ``alpha``."""
+        n = np.repeat(self.support.lengths(), self.n_actions)
+        return np.concatenate([[0], np.cumsum(n)]).astype(np.int64)
+
+    def dense_alpha(self, m: int, fill: float = 0.0) -> np.ndarray:
+        """(S, A, n_next) pseudo-counts of model ``m``, ``fill`` off the support (tests)."""
+        S, A, sup = self.n_states, self.n_actions, self.support
+        out = np.full((S, A, sup.n_next), fill)
+        for s in range(S):
+            lo, hi = sup.indptr[s], sup.indptr[s + 1]
+            n = hi - lo
+            out[s, :, sup.indices[lo:hi]] = self.alpha[m, A * lo : A * hi].reshape(A, n).T
+        return out
+
+    def mean_transitions(self, t: int) -> np.ndarray:
+        """Posterior-mean ``P_t``, shape (S, A, n_next) (0 off the support)."""
+        a = self.dense_alpha(self.model_step(t))
+        return a / a.sum(axis=-1, keepdims=True)
+
+    def mean_rewards(self, t: int) -> np.ndarray:
+        """Posterior-mean expected rewards, shape (S, A) (see ``TabularPosterior.mean_rewards``)."""
+        r = self.rewards.mean(self.model_step(t))
+        if self.reward_inputs == "next_state":
+            return self.mean_transitions(t) @ r[:, 0]
+        return r
+
+    @classmethod
+    def from_dataset(
+        cls,
+        data: EpisodeDataset,
+        support: Support,
+        *,
+        prior: float = 1.0,
+        reward_prior: float | str | None = None,
+        reward_model: str = "auto",
+        stationary: bool = False,
+        reward_inputs: str = "state_action",
+    ) -> SparsePosterior:
+        """Count ``data`` on ``support`` (counted on the full dataset) and add ``prior`` there.
+
+        Raises:
+            ValueError: for a transition outside ``support`` (a support that was not
+                counted on a superset of ``data``), or as ``TabularPosterior.from_dataset``.
+        """
+        check_reward_inputs(reward_inputs)
+        T, S, A = data.horizon, data.n_states, data.n_actions
+        if support.n_states != S:
+            raise ValueError(f"the support has {support.n_states} states, the data {S}")
+        tr = data.transitions()
+        t = tr["t"]
+        s = tr["obs"] - data.observation_space.start
+        a = tr["action"] - data.action_space.start
+        s2 = tr["next_obs"] - data.observation_space.start
+        has_terminal = support.n_next == S + 1
+        s2 = np.where(tr["terminated"], S, s2) if has_terminal else s2
+        Tm = 1 if stationary else T
+        m = np.zeros_like(t) if stationary else t
+        lo, hi = support.indptr[s], support.indptr[s + 1]
+        # position of each s2 in its state's support row; an (S, n_next) index map, once per posterior
+        posmap = np.full((S, support.n_next), -1, dtype=np.int64)
+        posmap[np.repeat(np.arange(S), support.lengths()), support.indices] = np.arange(support.nnz)
+        pos = posmap[s, s2]
+        if np.any(pos < 0):
+            raise ValueError("a transition of the data lies outside the support; count the support on the full data")
+        n_s = hi - lo
+        flat = A * lo + a * n_s + (pos - lo)
+        alpha = np.full((Tm, A * support.nnz), float(prior))
+        np.add.at(alpha, (m, flat), 1.0)
+        if reward_inputs == "next_state":
+            cells, shape = (m, s2, np.zeros_like(a)), (Tm, support.n_next, 1)
+        else:
+            cells, shape = (m, s, a), (Tm, S, A)
+        rewards = reward_posterior(
+            tr["reward"], cells, shape, reward_prior, reward_model, pool_actions=reward_inputs != "state_action"
+        )
+        return cls(
+            support=support,
+            alpha=alpha,
+            n_actions_=A,
+            rewards=rewards,
+            horizon=T,
+            stationary=stationary,
+            reward_inputs=reward_inputs,
+        )
+
+
+def sparse_dirichlet_rows(
+    rng: np.random.Generator, rng_tiny: np.random.Generator, alpha: np.ndarray, offsets: np.ndarray, n_samples: int
+) -> np.ndarray:
+    """(K, len(alpha)) Dirichlet rows, the row ``r`` being ``alpha[offsets[r]:offsets[r + 1]]``.
+
+    Gammas come from ``rng`` in the flat order (see the module docstring); rows whose
+    pseudo-counts sum below :data:`LOG_SPACE_BELOW`, or whose gammas all underflowed, are
+    redrawn exactly in log space from ``rng_tiny``.
+    """
+    g = rng.standard_gamma(np.broadcast_to(alpha, (n_samples, len(alpha))))
+    starts = offsets[:-1]
+    tot = np.add.reduceat(g, starts, axis=1)  # every row has at least one entry
+    asum = np.add.reduceat(alpha, starts)
+    lengths = np.diff(offsets)
+    p = g / np.repeat(tot, lengths, axis=1)
+    need = (asum[None] < LOG_SPACE_BELOW) | (tot == 0)
+    if np.any(need):
+        ks, rows = np.nonzero(need)
+        for n in np.unique(lengths[rows]):  # one log-space draw per row length
+            sel = lengths[rows] == n
+            cols = starts[rows[sel]][:, None] + np.arange(n)
+            p[ks[sel][:, None], cols] = log_space_dirichlet(rng_tiny, alpha[cols])
+    return p
+
+
+class SparseNumpySampler(NumpySampler):
+    """Exact draws from a :class:`SparsePosterior` with numpy (the fallback and the oracle's source)."""
+
+    posterior: SparsePosterior
+
+    def _flat_rows(self, t: int) -> np.ndarray:
+        """(K, A * nnz) drawn rows of step ``t`` (cached for the stationary model)."""
+        m = self.posterior.model_step(t)
+        key = ("Psparse", m)
+        if key in self._cache:
+            return self._cache[key]
+        post = self.posterior
+        p = sparse_dirichlet_rows(self._rng(0, m), self._rng(2, m), post.alpha[m], post.row_offsets(), self.n_samples)
+        if post.stationary:
+            self._cache[key] = p
+        return p
+
+    def transitions(self, t: int) -> np.ndarray:
+        """(K, S, A, n_next) dense drawn rows, 0 off the support (tests, small problems)."""
+        post = self.posterior
+        S, A, sup = post.n_states, post.n_actions, post.support
+        rows = self._flat_rows(t)
+        out = np.zeros((self.n_samples, S, A, sup.n_next))
+        for s in range(S):
+            lo, hi = sup.indptr[s], sup.indptr[s + 1]
+            out[:, s][:, :, sup.indices[lo:hi]] = rows[:, A * lo : A * hi].reshape(-1, A, hi - lo)
+        return out
+
+    def _entry_rows(self) -> np.ndarray:
+        """(A * nnz,) the flat (s, a) row, ``s * A + a``, of every entry."""
+        post = self.posterior
+        offsets = post.row_offsets()
+        return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+
+    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
+        """``(G, K, S, A)`` expected next values from ``values`` (G, K, n_next)."""
+        post = self.posterior
+        rows = self._flat_rows(t)
+        col = _flat_columns(post)
+        starts = post.row_offsets()[:-1]
+        out = np.empty((values.shape[0], self.n_samples, post.n_states, post.n_actions))
+        for g in range(values.shape[0]):
+            out[g] = np.add.reduceat(rows * values[g][:, col], starts, axis=1).reshape(
+                self.n_samples, post.n_states, post.n_actions
+            )
+        return out
+
+    def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
+        """``(P, G, K, S)`` policy-averaged expected next values, on the support only."""
+        post = self.posterior
+        rows = self._flat_rows(t)
+        S, A, sup = post.n_states, post.n_actions, post.support
+        row_of = self._entry_rows()  # (A * nnz,) flat (s, a) row of each entry
+        col = _flat_columns(post)
+        pos = _flat_positions(post)  # support position (in [0, nnz)) of each entry
+        gather = scipy.sparse.csr_matrix((np.ones(len(pos)), (np.arange(len(pos)), pos)), shape=(len(pos), sup.nnz))
+        out = np.empty((policies.shape[0], values.shape[0], self.n_samples, S))
+        for p in range(policies.shape[0]):
+            w = policies[p].reshape(-1)[row_of]  # pi(a | s) of each entry
+            mixed = np.asarray(gather.T @ (rows * w).T).T  # (K, nnz)
+            for g in range(values.shape[0]):
+                out[p, g] = np.add.reduceat(mixed * values[g][:, sup.indices], sup.indptr[:-1], axis=1)
+        return out
+
+
+def _flat_columns(post: SparsePosterior) -> np.ndarray:
+    """(A * nnz,) next-state index of every flat entry."""
+    sup, A = post.support, post.n_actions
+    return np.concatenate(
+        [np.tile(sup.indices[sup.indptr[s] : sup.indptr[s + 1]], A) for s in range(post.n_states)]
+    ).astype(np.int64)
+
+
+def _flat_positions(post: SparsePosterior) -> np.ndarray:
+    """(A * nnz,) support position (in [0, nnz)) of every flat entry."""
+    sup, A = post.support, post.n_actions
+    return np.concatenate(
+        [np.tile(np.arange(sup.indptr[s], sup.indptr[s + 1]), A) for s in range(post.n_states)]
+    ).astype(np.int64)
+
+
+class SparseNumbaSampler(NumbaSampler):
+    """The :class:`SparsePosterior` draws from fused numba kernels, one stream per (k, s, a) row.
+
+    Rewards are drawn as by :class:`agents.sltd.NumbaSampler` (they are (S, A), never the
+    cost); transition rows only on the support, and only for actions that the policies of
+    the DP use when :data:`SKIP_UNUSED_ACTIONS` is on.
+    """
+
+    posterior: SparsePosterior
+
+    def _args(self, t: int) -> tuple:
+        post = self.posterior
+        m = post.model_step(t)
+        return (
+            post.support.indptr,
+            np.ascontiguousarray(post.alpha[m]),
+            post.n_actions,
+            self._seeds(0, m),
+        )
+
+    def transitions(self, t: int) -> np.ndarray:
+        """(K, S, A, n_next) materialized draws from the same streams (tests, diagnostics)."""
+        post = self.posterior
+        indptr, alpha, A, seeds = self._args(t)
+        out = np.zeros((self.n_samples, post.n_states, A, post.n_next))
+        _kernels.sparse_rows(indptr, post.support.indices, alpha, A, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE)
+        return out
+
+    def expected_next(self, t: int, values: np.ndarray) -> np.ndarray:
+        """``(G, K, S, A)`` from ``values`` (G, K, n_next), rows drawn on the support."""
+        post = self.posterior
+        indptr, alpha, A, seeds = self._args(t)
+        vals = np.ascontiguousarray(values, dtype=np.float64)
+        out = np.empty((values.shape[0], self.n_samples, post.n_states, A))
+        _kernels.sparse_expectations(
+            indptr, post.support.indices, alpha, A, vals, seeds, out, _kernels.KE, _kernels.WE, _kernels.FE
+        )
+        return out
+
+    def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
+        """``(P, G, K, S)``: each drawn row folded into the P mixtures, then one sparse contraction.
+
+        Distinct value vectors of the grid are contracted once (every output column is a
+        loop of its own, so copying a column back is bitwise the full contraction).
+        """
+        post = self.posterior
+        indptr, alpha, A, seeds = self._args(t)
+        pol = np.ascontiguousarray(policies, dtype=np.float64)
+        mixed = np.empty((self.n_samples, pol.shape[0], post.support.nnz))
+        _kernels.sparse_policy_rows(
+            indptr, alpha, A, pol, seeds, mixed, bool(SKIP_UNUSED_ACTIONS), _kernels.KE, _kernels.WE, _kernels.FE
+        )
+        inverse = None
+        if values.shape[0] > 1:
+            first, inverse = unique_value_rows(values)
+            if len(first) < values.shape[0]:
+                values = values[first]
+            else:
+                inverse = None
+        b = np.ascontiguousarray(np.transpose(values, (1, 2, 0)), dtype=np.float64)  # (K, J, G)
+        prod = np.empty((self.n_samples, pol.shape[0], post.n_states, b.shape[2]))
+        _kernels.sparse_contract(indptr, post.support.indices, mixed, b, prod)
+        if inverse is not None:
+            prod = np.take(prod, inverse, axis=3)
+        return np.transpose(prod, (1, 3, 0, 2))
+
+
+def gamma_variates(posterior: Any, n_samples: int, n_bootstraps: int, skip_rows: int = 0) -> int:
+    """The number of transition gamma variates a fit draws (the cost estimate of a fit).
+
+    Per bootstrap and model step: ``K * A * S * n_next`` for a dense posterior, ``K * A *
+    nnz`` (less ``skip_rows``' entries, not counted here) for a sparse one.
+    """
+    Tm = 1 if posterior.stationary else posterior.horizon
+    if isinstance(posterior, SparsePosterior):
+        per = posterior.n_actions * posterior.support.nnz
+    else:
+        per = posterior.n_actions * posterior.n_states * posterior.n_next
+    return int(per) * int(Tm) * int(n_samples) * int(n_bootstraps)
