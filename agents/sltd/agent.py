@@ -11,7 +11,6 @@ from agents.base import DeferralAgent
 from agents.data import EpisodeDataset
 from agents.sltd import _kernels
 from agents.sltd.planner import VARIANTS, plan
-from agents.sltd.sparse import SUPPORTS, SparseNumbaSampler, SparseNumpySampler, SparsePosterior, Support
 from agents.sltd.posterior import (
     REWARD_PRIORS,
     MeanSampler,
@@ -20,6 +19,7 @@ from agents.sltd.posterior import (
     TabularPosterior,
     check_reward_inputs,
 )
+from agents.sltd.sparse import SUPPORTS, SparseNumbaSampler, SparseNumpySampler, SparsePosterior, Support
 from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
 from sltd_envs.core.policies import check_fit_inputs
 

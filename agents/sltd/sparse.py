@@ -330,9 +330,8 @@ class SparseNumpySampler(NumpySampler):
         """``(P, G, K, S)`` policy-averaged expected next values, on the support only."""
         post = self.posterior
         rows = self._flat_rows(t)
-        S, A, sup = post.n_states, post.n_actions, post.support
+        S, sup = post.n_states, post.support
         row_of = self._entry_rows()  # (A * nnz,) flat (s, a) row of each entry
-        col = _flat_columns(post)
         pos = _flat_positions(post)  # support position (in [0, nnz)) of each entry
         gather = scipy.sparse.csr_matrix((np.ones(len(pos)), (np.arange(len(pos)), pos)), shape=(len(pos), sup.nnz))
         out = np.empty((policies.shape[0], values.shape[0], self.n_samples, S))
