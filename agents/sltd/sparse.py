@@ -117,7 +117,7 @@ class Support:
         n_next = S + 1 if terminal else S
         mask = np.zeros((S, n_next), dtype=bool)
         mask[s, s2] = True
-        empty = ~mask[:, :S].any(axis=1) & ~mask[:, S:].any(axis=1) if terminal else ~mask.any(axis=1)
+        empty = ~mask.any(axis=1)
         mask[np.flatnonzero(empty), np.flatnonzero(empty)] = True  # never left: a self-loop
         if terminal:
             mask[:, S] = True

@@ -1,0 +1,228 @@
+"""SLTD(support="observed"): the structural-zero posterior, its sparse samplers, and the DP on them.
+
+Oracles: the support against a plain loop over the episodes; the sparse counts against the
+dense posterior's; the sparse numpy gammas against numpy's dense gammas of a prior that is
+0 off the support (same generator, bitwise); the numba rows against their exact Beta
+marginals; the vectorized DP on sparse draws against Algorithm 1's loops on the same draws
+materialized; and skipping unused actions against not skipping (bitwise).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from agents import SLTD
+from agents.sltd import TabularPosterior, plan, plan_loop, sparse
+from agents.sltd import _kernels as K
+from agents.sltd.sparse import SparseNumbaSampler, SparseNumpySampler, SparsePosterior, Support, sparse_dirichlet_rows
+from tests.test_sltd import materialize, random_problem
+
+needs_numba = pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not installed")
+
+
+def loop_support(data, terminal):
+    """The support as the docstring states it, from a loop over the episodes."""
+    S = data.n_states
+    seen = [set() for _ in range(S)]
+    for ep in data:
+        for i in range(len(ep.actions)):
+            s = int(ep.observations[i])
+            end = bool(ep.terminations[i]) and terminal
+            seen[s].add(S if end else int(ep.observations[i + 1]))
+    out = []
+    for s in range(S):
+        row = seen[s] or {s}  # a state never left: a self-loop
+        if terminal:
+            row = row | {S}
+        out.append(sorted(row))
+    return out
+
+
+@pytest.mark.parametrize("terminate", [False, True])
+def test_support_matches_a_loop_over_the_episodes(terminate):
+    data, _, _ = random_problem(3, S=9, n_episodes=12, terminate=terminate)
+    terminal = bool(data.terminations.any())
+    sup = Support.observed(data, terminal)
+    expect = loop_support(data, terminal)
+    got = [list(sup.indices[sup.indptr[s] : sup.indptr[s + 1]]) for s in range(data.n_states)]
+    assert got == expect
+    assert sup.n_next == data.n_states + terminal
+    assert sup.nnz < data.n_states * sup.n_next  # sparse indeed on this problem
+
+
+@pytest.mark.parametrize("stationary", [False, True])
+def test_sparse_counts_equal_the_dense_counts_on_the_support(stationary):
+    data, _, _ = random_problem(4, S=7, n_episodes=25, terminate=True)
+    sup = Support.observed(data, True)
+    sp = SparsePosterior.from_dataset(data, sup, prior=0.25, stationary=stationary)
+    dn = TabularPosterior.from_dataset(data, prior=0.25, stationary=stationary, terminal=True)
+    mask = sup.dense_mask()[:, None, :]
+    for m in range(dn.alpha.shape[0]):
+        dense_sparse = sp.dense_alpha(m)
+        np.testing.assert_array_equal(
+            dense_sparse[np.broadcast_to(mask, dense_sparse.shape)],
+            dn.alpha[m][np.broadcast_to(mask, dense_sparse.shape)],
+        )
+        assert np.all(dense_sparse[~np.broadcast_to(mask, dense_sparse.shape)] == 0)
+        assert np.all(dn.alpha[m][~np.broadcast_to(mask, dense_sparse.shape)] == 0.25)  # no count off the support
+    np.testing.assert_array_equal(sp.rewards.alpha, dn.rewards.alpha)  # rewards do not depend on the support
+
+
+def test_sparse_numpy_gammas_are_the_dense_gammas_of_a_zero_off_support_prior():
+    """numpy's standard_gamma(0) is 0 and consumes nothing: the same generator gives the same support gammas."""
+    data, _, _ = random_problem(5, S=8, n_episodes=15, terminate=True)
+    post = SparsePosterior.from_dataset(data, Support.observed(data, True), prior=1.0)
+    K_, m = 6, 2
+    dense = post.dense_alpha(m)  # 0 off the support
+    g_dense = np.random.default_rng(11).standard_gamma(np.broadcast_to(dense, (K_, *dense.shape)))
+    g_sparse = np.random.default_rng(11).standard_gamma(np.broadcast_to(post.alpha[m], (K_, post.alpha.shape[1])))
+    mask = np.broadcast_to(post.support.dense_mask()[:, None, :], dense.shape)
+    np.testing.assert_array_equal(g_sparse, g_dense[:, mask])  # bitwise, in the dense (s, a, j) order
+    assert np.all(g_dense[:, ~mask] == 0)
+    # the rows: the normalized dense gammas, restricted to the support
+    rows = sparse_dirichlet_rows(
+        np.random.default_rng(11), np.random.default_rng(12), post.alpha[m], post.row_offsets(), K_
+    )
+    np.testing.assert_allclose(rows, (g_dense / g_dense.sum(-1, keepdims=True))[:, mask], rtol=1e-14, atol=0)
+
+
+def test_full_support_makes_the_sparse_posterior_the_dense_one():
+    """Where every (s, s') was observed the structural zeros are void: the same posterior and draws."""
+    data, tar, exp = random_problem(6, S=3, A=2, n_episodes=200)
+    sup = Support.observed(data, False)
+    assert sup.nnz == 9
+    sp = SparsePosterior.from_dataset(data, sup, prior=0.7)
+    dn = TabularPosterior.from_dataset(data, prior=0.7)
+    for m in range(dn.alpha.shape[0]):
+        np.testing.assert_array_equal(sp.dense_alpha(m), dn.alpha[m])
+    seed = np.random.SeedSequence(9)
+    from agents.sltd import NumpySampler
+
+    a, b = SparseNumpySampler(sp, 5, seed), NumpySampler(dn, 5, seed)
+    for t in range(dn.horizon):
+        np.testing.assert_allclose(a.transitions(t), b.transitions(t), rtol=1e-14, atol=0)
+        np.testing.assert_array_equal(a.rewards(t), b.rewards(t))
+
+
+@needs_numba
+@pytest.mark.parametrize("prior", [1.0, 0.3, 0.05])
+def test_numba_sparse_rows_have_the_exact_beta_marginals(prior):
+    """Each drawn entry of Dir(alpha) is Beta(alpha_j, sum - alpha_j); prior 0.05 includes log-space rows."""
+    data, _, _ = random_problem(7, S=5, A=2, n_episodes=6, terminate=True)
+    post = SparsePosterior.from_dataset(data, Support.observed(data, True), prior=prior)
+    n = 4000
+    P = SparseNumbaSampler(post, n, 2024, 0).transitions(1)
+    alpha = post.dense_alpha(1)
+    assert np.all(P[:, alpha == 0] == 0)  # structural zeros
+    pvals, z = [], []
+    for s in range(post.n_states):
+        for a in range(post.n_actions):
+            a0 = alpha[s, a].sum()
+            for j in np.flatnonzero(alpha[s, a]):
+                aj = alpha[s, a, j]
+                if aj == a0:
+                    continue
+                # the mean, against the closed form, in standard errors (every coordinate)
+                sd = np.sqrt(aj * (a0 - aj) / (a0**2 * (a0 + 1)))
+                z.append((P[:, s, a, j].mean() - aj / a0) / (sd / np.sqrt(n)))
+                marginal = stats.beta(aj, a0 - aj)
+                if marginal.sf(1 - 1e-12) > 1e-3:  # float64 rounds these draws to 1: KS cannot apply
+                    continue
+                pvals.append(stats.kstest(P[:, s, a, j], marginal.cdf).pvalue)
+    assert np.max(np.abs(z)) < 4.5
+    # Bonferroni over all the coordinates tested; fixed seed, so the test is deterministic
+    assert min(pvals) > 1e-3 / len(pvals)
+    if prior == 0.05:
+        assert np.any(alpha.sum(-1)[alpha.sum(-1) > 0] < K.LOG_SPACE_BELOW)  # the log-space path was exercised
+
+
+def sparse_samplers(data, kind, variant, prior=0.4, n_samples=4):
+    terminal = bool(data.terminations.any())
+    sup = Support.observed(data, terminal)
+    out = []
+    for b in range(2):
+        post = SparsePosterior.from_dataset(
+            data.bootstrap(np.random.default_rng(b)), sup, prior=prior, stationary=variant == "stationary"
+        )
+        if kind == "numpy":
+            out.append(SparseNumpySampler(post, n_samples, np.random.SeedSequence([5, b])))
+        else:
+            out.append(SparseNumbaSampler(post, n_samples, 77, b))
+    return out
+
+
+@pytest.mark.parametrize("kind", ["numpy", pytest.param("numba", marks=needs_numba)])
+@pytest.mark.parametrize("variant", ["full", "stationary", "one_step"])
+@pytest.mark.parametrize("terminate", [False, True])
+def test_dp_on_sparse_draws_matches_algorithm1_loops(kind, variant, terminate):
+    data, tar, exp = random_problem(8, S=6, terminate=terminate)
+    samplers = sparse_samplers(data, kind, variant)
+    costs, taus = np.array([0.0, 0.05, 0.3]), np.array([0.5, 0.2, 0.1])
+    res = plan(samplers, tar, exp, costs, taus, variant=variant)
+    P, R = materialize(samplers, data.horizon)
+    for i in range(len(costs)):
+        g, d = plan_loop(P, R, tar, exp, costs[i], taus[i], variant=variant)
+        np.testing.assert_allclose(res.probabilities[i], g, atol=1e-12)
+        np.testing.assert_array_equal(res.decisions[i], d)
+
+
+@needs_numba
+def test_skipping_unused_actions_is_bitwise_exact(monkeypatch):
+    data, tar, exp = random_problem(9, S=6, A=4, terminate=True)
+    tar, exp = tar.copy(), exp.copy()
+    tar[..., 3] = exp[..., 3] = 0.0  # action 3 unused everywhere
+    tar[:, 2, 1] = exp[:, 2, 1] = 0.0  # action 1 unused in state 2
+    tar /= tar.sum(-1, keepdims=True)
+    exp /= exp.sum(-1, keepdims=True)
+    costs, taus = np.array([0.0, 0.1]), np.array([0.3, 0.3])
+    out = {}
+    for skip in (False, True):
+        monkeypatch.setattr(sparse, "SKIP_UNUSED_ACTIONS", skip)
+        res = plan(sparse_samplers(data, "numba", "full"), tar, exp, costs, taus)
+        out[skip] = res
+    for field in ("probabilities", "decisions", "value_mean", "value_std"):
+        np.testing.assert_array_equal(getattr(out[True], field), getattr(out[False], field))
+
+
+@pytest.mark.parametrize("sampler", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_agent_fits_with_the_observed_support(sampler):
+    data, tar, exp = random_problem(10, S=6, terminate=True)
+    kw = dict(n_samples=8, n_bootstraps=2, seed=3, sampler=sampler, prior=0.2, support="observed")
+    grid = SLTD(**kw).fit_grid(data, tar, exp, cost=[0.0, 0.1], threshold=[0.2, 0.5])
+    for pol in grid.values():
+        assert np.all(np.isfinite(pol.probabilities))
+        assert pol.params["support"] == "observed"
+    # one (c, tau) at a time gives the same rule as the grid (common random numbers)
+    one = SLTD(cost=0.1, threshold=0.5, **kw).fit(data, tar, exp)
+    np.testing.assert_array_equal(one.probabilities, grid[(0.1, 0.5)].probabilities)
+    # K = 1: the posterior-mean model on the support
+    mean = SLTD(cost=0.1, threshold=0.5, **{**kw, "n_samples": 1}).fit(data, tar, exp)
+    assert np.all(np.isfinite(mean.probabilities))
+
+
+def test_observed_support_with_next_state_rewards():
+    data, tar, exp = random_problem(11, S=5, terminate=True)
+    pol = SLTD(n_samples=6, n_bootstraps=2, seed=0, sampler="numpy", support="observed", reward_inputs="next_state")
+    assert np.all(np.isfinite(pol.fit(data, tar, exp).probabilities))
+
+
+@pytest.mark.parametrize("bad", ["sparse", "", 3, None])
+def test_bad_support_is_a_clear_error(bad):
+    with pytest.raises(ValueError, match="support must be one of"):
+        SLTD(support=bad)
+
+
+def test_continuous_sltd_rejects_the_observed_support():
+    from agents.sltd import BoxGrid, ContinuousSLTD
+
+    with pytest.raises(ValueError, match="support='dense' only"):
+        ContinuousSLTD(discretizer=BoxGrid(edges=((0.0,),)), support="observed")
+
+
+def test_a_support_that_misses_a_transition_is_rejected():
+    data, _, _ = random_problem(12, S=5, n_episodes=20)
+    small, _, _ = random_problem(13, S=5, n_episodes=2)
+    with pytest.raises(ValueError, match="outside the support"):
+        SparsePosterior.from_dataset(data, Support.observed(small, False))
