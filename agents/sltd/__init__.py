@@ -12,6 +12,7 @@ from agents.sltd.posterior import (
     NumpySampler,
     TabularPosterior,
 )
+from agents.sltd.sparse import SUPPORTS, SparseNumbaSampler, SparseNumpySampler, SparsePosterior, Support
 
 __all__ = [
     "SLTD",
@@ -30,4 +31,9 @@ __all__ = [
     "plan",
     "plan_loop",
     "set_threads",
+    "SUPPORTS",
+    "SparseNumbaSampler",
+    "SparseNumpySampler",
+    "SparsePosterior",
+    "Support",
 ]

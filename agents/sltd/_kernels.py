@@ -159,9 +159,12 @@ if HAVE_NUMBA:
             if _FN[iz] + u * (_FN[iz - 1] - _FN[iz]) < math.exp(-0.5 * x * x):
                 return state, -x if neg else x
 
-    @njit(cache=True)
+    @njit(inline="always", cache=True)
     def _gamma_mt(state, a, ke, we, fe):
-        # Marsaglia & Tsang (2000), valid for a >= 1.
+        # Marsaglia & Tsang (2000), valid for a >= 1. Inlined: as a called function it cost
+        # about 75 ns a variate against 10 ns inlined (measured), which made every
+        # non-integer prior (e.g. 0.01, where every visited cell is count + 0.01) about 5x
+        # slower than prior = 1; the arithmetic, hence every draw, is unchanged.
         d = a - 1.0 / 3.0
         c = 1.0 / math.sqrt(9.0 * d)
         while True:
