@@ -16,8 +16,27 @@ value columns once (:data:`agents.sltd.posterior.DEDUP_COLUMNS`), checks that th
 fits are bitwise equal, and prints the ratio, the share of duplicate columns and a
 profile of where the time goes.
 
+The ``--scale`` section fits a whole (c, tau) grid (the paper's 11 x 6 points) with
+``support="observed"`` (:mod:`agents.sltd.sparse`) on two problems, each in a fresh
+process, and prints its time, its peak resident memory (``ru_maxrss``, the whole
+process: Python, numba and the data included), the total support size, the gamma
+variates drawn, and the dense form's figure ``T·S²·A·K·B`` (the physical limit of an
+exact dense sampler):
+
+* ``taxi``: rainy Taxi (Gymnasium's ``TaxiEnv(is_rainy=True)``, S = 500, A = 6) cut at
+  T = 50, 5000 episodes of an expert that is 90% value-iteration-greedy; the target is
+  the greedy policy with a random action in 30% of the states. K = 200, B = 5, prior 1.
+* ``icu``: S = 716, A = 25, T = 20, K = 200, B = 5, prior = 0.01, data shaped like an
+  ICU record set (:func:`icu_dataset`, generator fixed here): 3000 episodes of 1-20 steps,
+  each state's next states spread over 30 neighbours, episodes shorter than 20 steps end
+  in one of two absorbing outcomes (discharge +1, death -1), the clinicians' (expert)
+  policy puts its mass on 4 actions per state, and the target is deterministic, as in
+  studies of learned treatment policies; so most of the 25 actions of a state are used
+  by neither policy and their rows are skipped.
+
 Run:
     python benchmarks/bench_sltd.py            # everything
+    python benchmarks/bench_sltd.py --scale    # only the two support="observed" problems
     python benchmarks/bench_sltd.py --quick    # skip the large problem
     python benchmarks/bench_sltd.py --grid     # only the HIV grid fit, K = 200, B = 5
     python benchmarks/bench_sltd.py --grid --samples 50   # the same with K = 50
@@ -166,13 +185,161 @@ def bench_grid(n_samples: int = 200, n_bootstraps: int = 5) -> None:
     print(f"  bitwise equal: {same}; speed-up (without / with): {times[False] / times[True]:.2f}x")
 
 
+def _episodes_to_dataset(episodes: list, S: int, A: int, T: int, metadata: dict | None = None) -> EpisodeDataset:
+    """An EpisodeDataset from ``(obs (L + 1,), actions, rewards, terminated)`` tuples."""
+    obs, act, rew, ts, term, trunc, lengths = [], [], [], [], [], [], []
+    for o, a, r, done in episodes:
+        L = len(a)
+        obs.append(o), act.append(a), rew.append(r), ts.append(np.arange(L))
+        end = np.zeros(L, bool)
+        end[-1] = True
+        term.append(end & done), trunc.append(end & (not done)), lengths.append(L)
+    cat = np.concatenate
+    return EpisodeDataset(
+        observations=cat(obs),
+        actions=cat(act),
+        rewards=cat(rew).astype(float),
+        timesteps=cat(ts),
+        terminations=cat(term),
+        truncations=cat(trunc),
+        episode_lengths=np.array(lengths),
+        observation_space=spaces.Discrete(S),
+        action_space=spaces.Discrete(A),
+        horizon=T,
+        metadata=metadata or {},
+    )
+
+
+def taxi_problem(n_episodes: int = 5000, T: int = 50, seed: int = 0):
+    """Rainy Taxi data, the target and expert tables (T, S, A) (see the module docstring)."""
+    from gymnasium.envs.toy_text.taxi import TaxiEnv
+
+    env = TaxiEnv(is_rainy=True)
+    S, A = env.observation_space.n, env.action_space.n
+    M = max(len(env.P[s][a]) for s in range(S) for a in range(A))
+    prob, nxt, rwd, end = np.zeros((S, A, M)), np.zeros((S, A, M), int), np.zeros((S, A, M)), np.zeros((S, A, M), bool)
+    for s in range(S):
+        for a in range(A):
+            for i, (p, s2, r, d) in enumerate(env.P[s][a]):
+                prob[s, a, i], nxt[s, a, i], rwd[s, a, i], end[s, a, i] = p, s2, r, d
+    V = np.zeros(S)
+    for _ in range(500):  # discounted value iteration: the greedy expert
+        Q = np.sum(prob * (rwd + 0.99 * np.where(end, 0.0, V[nxt])), axis=-1)
+        V = Q.max(axis=1)
+    greedy = np.eye(A)[Q.argmax(axis=1)]
+    rng = np.random.default_rng(seed)
+    expert = 0.9 * greedy + 0.1 / A
+    corrupt = rng.random(S) < 0.3
+    target = greedy.copy()
+    target[corrupt] = np.eye(A)[rng.integers(0, A, size=corrupt.sum())]
+    p0 = np.asarray(env.initial_state_distrib, dtype=float)
+    episodes = []
+    for _ in range(n_episodes):
+        s = int(rng.choice(S, p=p0 / p0.sum()))
+        o, acts, rews, done = [s], [], [], False
+        for _t in range(T):
+            a = int(rng.choice(A, p=expert[s]))
+            i = int(rng.choice(M, p=prob[s, a]))
+            acts.append(a), rews.append(rwd[s, a, i])
+            s, done = int(nxt[s, a, i]), bool(end[s, a, i])
+            o.append(s)
+            if done:
+                break
+        episodes.append((np.array(o), np.array(acts), np.array(rews), done))
+    data = _episodes_to_dataset(episodes, S, A, T)
+    return data, np.tile(target, (T, 1, 1)), np.tile(expert, (T, 1, 1))
+
+
+def icu_dataset(n_episodes: int = 3000, S: int = 716, A: int = 25, T: int = 20, seed: int = 0):
+    """ICU-shaped records and policies (see the module docstring); states S - 2, S - 1 are the outcomes."""
+    rng = np.random.default_rng(seed)
+    n_live = S - 2
+    neighbours = np.stack([rng.choice(n_live, size=30, replace=False) for _ in range(n_live)])
+    trans = rng.dirichlet(np.full(30, 0.5), size=(n_live, A))  # over each state's 30 neighbours
+    risk = rng.beta(2, 5, size=n_live)  # P(death | the stay ends in this state)
+    clin = np.zeros((S, A))
+    for s in range(n_live):
+        clin[s, rng.choice(A, size=4, replace=False)] = rng.dirichlet(np.ones(4))
+    clin[n_live:] = 1.0 / A  # the outcome states are never acted in
+    target = np.eye(A)[rng.integers(0, A, size=S)]
+    episodes = []
+    for _ in range(n_episodes):
+        L = int(rng.integers(1, T + 1))
+        s = int(rng.integers(n_live))
+        o, acts, rews = [s], [], []
+        for t in range(L):
+            a = int(rng.choice(A, p=clin[s]))
+            acts.append(a)
+            if t == L - 1 and L < T:  # the stay ends: an absorbing outcome
+                dead = rng.random() < risk[s]
+                s = S - 2 if dead else S - 1
+                rews.append(-1.0 if dead else 1.0)
+            else:
+                s = int(neighbours[s, rng.choice(30, p=trans[s, a])])
+                rews.append(0.0)
+            o.append(s)
+        episodes.append((np.array(o), np.array(acts), np.array(rews), L < T))
+    data = _episodes_to_dataset(episodes, S, A, T)
+    return data, np.tile(target, (T, 1, 1)), np.tile(clin, (T, 1, 1))
+
+
+SCALE_PROBLEMS = {"taxi": dict(prior=1.0), "icu": dict(prior=0.01)}
+
+
+def bench_scale_one(name: str, n_samples: int = 200, n_bootstraps: int = 5) -> None:
+    """Fit the (c, tau) grid of problem ``name`` with support="observed" in this process and print the figures."""
+    import resource
+
+    from agents.experiments.registry import COSTS, THRESHOLDS
+    from agents.sltd.sparse import Support
+
+    data, tar, exp = taxi_problem() if name == "taxi" else icu_dataset()
+    T, S, A, K, B = data.horizon, data.n_states, data.n_actions, n_samples, n_bootstraps
+    sup = Support.observed(data, bool(data.terminations.any()))
+    used = (tar > 0) | (exp > 0)  # (T, S, A): the rows the fit draws
+    drawn = int(np.sum(used * sup.lengths()[None, :, None])) * K * B
+    agent = SLTD(n_samples=K, n_bootstraps=B, seed=0, support="observed", **SCALE_PROBLEMS[name])
+    agent.fit(data.select(np.arange(3)), tar, exp)  # JIT warm-up (cached on disk afterwards)
+    t0 = time.perf_counter()
+    grid = agent.fit_grid(data, tar, exp, COSTS, THRESHOLDS)
+    seconds = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux -> GiB
+    dense = T * S * S * A * K * B
+    deferral = np.mean([g.decisions.mean() for g in grid.values()])
+    print(
+        f"== {name}: T={T}, S={S}, A={A}, K={K}, B={B}, prior={SCALE_PROBLEMS[name]['prior']}, "
+        f"{data.n_episodes} episodes, {len(grid)} grid points\n"
+        f"   fit_grid {seconds:6.1f} s, peak RSS {peak:5.2f} GiB; support {sup.nnz} entries "
+        f"({sup.nnz / S:.1f} per state), gamma variates drawn {drawn:.2e}, dense form {dense:.2e} "
+        f"({dense / drawn:.0f}x); mean deferral rate over the grid {deferral:.3f}",
+        flush=True,
+    )
+
+
+def bench_scale(n_samples: int = 200) -> None:
+    """Both --scale problems, each in a fresh process (so that ru_maxrss is its own)."""
+    import subprocess
+    import sys
+
+    for name in SCALE_PROBLEMS:
+        subprocess.run([sys.executable, __file__, "--scale-one", name, "--samples", str(n_samples)], check=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="skip the 100-state problem")
     parser.add_argument("--grid", action="store_true", help="only the HIV grid fit_grid benchmark")
-    parser.add_argument("--samples", type=int, default=200, help="K of the --grid benchmark")
+    parser.add_argument("--samples", type=int, default=200, help="K of the --grid and --scale benchmarks")
+    parser.add_argument("--scale", action="store_true", help="only the two support='observed' problems")
+    parser.add_argument("--scale-one", choices=sorted(SCALE_PROBLEMS), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.scale_one:
+        bench_scale_one(args.scale_one, n_samples=args.samples)
+        return
     print(f"numba available: {_kernels.HAVE_NUMBA}")
+    if args.scale:
+        bench_scale(n_samples=args.samples)
+        return
     if args.grid:
         bench_grid(n_samples=args.samples)
         return

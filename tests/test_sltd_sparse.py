@@ -107,7 +107,7 @@ def test_full_support_makes_the_sparse_posterior_the_dense_one():
 
 
 @needs_numba
-@pytest.mark.parametrize("prior", [1.0, 0.3, 0.05])
+@pytest.mark.parametrize("prior", [1.0, 0.3, 0.05, 1e-4])
 def test_numba_sparse_rows_have_the_exact_beta_marginals(prior):
     """Each drawn entry of Dir(alpha) is Beta(alpha_j, sum - alpha_j); prior 0.05 includes log-space rows."""
     data, _, _ = random_problem(7, S=5, A=2, n_episodes=6, terminate=True)
@@ -128,14 +128,17 @@ def test_numba_sparse_rows_have_the_exact_beta_marginals(prior):
                 sd = np.sqrt(aj * (a0 - aj) / (a0**2 * (a0 + 1)))
                 z.append((P[:, s, a, j].mean() - aj / a0) / (sd / np.sqrt(n)))
                 marginal = stats.beta(aj, a0 - aj)
-                if marginal.sf(1 - 1e-12) > 1e-3:  # float64 rounds these draws to 1: KS cannot apply
+                if marginal.sf(1 - 1e-12) > 1e-3 or marginal.cdf(1e-300) > 1e-3:
+                    # float64 rounds these draws to 1 (or 0): KS cannot apply, the mean test does
                     continue
                 pvals.append(stats.kstest(P[:, s, a, j], marginal.cdf).pvalue)
     assert np.max(np.abs(z)) < 4.5
     # Bonferroni over all the coordinates tested; fixed seed, so the test is deterministic
     assert min(pvals) > 1e-3 / len(pvals)
-    if prior == 0.05:
-        assert np.any(alpha.sum(-1)[alpha.sum(-1) > 0] < K.LOG_SPACE_BELOW)  # the log-space path was exercised
+    if prior == 1e-4:  # unvisited rows: their gammas underflow, so the log-space path drew them
+        tiny = alpha.sum(-1) < 1e-3
+        assert tiny.any()
+        assert np.mean(P[:, tiny].max(-1) > 1 - 1e-9) > 0.99  # Dir(1e-4, ...) is one-hot but for ~1e-4
 
 
 def sparse_samplers(data, kind, variant, prior=0.4, n_samples=4):

@@ -401,20 +401,23 @@ if HAVE_NUMBA:
         st, z = _next(z)
         return z
 
+    #: A sparse row whose gammas sum below this is redrawn in log space. Exact: the
+    #: normalised row of a Dirichlet is independent of the sum of its gammas, so a draw
+    #: rejected on its sum alone leaves the distribution of the accepted rows unchanged.
+    SPARSE_TINY_TOTAL = 1e-280
+
     @njit(cache=True)
     def _sparse_row(state, alpha, off, n, buf, ke, we, fe):
-        # buf[:n] <- a normalised Dir(alpha[off:off + n]) row; tiny rows (sum below
-        # LOG_SPACE_BELOW) and rows whose gammas all underflowed are drawn in log space.
-        asum = 0.0
-        for i in range(n):
-            asum += alpha[off + i]
+        # buf[:n] <- a normalised Dir(alpha[off:off + n]) row. Ordinary gammas first, for
+        # every row however small its pseudo-counts; only a row whose gammas sum below
+        # SPARSE_TINY_TOTAL (all near underflow: about 1e-6 likely for a row of two
+        # pseudo-counts 0.01) is redrawn in log space, exactly (see SPARSE_TINY_TOTAL).
         tot = 0.0
-        if asum >= LOG_SPACE_BELOW:
-            for i in range(n):
-                state, g = _gamma(state, alpha[off + i], ke, we, fe)
-                buf[i] = g
-                tot += g
-        if tot > 0.0:
+        for i in range(n):
+            state, g = _gamma(state, alpha[off + i], ke, we, fe)
+            buf[i] = g
+            tot += g
+        if tot > SPARSE_TINY_TOTAL:
             inv = 1.0 / tot
             for i in range(n):
                 buf[i] *= inv
@@ -521,6 +524,37 @@ if HAVE_NUMBA:
                         if w != 0.0:
                             for i in range(n):
                                 out[k, p, lo + i] += w * buf[i]
+
+    @njit(parallel=True, cache=True)
+    def sparse_policy_rewards(alpha, values, policies, seeds, out, ke, we, fe):
+        """``out[p, k, s] = sum_a policies[p, s, a] * (w_k(s, a) . values)``, ``w ~ Dir(alpha[s, a])``.
+
+        Categorical rewards per (s, a) cell (``alpha`` (S, A, V)), one stream per (k, s, a)
+        as the sparse transition rows, and only the cells some policy uses are drawn.
+        """
+        n_p = policies.shape[0]
+        n_k = seeds.shape[0]
+        n_s, n_a, n_v = alpha.shape
+        flat = alpha.reshape(n_s * n_a * n_v)
+        for k in prange(n_k):
+            buf = np.empty(n_v)
+            for p in range(n_p):
+                for s in range(n_s):
+                    out[p, k, s] = 0.0
+            for s in range(n_s):
+                for a in range(n_a):
+                    used = False
+                    for p in range(n_p):
+                        if policies[p, s, a] != 0.0:
+                            used = True
+                    if not used:
+                        continue
+                    _sparse_row(_row_stream(seeds[k], s * n_a + a), flat, (s * n_a + a) * n_v, n_v, buf, ke, we, fe)
+                    r = 0.0
+                    for v in range(n_v):
+                        r += buf[v] * values[v]
+                    for p in range(n_p):
+                        out[p, k, s] += policies[p, s, a] * r
 
     @njit(parallel=True, cache=True)
     def sparse_contract(indptr, indices, mixed, b, out):

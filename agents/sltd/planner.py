@@ -79,7 +79,8 @@ def plan(
 
     Args:
         samplers: One sampler per bootstrap (see :mod:`agents.sltd.posterior`); each
-            supplies ``rewards(t) -> (K, S, A)`` and ``expected_next(t, V) -> (G, K, S, A)``
+            supplies ``rewards(t) -> (K, S, A)`` (or the policy-averaged
+            ``policy_rewards(t, pi) -> (P, K, S)``) and ``expected_next(t, V) -> (G, K, S, A)``
             (or the policy-averaged ``policy_expected_next(t, V, pi) -> (P, G, K, S)``,
             which is much cheaper on a whole grid).
         target, expert: Policy tables (T, S, A).
@@ -109,11 +110,13 @@ def plan(
     for t in range(T - 1, -1, -1):
         q_tar, q_exp, defer_counts = [], [], np.zeros((G, S))
         for b, sp in enumerate(samplers):
-            R = sp.rewards(t)  # (K, S, A)
             # Sum over actions before contracting with the G value vectors:
             # V_pi = sum_a pi(a|s) (R + P V) = R_pi + P_pi V, so no (G, K, S, A) array.
             pols = np.stack([target[t], expert[t]])  # (2, S, A)
-            r_pi = np.einsum("ksa,psa->pks", R, pols)  # (2, K, S)
+            fast_r = getattr(sp, "policy_rewards", None)  # the sparse sampler skips unused cells
+            r_pi = (
+                fast_r(t, pols) if fast_r is not None else np.einsum("ksa,psa->pks", sp.rewards(t), pols)
+            )  # (2, K, S)
             ev = policy_expected_next(sp, t, v_next[b], pols)  # (2, G, K, S)
             vt = r_pi[0][None] + ev[0]
             v0 = r_pi[1][None] + ev[1]

@@ -398,6 +398,44 @@ class SparseNumbaSampler(NumbaSampler):
         )
         return out
 
+    def _per_row_rewards(self) -> bool:
+        """Whether rewards are drawn per (k, s, a) row (categorical, one model per action)."""
+        rw = self.posterior.rewards
+        return isinstance(rw, CategoricalRewards) and not rw.pooled and self.posterior.reward_inputs == "state_action"
+
+    def rewards(self, t: int) -> np.ndarray:
+        """(K, S, A) expected-reward draws: for per-action categorical rewards from the per-row
+        streams of :meth:`policy_rewards` (every cell), else as :class:`agents.sltd.NumbaSampler`.
+        """
+        if not self._per_row_rewards():
+            return super().rewards(t)
+        A = self.posterior.n_actions
+        S = self.posterior.n_states
+        one_hot = np.ascontiguousarray(np.broadcast_to(np.eye(A)[:, None, :], (A, S, A)))
+        return np.transpose(self._policy_rewards(t, one_hot), (1, 2, 0))
+
+    def policy_rewards(self, t: int, policies: np.ndarray) -> np.ndarray:
+        """``(P, K, S)`` policy-averaged expected rewards, drawing only the cells some policy uses."""
+        if not self._per_row_rewards():
+            return np.einsum("ksa,psa->pks", self.rewards(t), policies)
+        return self._policy_rewards(t, np.ascontiguousarray(policies, dtype=np.float64))
+
+    def _policy_rewards(self, t: int, policies: np.ndarray) -> np.ndarray:
+        rw = self.posterior.rewards
+        m = self.posterior.model_step(t)
+        out = np.empty((policies.shape[0], self.n_samples, self.posterior.n_states))
+        _kernels.sparse_policy_rewards(
+            np.ascontiguousarray(rw.alpha[m]),
+            np.ascontiguousarray(rw.values, dtype=np.float64),
+            policies,
+            self._seeds(1, m),
+            out,
+            _kernels.KE,
+            _kernels.WE,
+            _kernels.FE,
+        )
+        return out
+
     def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
         """``(P, G, K, S)``: each drawn row folded into the P mixtures, then one sparse contraction.
 
