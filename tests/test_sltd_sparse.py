@@ -229,3 +229,24 @@ def test_a_support_that_misses_a_transition_is_rejected():
     small, _, _ = random_problem(13, S=5, n_episodes=2)
     with pytest.raises(ValueError, match="outside the support"):
         SparsePosterior.from_dataset(data, Support.observed(small, False))
+
+
+def test_progress_bar_is_opt_in_below_the_threshold_and_changes_nothing(capsys):
+    data, tar, exp = random_problem(14, S=5)
+    kw = dict(n_samples=6, n_bootstraps=2, seed=1, sampler="numpy")
+    quiet = SLTD(**kw).fit(data, tar, exp)  # progress=None: a tiny fit shows nothing
+    assert capsys.readouterr().err == ""
+    shown = SLTD(progress=True, **kw).fit(data, tar, exp)
+    err = capsys.readouterr().err
+    assert "gamma variates" in err and f"{data.horizon}/{data.horizon}" in err
+    n = sparse.gamma_variates(TabularPosterior.from_dataset(data), 6, 2)
+    assert n == data.horizon * 5 * 3 * 5 * 6 * 2 and f"{n:.2e}" in err  # T * S * A * S_next * K * B
+    np.testing.assert_array_equal(quiet.probabilities, shown.probabilities)
+    SLTD(progress=False, **kw).fit(data, tar, exp)
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("bad", ["yes", 1, 0.0])
+def test_bad_progress_is_a_type_error(bad):
+    with pytest.raises(TypeError, match="progress must be None, True or False"):
+        SLTD(progress=bad)

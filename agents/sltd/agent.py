@@ -19,11 +19,23 @@ from agents.sltd.posterior import (
     TabularPosterior,
     check_reward_inputs,
 )
-from agents.sltd.sparse import SUPPORTS, SparseNumbaSampler, SparseNumpySampler, SparsePosterior, Support
+from agents.sltd.sparse import (
+    SUPPORTS,
+    SparseNumbaSampler,
+    SparseNumpySampler,
+    SparsePosterior,
+    Support,
+    gamma_variates,
+)
 from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
 from sltd_envs.core.policies import check_fit_inputs
 
 SAMPLERS = ("auto", "numba", "numpy")
+#: The cost model of the up-front estimate: seconds per transition gamma variate (about
+#: 5 ns for integer pseudo-counts and 25 ns below 1 on one core, measured; the DP adds to it).
+SECONDS_PER_VARIATE = 2e-8
+#: ``progress=None`` shows a bar when the estimate exceeds this many seconds.
+PROGRESS_AFTER_S = 5.0
 #: What SLTD does in the cells the batch data do not identify (:func:`agents.identifiability`).
 UNIDENTIFIED = ("prior", "defer", "target")
 #: :func:`agents.identifiability`'s arguments for ``unidentified=`` (issue 12, item 7).
@@ -140,6 +152,12 @@ class SLTD(DeferralAgent):
             transition rows of actions that neither policy uses are skipped exactly: what
             makes hundreds of states feasible. It assumes the data have shown every
             possible move; on small data sets that miss real transitions, keep ``"dense"``.
+        progress: A tqdm progress bar over the backward pass, headed by the cost estimated
+            up front (the number of transition gamma variates, :func:`agents.sltd.sparse.gamma_variates`,
+            and the seconds it suggests at :data:`SECONDS_PER_VARIATE`). ``None`` (the
+            default): shown when tqdm is installed and the estimate exceeds
+            :data:`PROGRESS_AFTER_S`; ``True``: always (tqdm needed); ``False``: never.
+            It changes no result.
         charge_future_costs: See above.
         sampler: ``"numba"`` (fused multi-threaded kernels), ``"numpy"`` or ``"auto"``
             (numba when installed). Both draw from the same posterior.
@@ -176,6 +194,7 @@ class SLTD(DeferralAgent):
         reward_inputs: str | None = None,
         unidentified: str = "prior",
         support: str = "dense",
+        progress: bool | None = None,
     ) -> None:
         self.cost = check_cost(cost)
         self.threshold = check_real(threshold, "threshold")
@@ -204,6 +223,9 @@ class SLTD(DeferralAgent):
         if not isinstance(support, str) or support not in SUPPORTS:
             raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
         self.support = support
+        if progress is not None and not isinstance(progress, bool):
+            raise TypeError(f"progress must be None, True or False, got {type(progress).__name__}")
+        self.progress = progress
         if reward_model not in ("auto", "categorical", "normal_gamma"):
             raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
         self.reward_model = reward_model
@@ -229,6 +251,7 @@ class SLTD(DeferralAgent):
         if any(c < 0 for c, _ in pairs) or any(not 0 <= x <= 1 for _, x in pairs):
             raise ValueError("costs must be >= 0 and thresholds must lie in [0, 1]")
         samplers = [self._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
+        bar = self._progress_bar(posteriors[0], len(pairs))
         res = plan(
             samplers,
             target,
@@ -238,7 +261,10 @@ class SLTD(DeferralAgent):
             variant=self.variant,
             charge_future_costs=self.charge_future_costs,
             forced=self._forced(dataset, target),
+            on_step=None if bar is None else bar.update,
         )
+        if bar is not None:
+            bar.close()
         arrays = [{"value_mean": res.value_mean[i], "value_std": res.value_std[i]} for i in range(len(pairs))]
         # The resolved declaration, so a saved rule says which reward model it was fitted with.
         extra = {"reward_inputs": resolve_reward_inputs(self.reward_inputs, dataset)}
@@ -248,6 +274,26 @@ class SLTD(DeferralAgent):
             )
             for i, pair in enumerate(pairs)
         }
+
+    def _progress_bar(self, posterior: Any, n_grid: int):
+        """A tqdm bar over the backward pass's steps, or None (see ``progress``)."""
+        if self.progress is False or self.n_samples == 1:
+            return None
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:
+            if self.progress:
+                raise ImportError("SLTD(progress=True) needs tqdm: pip install tqdm") from None
+            return None
+        n = gamma_variates(posterior, self.n_samples, self.n_bootstraps)
+        seconds = n * SECONDS_PER_VARIATE
+        if self.progress is None and seconds <= PROGRESS_AFTER_S:
+            return None
+        return tqdm(
+            total=posterior.horizon,
+            desc=f"{self.name}: {n:.2e} gamma variates, ~{seconds:.0f} s, {n_grid} grid points",
+            unit="step",
+        )
 
     def _forced(self, dataset: EpisodeDataset, target: np.ndarray) -> np.ndarray | None:
         """The decisions pinned by ``unidentified`` (T, S): 1 defer, 0 never, -1 free; None for ``"prior"``."""

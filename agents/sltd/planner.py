@@ -21,6 +21,7 @@ Algorithm 1 reads, kept as the correctness oracle and the speed baseline.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -74,6 +75,7 @@ def plan(
     variant: str = "full",
     charge_future_costs: bool = True,
     forced: np.ndarray | None = None,
+    on_step: Any = None,
 ) -> PlanResult:
     """Vectorized backward pass, pooling the samples of every bootstrap.
 
@@ -91,6 +93,8 @@ def plan(
             deferral (see :class:`agents.SLTD`).
         forced: Optional (T, S) integer array of pinned decisions (see the module
             docstring); ``None`` pins none.
+        on_step: Optional callable, called with no argument after each step ``t`` of the
+            backward pass (a progress bar); it sees nothing and changes nothing.
 
     Returns:
         A :class:`PlanResult`.
@@ -140,6 +144,8 @@ def plan(
         stacked = np.concatenate(all_v, axis=1)
         v_mean[:, t] = stacked.mean(axis=1)
         v_std[:, t] = stacked.std(axis=1)
+        if on_step is not None:
+            on_step()
     return PlanResult(probs, decisions, v_mean, v_std, n_total)
 
 

@@ -464,11 +464,12 @@ class SparseNumbaSampler(NumbaSampler):
         return np.transpose(prod, (1, 3, 0, 2))
 
 
-def gamma_variates(posterior: Any, n_samples: int, n_bootstraps: int, skip_rows: int = 0) -> int:
-    """The number of transition gamma variates a fit draws (the cost estimate of a fit).
+def gamma_variates(posterior: Any, n_samples: int, n_bootstraps: int) -> int:
+    """The number of transition gamma variates of a fit, the up-front estimate of its cost.
 
     Per bootstrap and model step: ``K * A * S * n_next`` for a dense posterior, ``K * A *
-    nnz`` (less ``skip_rows``' entries, not counted here) for a sparse one.
+    nnz`` for a sparse one (an upper bound there: rows of actions that neither policy uses
+    are skipped).
     """
     Tm = 1 if posterior.stationary else posterior.horizon
     if isinstance(posterior, SparsePosterior):
