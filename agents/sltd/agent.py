@@ -25,6 +25,7 @@ from agents.sltd.sparse import (
     SparseNumpySampler,
     SparsePosterior,
     Support,
+    empirical_bayes_prior,
     gamma_variates,
 )
 from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
@@ -106,6 +107,20 @@ class SLTD(DeferralAgent):
         prior: Dirichlet pseudo-count per next state. The default 1 is the uniform
             (Laplace) prior: every row of an unvisited (s, a, t) is uniform on the simplex.
             Integer pseudo-counts also keep the fast sampler on its fastest path.
+            ``"eb"`` (empirical Bayes): the pseudo-count of
+            :data:`agents.sltd.sparse.EB_GRID` (10^k, k = -3..1) that maximises the
+            marginal likelihood of the logged next states (the Dirichlet-multinomial
+            evidence, :func:`agents.sltd.sparse.log_evidence`), computed once on the full
+            dataset, on the rows the variant uses and on the chosen ``support``; the
+            choice is ``self.prior_`` after a fit and ``params["prior_eb"]`` of the rule.
+            Pooling and bias: the ``"full"`` variant splits the data T ways (a row per
+            step), so on sparse data most rows are empty or nearly so and their evidence
+            says little; ``"stationary"`` pools the steps, T times the counts per row,
+            at the price of a bias wherever the dynamics do change with t. A tiny
+            pseudo-count with ``"full"`` on sparse data leaves each step's rows to a
+            handful of transitions, and the default prior 1 on hundreds of next states
+            drowns them; prefer ``"stationary"`` with ``"eb"`` (and ``support="observed"``)
+            unless the data have many episodes per step and state.
         reward_prior: The Dirichlet prior of categorical rewards (see
             :func:`agents.sltd.posterior.reward_posterior`). ``None`` (the default, also
             ``"pooled"``): one pseudo-observation centred on the reward distribution of
@@ -205,7 +220,7 @@ class SLTD(DeferralAgent):
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant = variant
-        self.prior = check_real(prior, "prior")
+        self.prior = "eb" if isinstance(prior, str) and prior == "eb" else check_real(prior, "prior")
         if reward_prior is None or isinstance(reward_prior, str):
             if reward_prior is not None and reward_prior not in REWARD_PRIORS:
                 raise ValueError(
@@ -214,7 +229,9 @@ class SLTD(DeferralAgent):
             self.reward_prior = reward_prior
         else:
             self.reward_prior = check_real(reward_prior, "reward_prior")
-        if self.prior <= 0 or (isinstance(self.reward_prior, float) and self.reward_prior <= 0):
+        if (self.prior != "eb" and self.prior <= 0) or (
+            isinstance(self.reward_prior, float) and self.reward_prior <= 0
+        ):
             raise ValueError("prior and reward_prior must be > 0")
         self.reward_inputs = None if reward_inputs is None else check_reward_inputs(reward_inputs)
         if not isinstance(unidentified, str) or unidentified not in UNIDENTIFIED:
@@ -268,6 +285,8 @@ class SLTD(DeferralAgent):
         arrays = [{"value_mean": res.value_mean[i], "value_std": res.value_std[i]} for i in range(len(pairs))]
         # The resolved declaration, so a saved rule says which reward model it was fitted with.
         extra = {"reward_inputs": resolve_reward_inputs(self.reward_inputs, dataset)}
+        if self.prior == "eb":  # the pseudo-count the evidence chose
+            extra["prior_eb"] = self.prior_
         return {
             pair: self._policy(
                 pair, res.probabilities[i], res.decisions[i], threshold=pair[1], arrays=arrays[i], params=extra
@@ -323,8 +342,13 @@ class SLTD(DeferralAgent):
         )
         # One state space for every bootstrap: a resample may miss every terminating episode.
         terminal = bool(dataset.terminations.any())
-        if self.support == "observed":  # one support too, counted on the full dataset
-            support = Support.observed(dataset, terminal)
+        support = Support.observed(dataset, terminal) if self.support == "observed" else None
+        self.prior_ = self.prior
+        if self.prior == "eb":  # chosen once on the full dataset, used by every bootstrap
+            self.prior_, self.evidence_ = empirical_bayes_prior(
+                dataset, stationary=self.variant == "stationary", terminal=terminal, support=support
+            )
+        if support is not None:  # one support too, counted on the full dataset
             return target, expert, [self._sparse_posterior(d, support) for d in datasets], sample_seq
         return target, expert, [self._posterior(d, terminal) for d in datasets], sample_seq
 
@@ -341,7 +365,7 @@ class SLTD(DeferralAgent):
         """The posterior of one bootstrap resample (``terminal``: model the absorbing state)."""
         return TabularPosterior.from_dataset(
             data,
-            prior=self.prior,
+            prior=self.prior_,
             reward_prior=self.reward_prior,
             reward_model=self.reward_model,
             stationary=self.variant == "stationary",
@@ -354,7 +378,7 @@ class SLTD(DeferralAgent):
         return SparsePosterior.from_dataset(
             data,
             support,
-            prior=self.prior,
+            prior=self.prior_,
             reward_prior=self.reward_prior,
             reward_model=self.reward_model,
             stationary=self.variant == "stationary",

@@ -198,6 +198,11 @@ class TabularPosterior(StepPosterior):
             ValueError: for an unknown ``reward_inputs`` or ``reward_prior``.
         """
         check_reward_inputs(reward_inputs)
+        if isinstance(prior, str) or not np.isscalar(prior):
+            raise TypeError(
+                f"prior must be a number here, got {prior!r}; for SLTD(prior='eb') pass the fitted agent's "
+                "prior_ (the pseudo-count the evidence chose)"
+            )
         T, S, A = data.horizon, data.n_states, data.n_actions
         tr = data.transitions()
         t = tr["t"]

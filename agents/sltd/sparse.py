@@ -477,3 +477,72 @@ def gamma_variates(posterior: Any, n_samples: int, n_bootstraps: int) -> int:
     else:
         per = posterior.n_actions * posterior.n_states * posterior.n_next
     return int(per) * int(Tm) * int(n_samples) * int(n_bootstraps)
+
+
+#: The pseudo-counts ``prior="eb"`` chooses among: 10^k for k = -3, ..., 1.
+EB_GRID = (0.001, 0.01, 0.1, 1.0, 10.0)
+
+
+def transition_cells(data: EpisodeDataset, stationary: bool, terminal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The (m, s, a) row and the next-state index (``S`` for a termination) of every transition."""
+    S, A = data.n_states, data.n_actions
+    tr = data.transitions()
+    s = np.asarray(tr["obs"] - data.observation_space.start, dtype=np.int64)
+    a = np.asarray(tr["action"] - data.action_space.start, dtype=np.int64)
+    s2 = np.asarray(tr["next_obs"] - data.observation_space.start, dtype=np.int64)
+    if terminal:
+        s2 = np.where(tr["terminated"], S, s2)
+    m = np.zeros_like(s) if stationary else np.asarray(tr["t"], dtype=np.int64)
+    return (m * S + s) * A + a, s2
+
+
+def log_evidence(
+    data: EpisodeDataset, prior: float, *, stationary: bool, terminal: bool, support: Support | None = None
+) -> float:
+    """Log marginal likelihood of the logged next states under ``Dir(prior)`` rows.
+
+    Each row (model step m, s, a) with counts ``n_j`` over its ``J`` cells (``S_next`` for
+    the dense prior, ``|N(s)|`` for the observed support) contributes the Dirichlet-
+    multinomial evidence of its sequence of next states,
+    ``lgamma(J x) - lgamma(J x + N) + sum_j [lgamma(x + n_j) - lgamma(x)]``; only the
+    logged (row, next state) pairs are touched, so the dense (S, S) table is never formed.
+
+    Args:
+        data: The full dataset.
+        prior: The pseudo-count x > 0 per cell.
+        stationary: Pool the steps (the stationary variant's rows), else one row per step.
+        terminal: Whether terminations go to the sink.
+        support: The observed support (None: the dense prior).
+    """
+    from scipy.special import gammaln
+
+    rows, s2 = transition_cells(data, stationary, terminal)
+    if len(rows) == 0:
+        return 0.0
+    S, A = data.n_states, data.n_actions
+    n_next = S + 1 if terminal else S
+    _, n_j = np.unique(rows * n_next + s2, return_counts=True)
+    row_ids, N = np.unique(rows, return_counts=True)
+    if support is None:
+        J = np.full(len(row_ids), float(n_next))
+    else:
+        J = support.lengths()[(row_ids // A) % S].astype(float)
+    x = float(prior)
+    return float(np.sum(gammaln(J * x) - gammaln(J * x + N)) + np.sum(gammaln(x + n_j) - gammaln(x)))
+
+
+def empirical_bayes_prior(
+    data: EpisodeDataset,
+    *,
+    stationary: bool,
+    terminal: bool,
+    support: Support | None = None,
+    grid: tuple[float, ...] = EB_GRID,
+) -> tuple[float, dict[float, float]]:
+    """The pseudo-count of ``grid`` with the largest :func:`log_evidence`, and every evidence.
+
+    Ties go to the larger pseudo-count (the more cautious prior).
+    """
+    ev = {float(x): log_evidence(data, x, stationary=stationary, terminal=terminal, support=support) for x in grid}
+    best = max(ev, key=lambda x: (ev[x], x))
+    return best, ev
