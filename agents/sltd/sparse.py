@@ -31,7 +31,15 @@ consumes nothing). :class:`SparseNumbaSampler` uses the fused kernels of
 :mod:`agents.sltd._kernels` with one counter-based stream per (sample, state, action)
 row, so a row that neither policy uses (probability 0 under the target and the expert)
 can be skipped without changing any other row's draws (:data:`SKIP_UNUSED_ACTIONS`): its
-transition never enters the DP, so skipping it is exact, bit for bit.
+transition never enters the DP, so skipping it is exact, bit for bit. Per-action
+categorical rewards are drawn from per-row streams too, only in the cells some policy
+uses (:meth:`SparseNumbaSampler.policy_rewards`). The numba rows are ordinary normalised
+gammas for every pseudo-count; a row is redrawn in log space only when its gammas sum
+below ``_kernels.SPARSE_TINY_TOTAL`` (1e-280), which is exact because a Dirichlet row
+``g / sum(g)`` is independent of ``sum(g)`` (rejecting on the sum alone leaves the rows'
+law unchanged). Tiny pseudo-counts thus cost one boosted gamma per entry (about 25 ns,
+against 5 ns for a unit pseudo-count) instead of the log-space draw of every row below a
+pseudo-count sum of 0.5 that the dense kernels use to keep 0.1.0's draws.
 """
 
 from __future__ import annotations
