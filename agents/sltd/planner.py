@@ -111,8 +111,9 @@ def plan(
     decisions = np.zeros((G, T, S), dtype=bool)
     v_mean = np.zeros((G, T + 1, S))
     v_std = np.zeros((G, T + 1, S))
+    stacked = np.empty((G, n_total, S))  # every bootstrap's V_mix of the step, pooled
     for t in range(T - 1, -1, -1):
-        q_tar, q_exp, defer_counts = [], [], np.zeros((G, S))
+        q_exp, defer_counts = [], np.zeros((G, S))
         for b, sp in enumerate(samplers):
             # Sum over actions before contracting with the G value vectors:
             # V_pi = sum_a pi(a|s) (R + P V) = R_pi + P_pi V, so no (G, K, S, A) array.
@@ -128,20 +129,31 @@ def plan(
                 dt, d0 = r_pi[0][None], r_pi[1][None]
             else:
                 dt, d0 = vt, v0
+            del ev
             rhs = d0 - costs[:, None, None]
-            defer_counts += np.sum(dt < rhs - TIE_TOL * (1.0 + np.abs(rhs)), axis=1)
-            q_tar.append(vt)
+            # rhs - TIE_TOL * (1 + |rhs|), in place (the same operations, so the same bits)
+            tol = np.abs(rhs)
+            tol += 1.0
+            tol *= TIE_TOL
+            np.subtract(rhs, tol, out=tol)
+            defer_counts += np.sum(dt < tol, axis=1)
+            del rhs, tol
+            # v_next[b] has been consumed; it holds V_tar until the decisions of step t are known
+            v_next[b][:, :, :S] = vt
             q_exp.append(v0)
+            del vt, v0, dt, d0
         probs[:, t] = defer_counts / n_total
         decisions[:, t] = probs[:, t] > thresholds[:, None]
         if forced is not None:
             decisions[:, t] = np.where(forced[t] >= 0, forced[t] == 1, decisions[:, t])
-        all_v = []
-        for b in range(len(samplers)):
-            v = np.where(decisions[:, t, None, :], q_exp[b] - charge[:, None, None], q_tar[b])
+        off = 0
+        for b, sp in enumerate(samplers):
+            # written straight into the pooled (G, N, S) buffer: one copy of the values, not two
+            v = stacked[:, off : off + sp.n_samples]
+            np.copyto(v, np.where(decisions[:, t, None, :], q_exp[b] - charge[:, None, None], v_next[b][:, :, :S]))
             v_next[b][:, :, :S] = v
-            all_v.append(v)
-        stacked = np.concatenate(all_v, axis=1)
+            off += sp.n_samples
+        q_exp = None  # free them before the reductions
         v_mean[:, t] = stacked.mean(axis=1)
         v_std[:, t] = stacked.std(axis=1)
         if on_step is not None:
