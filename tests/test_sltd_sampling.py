@@ -57,10 +57,17 @@ def test_ziggurat_normal():
 
 
 @needs_numba
-@pytest.mark.parametrize("shape", [0.07, 0.5, 1.0, 3.0, 7.5, 16.0, 17.0, 250.0])
+@pytest.mark.parametrize("shape", [0.01, 0.07, 0.5, 1.0, 1.01, 3.0, 3.01, 7.5, 16.0, 17.0, 30.01, 250.0])
 def test_gamma_shapes(shape):
+    """KS and the first two moments against scipy's Gamma(shape): the inlined Marsaglia-Tsang
+    path (non-integer shapes >= 1, e.g. count + 0.01) and its U^(1/a) boost below 1."""
     x = K.variates(2, 60_000, 777, shape, K.KE, K.WE, K.FE)
-    assert stats.kstest(x, stats.gamma(shape).cdf).pvalue > 1e-3
+    if shape >= 0.05:  # below, float64 rounds a visible share of draws to ~0: the moments test them
+        assert stats.kstest(x, stats.gamma(shape).cdf).pvalue > 1e-3
+    se_mean = np.sqrt(shape / x.size)  # Var = shape
+    assert abs(x.mean() - shape) < 5 * se_mean
+    se_var = np.sqrt((2 * shape**2 + 6 * shape) / x.size)  # (mu_4 - sigma^4) / n, mu_4 = 3k^2 + 6k
+    assert abs(x.var() - shape) < 5 * se_var
 
 
 @pytest.mark.parametrize("path", ["numpy", "numba"])
