@@ -19,10 +19,24 @@ from agents.sltd.posterior import (
     TabularPosterior,
     check_reward_inputs,
 )
+from agents.sltd.sparse import (
+    SUPPORTS,
+    SparseNumbaSampler,
+    SparseNumpySampler,
+    SparsePosterior,
+    Support,
+    empirical_bayes_prior,
+    gamma_variates,
+)
 from sltd_envs.core.checks import check_cost, check_int, check_real, check_seed
 from sltd_envs.core.policies import check_fit_inputs
 
 SAMPLERS = ("auto", "numba", "numpy")
+#: The cost model of the up-front estimate: seconds per transition gamma variate (about
+#: 5 ns for integer pseudo-counts and 25 ns below 1 on one core, measured; the DP adds to it).
+SECONDS_PER_VARIATE = 2e-8
+#: ``progress=None`` shows a bar when the estimate exceeds this many seconds.
+PROGRESS_AFTER_S = 5.0
 #: What SLTD does in the cells the batch data do not identify (:func:`agents.identifiability`).
 UNIDENTIFIED = ("prior", "defer", "target")
 #: :func:`agents.identifiability`'s arguments for ``unidentified=`` (issue 12, item 7).
@@ -93,6 +107,20 @@ class SLTD(DeferralAgent):
         prior: Dirichlet pseudo-count per next state. The default 1 is the uniform
             (Laplace) prior: every row of an unvisited (s, a, t) is uniform on the simplex.
             Integer pseudo-counts also keep the fast sampler on its fastest path.
+            ``"eb"`` (empirical Bayes): the pseudo-count of
+            :data:`agents.sltd.sparse.EB_GRID` (10^k, k = -3..1) that maximises the
+            marginal likelihood of the logged next states (the Dirichlet-multinomial
+            evidence, :func:`agents.sltd.sparse.log_evidence`), computed once on the full
+            dataset, on the rows the variant uses and on the chosen ``support``; the
+            choice is ``self.prior_`` after a fit and ``params["prior_eb"]`` of the rule.
+            Pooling and bias: the ``"full"`` variant splits the data T ways (a row per
+            step), so on sparse data most rows are empty or nearly so and their evidence
+            says little; ``"stationary"`` pools the steps, T times the counts per row,
+            at the price of a bias wherever the dynamics do change with t. A tiny
+            pseudo-count with ``"full"`` on sparse data leaves each step's rows to a
+            handful of transitions, and the default prior 1 on hundreds of next states
+            drowns them; prefer ``"stationary"`` with ``"eb"`` (and ``support="observed"``)
+            unless the data have many episodes per step and state.
         reward_prior: The Dirichlet prior of categorical rewards (see
             :func:`agents.sltd.posterior.reward_posterior`). ``None`` (the default, also
             ``"pooled"``): one pseudo-observation centred on the reward distribution of
@@ -127,6 +155,24 @@ class SLTD(DeferralAgent):
             Discrete observations (not ContinuousSLTD).
         reward_model: ``"auto"`` (categorical for at most 16 distinct reward values, else
             Normal-Gamma), ``"categorical"`` or ``"normal_gamma"``.
+        support: ``"dense"`` (the default, 0.1.0's): the Dirichlet prior of every row
+            ``P_t(. | s, a)`` is ``prior`` on every next state (and the terminal sink).
+            ``"observed"``: a **structural-zero prior** on the next states observed from
+            ``s`` in the whole dataset (any action, any step) plus the terminal sink:
+            next states never seen from ``s`` are impossible in every sampled model, an
+            action never logged at ``s`` inherits the support of the other actions, and a
+            state never left in the data gets a self-loop (see :mod:`agents.sltd.sparse`).
+            It is stored as CSR and sampled on the support only (about ``A * nnz``
+            gamma variates per step and sample instead of ``A * S * (S + 1)``), and
+            transition rows of actions that neither policy uses are skipped exactly: what
+            makes hundreds of states feasible. It assumes the data have shown every
+            possible move; on small data sets that miss real transitions, keep ``"dense"``.
+        progress: A tqdm progress bar over the backward pass, headed by the cost estimated
+            up front (the number of transition gamma variates, :func:`agents.sltd.sparse.gamma_variates`,
+            and the seconds it suggests at :data:`SECONDS_PER_VARIATE`). ``None`` (the
+            default): shown when tqdm is installed and the estimate exceeds
+            :data:`PROGRESS_AFTER_S`; ``True``: always (tqdm needed); ``False``: never.
+            It changes no result.
         charge_future_costs: See above.
         sampler: ``"numba"`` (fused multi-threaded kernels), ``"numpy"`` or ``"auto"``
             (numba when installed). Both draw from the same posterior.
@@ -162,6 +208,8 @@ class SLTD(DeferralAgent):
         seed: int | None = None,
         reward_inputs: str | None = None,
         unidentified: str = "prior",
+        support: str = "dense",
+        progress: bool | None = None,
     ) -> None:
         self.cost = check_cost(cost)
         self.threshold = check_real(threshold, "threshold")
@@ -172,7 +220,7 @@ class SLTD(DeferralAgent):
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant = variant
-        self.prior = check_real(prior, "prior")
+        self.prior = "eb" if isinstance(prior, str) and prior == "eb" else check_real(prior, "prior")
         if reward_prior is None or isinstance(reward_prior, str):
             if reward_prior is not None and reward_prior not in REWARD_PRIORS:
                 raise ValueError(
@@ -181,12 +229,20 @@ class SLTD(DeferralAgent):
             self.reward_prior = reward_prior
         else:
             self.reward_prior = check_real(reward_prior, "reward_prior")
-        if self.prior <= 0 or (isinstance(self.reward_prior, float) and self.reward_prior <= 0):
+        if (self.prior != "eb" and self.prior <= 0) or (
+            isinstance(self.reward_prior, float) and self.reward_prior <= 0
+        ):
             raise ValueError("prior and reward_prior must be > 0")
         self.reward_inputs = None if reward_inputs is None else check_reward_inputs(reward_inputs)
         if not isinstance(unidentified, str) or unidentified not in UNIDENTIFIED:
             raise ValueError(f"unidentified must be one of {UNIDENTIFIED}, got {unidentified!r}")
         self.unidentified = unidentified
+        if not isinstance(support, str) or support not in SUPPORTS:
+            raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
+        self.support = support
+        if progress is not None and not isinstance(progress, bool):
+            raise TypeError(f"progress must be None, True or False, got {type(progress).__name__}")
+        self.progress = progress
         if reward_model not in ("auto", "categorical", "normal_gamma"):
             raise ValueError(f"reward_model must be 'auto', 'categorical' or 'normal_gamma', got {reward_model!r}")
         self.reward_model = reward_model
@@ -212,6 +268,7 @@ class SLTD(DeferralAgent):
         if any(c < 0 for c, _ in pairs) or any(not 0 <= x <= 1 for _, x in pairs):
             raise ValueError("costs must be >= 0 and thresholds must lie in [0, 1]")
         samplers = [self._sampler(p, b, seeds) for b, p in enumerate(posteriors)]
+        bar = self._progress_bar(posteriors[0], len(pairs))
         res = plan(
             samplers,
             target,
@@ -221,16 +278,41 @@ class SLTD(DeferralAgent):
             variant=self.variant,
             charge_future_costs=self.charge_future_costs,
             forced=self._forced(dataset, target),
+            on_step=None if bar is None else bar.update,
         )
+        if bar is not None:
+            bar.close()
         arrays = [{"value_mean": res.value_mean[i], "value_std": res.value_std[i]} for i in range(len(pairs))]
         # The resolved declaration, so a saved rule says which reward model it was fitted with.
         extra = {"reward_inputs": resolve_reward_inputs(self.reward_inputs, dataset)}
+        if self.prior == "eb":  # the pseudo-count the evidence chose
+            extra["prior_eb"] = self.prior_
         return {
             pair: self._policy(
                 pair, res.probabilities[i], res.decisions[i], threshold=pair[1], arrays=arrays[i], params=extra
             )
             for i, pair in enumerate(pairs)
         }
+
+    def _progress_bar(self, posterior: Any, n_grid: int):
+        """A tqdm bar over the backward pass's steps, or None (see ``progress``)."""
+        if self.progress is False or self.n_samples == 1:
+            return None
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:
+            if self.progress:
+                raise ImportError("SLTD(progress=True) needs tqdm: pip install tqdm") from None
+            return None
+        n = gamma_variates(posterior, self.n_samples, self.n_bootstraps)
+        seconds = n * SECONDS_PER_VARIATE
+        if self.progress is None and seconds <= PROGRESS_AFTER_S:
+            return None
+        return tqdm(
+            total=posterior.horizon,
+            desc=f"{self.name}: {n:.2e} gamma variates, ~{seconds:.0f} s, {n_grid} grid points",
+            unit="step",
+        )
 
     def _forced(self, dataset: EpisodeDataset, target: np.ndarray) -> np.ndarray | None:
         """The decisions pinned by ``unidentified`` (T, S): 1 defer, 0 never, -1 free; None for ``"prior"``."""
@@ -260,6 +342,14 @@ class SLTD(DeferralAgent):
         )
         # One state space for every bootstrap: a resample may miss every terminating episode.
         terminal = bool(dataset.terminations.any())
+        support = Support.observed(dataset, terminal) if self.support == "observed" else None
+        self.prior_ = self.prior
+        if self.prior == "eb":  # chosen once on the full dataset, used by every bootstrap
+            self.prior_, self.evidence_ = empirical_bayes_prior(
+                dataset, stationary=self.variant == "stationary", terminal=terminal, support=support
+            )
+        if support is not None:  # one support too, counted on the full dataset
+            return target, expert, [self._sparse_posterior(d, support) for d in datasets], sample_seq
         return target, expert, [self._posterior(d, terminal) for d in datasets], sample_seq
 
     def _check_inputs(self, dataset: EpisodeDataset, target_policy: Any, expert_policy: Any):
@@ -275,12 +365,24 @@ class SLTD(DeferralAgent):
         """The posterior of one bootstrap resample (``terminal``: model the absorbing state)."""
         return TabularPosterior.from_dataset(
             data,
-            prior=self.prior,
+            prior=self.prior_,
             reward_prior=self.reward_prior,
             reward_model=self.reward_model,
             stationary=self.variant == "stationary",
             terminal=terminal,
             reward_inputs=resolve_reward_inputs(self.reward_inputs, data),  # resamples keep the metadata
+        )
+
+    def _sparse_posterior(self, data: EpisodeDataset, support: Support) -> SparsePosterior:
+        """The structural-zero posterior of one bootstrap resample on the full data's ``support``."""
+        return SparsePosterior.from_dataset(
+            data,
+            support,
+            prior=self.prior_,
+            reward_prior=self.reward_prior,
+            reward_model=self.reward_model,
+            stationary=self.variant == "stationary",
+            reward_inputs=resolve_reward_inputs(self.reward_inputs, data),
         )
 
     def _sampler(self, posterior: Any, b: int, seeds: np.random.SeedSequence):
@@ -291,6 +393,11 @@ class SLTD(DeferralAgent):
 
     def _draw_sampler(self, posterior: TabularPosterior, b: int, seed: np.random.SeedSequence):
         """K posterior draws for bootstrap ``b`` from its own ``seed``."""
+        numba = self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA)
+        if isinstance(posterior, SparsePosterior):
+            if numba:
+                return SparseNumbaSampler(posterior, self.n_samples, int(seed.generate_state(1, np.uint64)[0]), b)
+            return SparseNumpySampler(posterior, self.n_samples, seed)
         if self.sampler == "numba" or (self.sampler == "auto" and _kernels.HAVE_NUMBA):
             return NumbaSampler(posterior, self.n_samples, int(seed.generate_state(1, np.uint64)[0]), b)
         return NumpySampler(posterior, self.n_samples, seed)
@@ -311,5 +418,6 @@ class SLTD(DeferralAgent):
             "charge_future_costs": self.charge_future_costs,
             "reward_inputs": self.reward_inputs,
             "unidentified": self.unidentified,
+            "support": self.support,
             "seed": self.seed,
         }

@@ -21,6 +21,7 @@ Algorithm 1 reads, kept as the correctness oracle and the speed baseline.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -74,12 +75,14 @@ def plan(
     variant: str = "full",
     charge_future_costs: bool = True,
     forced: np.ndarray | None = None,
+    on_step: Any = None,
 ) -> PlanResult:
     """Vectorized backward pass, pooling the samples of every bootstrap.
 
     Args:
         samplers: One sampler per bootstrap (see :mod:`agents.sltd.posterior`); each
-            supplies ``rewards(t) -> (K, S, A)`` and ``expected_next(t, V) -> (G, K, S, A)``
+            supplies ``rewards(t) -> (K, S, A)`` (or the policy-averaged
+            ``policy_rewards(t, pi) -> (P, K, S)``) and ``expected_next(t, V) -> (G, K, S, A)``
             (or the policy-averaged ``policy_expected_next(t, V, pi) -> (P, G, K, S)``,
             which is much cheaper on a whole grid).
         target, expert: Policy tables (T, S, A).
@@ -90,6 +93,8 @@ def plan(
             deferral (see :class:`agents.SLTD`).
         forced: Optional (T, S) integer array of pinned decisions (see the module
             docstring); ``None`` pins none.
+        on_step: Optional callable, called with no argument after each step ``t`` of the
+            backward pass (a progress bar); it sees nothing and changes nothing.
 
     Returns:
         A :class:`PlanResult`.
@@ -106,14 +111,17 @@ def plan(
     decisions = np.zeros((G, T, S), dtype=bool)
     v_mean = np.zeros((G, T + 1, S))
     v_std = np.zeros((G, T + 1, S))
+    stacked = np.empty((G, n_total, S))  # every bootstrap's V_mix of the step, pooled
     for t in range(T - 1, -1, -1):
-        q_tar, q_exp, defer_counts = [], [], np.zeros((G, S))
+        q_exp, defer_counts = [], np.zeros((G, S))
         for b, sp in enumerate(samplers):
-            R = sp.rewards(t)  # (K, S, A)
             # Sum over actions before contracting with the G value vectors:
             # V_pi = sum_a pi(a|s) (R + P V) = R_pi + P_pi V, so no (G, K, S, A) array.
             pols = np.stack([target[t], expert[t]])  # (2, S, A)
-            r_pi = np.einsum("ksa,psa->pks", R, pols)  # (2, K, S)
+            fast_r = getattr(sp, "policy_rewards", None)  # the sparse sampler skips unused cells
+            r_pi = (
+                fast_r(t, pols) if fast_r is not None else np.einsum("ksa,psa->pks", sp.rewards(t), pols)
+            )  # (2, K, S)
             ev = policy_expected_next(sp, t, v_next[b], pols)  # (2, G, K, S)
             vt = r_pi[0][None] + ev[0]
             v0 = r_pi[1][None] + ev[1]
@@ -121,22 +129,35 @@ def plan(
                 dt, d0 = r_pi[0][None], r_pi[1][None]
             else:
                 dt, d0 = vt, v0
+            del ev
             rhs = d0 - costs[:, None, None]
-            defer_counts += np.sum(dt < rhs - TIE_TOL * (1.0 + np.abs(rhs)), axis=1)
-            q_tar.append(vt)
+            # rhs - TIE_TOL * (1 + |rhs|), in place (the same operations, so the same bits)
+            tol = np.abs(rhs)
+            tol += 1.0
+            tol *= TIE_TOL
+            np.subtract(rhs, tol, out=tol)
+            defer_counts += np.sum(dt < tol, axis=1)
+            del rhs, tol
+            # v_next[b] has been consumed; it holds V_tar until the decisions of step t are known
+            v_next[b][:, :, :S] = vt
             q_exp.append(v0)
+            del vt, v0, dt, d0
         probs[:, t] = defer_counts / n_total
         decisions[:, t] = probs[:, t] > thresholds[:, None]
         if forced is not None:
             decisions[:, t] = np.where(forced[t] >= 0, forced[t] == 1, decisions[:, t])
-        all_v = []
-        for b in range(len(samplers)):
-            v = np.where(decisions[:, t, None, :], q_exp[b] - charge[:, None, None], q_tar[b])
+        off = 0
+        for b, sp in enumerate(samplers):
+            # written straight into the pooled (G, N, S) buffer: one copy of the values, not two
+            v = stacked[:, off : off + sp.n_samples]
+            np.copyto(v, np.where(decisions[:, t, None, :], q_exp[b] - charge[:, None, None], v_next[b][:, :, :S]))
             v_next[b][:, :, :S] = v
-            all_v.append(v)
-        stacked = np.concatenate(all_v, axis=1)
+            off += sp.n_samples
+        q_exp = None  # free them before the reductions
         v_mean[:, t] = stacked.mean(axis=1)
         v_std[:, t] = stacked.std(axis=1)
+        if on_step is not None:
+            on_step()
     return PlanResult(probs, decisions, v_mean, v_std, n_total)
 
 
