@@ -39,7 +39,7 @@ import numpy as np
 
 from agents.data import EpisodeDataset
 from agents.deferral import DeferralPolicy
-from agents.sltd.agent import SLTD
+from agents.sltd.agent import SLTD, resolve_reward_inputs
 from agents.sltd.posterior import (
     CategoricalRewards,
     NormalGammaRewards,
@@ -240,12 +240,20 @@ def decompose_uncertainty(
     T, S, A = tar.shape
     if not (0 <= t_d < T and 0 <= s_d < S):
         raise ValueError(f"start {start} is outside the horizon/state space")
+    if getattr(agent, "support", "dense") != "dense":
+        raise ValueError("decompose_uncertainty models the dense posterior: fit with support='dense'")
+    prior = agent.prior
+    if prior == "eb":  # the pseudo-count the fit chose by marginal likelihood
+        prior = getattr(agent, "prior_", None)
+        if prior is None:
+            raise ValueError("an SLTD with prior='eb' must be fitted first (its chosen prior_ is used)")
     posterior = TabularPosterior.from_dataset(
         dataset,
-        prior=agent.prior,
+        prior=prior,
         reward_prior=agent.reward_prior,
         reward_model=agent.reward_model,
         stationary=agent.variant == "stationary",
+        reward_inputs=resolve_reward_inputs(agent.reward_inputs, dataset),  # the model the agent planned on
     )
     mix = mixture_table(acting_table(deferral_policy, tar), exp, deferral_policy.decisions)
     M, J = n_models, n_trajectories
@@ -687,6 +695,8 @@ def posterior_samplers(
     agent = SLTD() if agent is None else agent
     if not isinstance(agent, SLTD) or type(agent)._posterior is not SLTD._posterior:
         raise TypeError(f"agent must be a tabular SLTD (its posterior settings are used), got {type(agent).__name__}")
+    if getattr(agent, "support", "dense") != "dense":
+        raise ValueError("the exact decomposition draws the dense posterior: fit with support='dense'")
     clone = SLTD(
         n_samples=n_models,
         n_bootstraps=n_bootstraps,

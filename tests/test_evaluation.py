@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -104,6 +106,8 @@ def test_decomposition_matches_exact_moments(setup):
     """MC epistemic/aleatoric against the exact second-moment recursion on many drawn models."""
     env, tar, exp, _, _, _ = setup
     small = collect(env, exp, n_episodes=10, seed=8)  # little data: visible epistemic share
+    # The oracle below counts per (s, a) rewards: drop the env's reward_inputs="state" declaration.
+    small = dataclasses.replace(small, metadata={k: v for k, v in small.metadata.items() if k != "reward_inputs"})
     agent = SLTD(cost=0.0, threshold=0.5, n_samples=30, n_bootstraps=1, seed=1)
     policy = agent.fit(small, tar, exp)
     start = (3, 2)
