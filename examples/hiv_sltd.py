@@ -1,6 +1,6 @@
 """Reproduce the paper's HIV columns (Case I and II) with continuous-state SLTD.
 
-Batch data of 20 patients (``DEFAULT_BATCH``, the low-data regime; Box observations:
+Batch data of 100 patients (``DEFAULT_BATCH``, declared in the CHANGELOG; Box observations:
 log10 viral load, CD4, genotype) from each case's expert; SLTD and its variants, with K
 samples and the K=1 ablation, fitted by ``agents.sltd.ContinuousSLTD`` (Normal-Gamma
 dynamics mapped onto the 100-cell grid) on the paper's (c, tau) grid; the chosen points

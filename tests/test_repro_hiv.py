@@ -1,6 +1,6 @@
 """Reproduction of the paper's HIV columns (issue 6, item 6): agents.experiments.hiv.
 
-The fast version runs Case I in the paper's low-data regime (DEFAULT_BATCH = 20 batch
+The fast version runs Case I in a low-data test budget (TEST_BATCH = 20 batch
 patients) with a reduced budget (K=10, one bootstrap, a 3 x 2 (c, tau) grid, a
 150-rollout MLE model that ranks the grid) and checks the claims on a held-out
 Monte-Carlo evaluation (1000 episodes on one evaluation seed, apart from the data and the
@@ -54,6 +54,9 @@ def _small(n_episodes: int, case: str = "I", n_eval: int = 1000):
     )
 
 
+TEST_BATCH = 20  #: batch patients of the fast tests (a budget, not a protocol choice)
+
+
 @pytest.fixture(scope="module")
 def small():
     """Reduced budget with 50 batch patients (the earlier default; its claims were measured there)."""
@@ -62,14 +65,14 @@ def small():
 
 @pytest.fixture(scope="module")
 def small_default():
-    """Reduced budget with the default DEFAULT_BATCH = 20 batch patients."""
-    return _small(DEFAULT_BATCH)
+    """Reduced budget with 20 batch patients (a test budget; the declared default is DEFAULT_BATCH = 100)."""
+    return _small(TEST_BATCH)
 
 
 def test_small_reproduction_prints_the_table(small_default):
     """The printed figures are the results', the MLE column is recomputed on the model, beside the paper's."""
     rep = small_default
-    assert rep.dataset.n_episodes == DEFAULT_BATCH
+    assert rep.dataset.n_episodes == TEST_BATCH
     rows = parse_table(rep.table())
     assert set(rows) == set(rep.results) == {"SLTD", "SLTD (K=1)", "target", "expert"}
     assert_paper_columns(rows, "hiv1")
@@ -162,7 +165,7 @@ def test_k1_ablation_worse_held_out(which, request):
 def test_k1_ablation_clearly_worse_in_case2_small_budget():
     # Measured (20 patients, K=10, 300 held-out episodes, seed 0, paper's roles): SLTD - SLTD (K=1)
     # +0.906 +- 0.235 (0.1.0 roles, hidden subtype: +3.127 +- 0.587). SLTD - expert there: -0.467 +- 0.072.
-    rep = _small(DEFAULT_BATCH, "II", n_eval=300)
+    rep = _small(TEST_BATCH, "II", n_eval=300)
     _clearly_better(rep.results, "SLTD", "SLTD (K=1)")
 
 
@@ -259,3 +262,10 @@ def test_full_protocol_monte_carlo_screen_both_claims(case):
     for other in ("target", "expert"):
         diff, se2 = paired_difference(res["SLTD"].mc, res[other].mc)
         assert diff > se2, other
+
+
+def test_both_hiv_protocols_use_the_declared_batch():
+    """The continuous protocol's default batch is the sweep's (declared in the CHANGELOG), not a measured choice."""
+    from agents.experiments.registry import ENVS
+
+    assert DEFAULT_BATCH == ENVS["hiv1"][1] == ENVS["hiv2"][1] == 100

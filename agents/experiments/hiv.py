@@ -15,19 +15,15 @@ Both share the pipeline (:mod:`agents.experiments.study`) and the ranking
 (:mod:`agents.experiments.ranking`). The continuous protocol (paper, Section "Real-world:
 HIV Data" and Appendix "Value and Deferral Frequency Evaluation"):
 
-1. **Batch data** (low-data regime): ``n_episodes`` patients (default
-   :data:`DEFAULT_BATCH` = 20) with continuous (Box) observations, collected with the
-   env's declared logging policy ``env.unwrapped.logging_policy`` (π_b; with the paper's
+1. **Batch data**: ``n_episodes`` patients (default :data:`DEFAULT_BATCH` = 100, declared
+   in the CHANGELOG before any 0.2.0 run) with continuous (Box) observations, collected with
+   the env's declared logging policy ``env.unwrapped.logging_policy`` (π_b; with the paper's
    roles the clinical records of :class:`sltd_envs.hiv.policies.SwitchOnFailure`: the
-   target's regimen until virologic failure, the expert's after). 20 patients × 28
-   visits = 560 transitions for 100 cells × 25 actions × 28 steps: most (t, cell,
-   action) triples are never seen, which is the regime in which the paper reports the K=1
-   ablation clearly worse on HIV (modeling uncertainty). The default was 50 until
-   measured (under the 0.1.0 roles and expert-logged data; K=50, 3 bootstraps, SLTD − SLTD (K=1) ± 2 s.e. over
-   1000 episodes, seeds 0/1/2): Case I +0.47 ± 0.28, +0.59 ± 0.28, +0.20 ± 0.29 with 20
-   patients against −0.16 ± 0.27, +1.00 ± 0.27, +0.22 ± 0.27 with 50; Case II +3.3 to
-   +4.8 at both sizes. K=1 is worse on average at both sizes in Case I, and clearly so
-   more often with 20 patients, the lower-data regime the paper's claim is about.
+   target's regimen until virologic failure, the expert's after). 0.1.0 defaulted to 20
+   patients, a size chosen after seeing in which regime the K = 1 ablation looked worse:
+   a choice made on outcomes, so it is retired; pass ``n_episodes`` to study other sizes
+   (the declared sensitivity grid of ``sltd reproduce --sensitivity`` does so for the grid
+   protocol).
 2. **Fits**: :class:`agents.sltd.ContinuousSLTD` (Normal-Gamma dynamics per cell, mapped
    onto the env's 100-cell grid; Appendix "Continuous State") for every variant, with
    K = ``n_samples`` and K = 1, on the paper's whole (c, tau) grid
@@ -80,7 +76,7 @@ if TYPE_CHECKING:
 
 ENV_IDS = {"I": "sltd/HIV-CaseI-v0", "II": "sltd/HIV-CaseII-v0"}
 PAPER_KEYS = {"I": "hiv1", "II": "hiv2"}
-DEFAULT_BATCH = 20  #: patients of batch data (the low-data regime; measured choice, see the module docstring)
+DEFAULT_BATCH = 100  #: patients of batch data (declared; see the module docstring)
 DEFAULT_SAMPLES = 50  #: K; the paper's 200 costs ~4x the time for the same ranking (documented choice)
 DEFAULT_BOOTSTRAPS = 3
 
