@@ -194,7 +194,8 @@ def sltd_method(variant: str, k1: bool = False) -> str:
 def _sltd(variant: str, k1: bool) -> Callable[..., SLTD]:
     def build(*, n_samples: int, n_bootstraps: int, seed: int, discretizer: Any = None) -> SLTD:
         kw = {"n_samples": 1 if k1 else n_samples, "n_bootstraps": n_bootstraps, "variant": variant, "seed": seed}
-        return SLTD(**kw) if discretizer is None else ContinuousSLTD(discretizer=discretizer, **kw)
+        # A sweep shows one progress bar over its tasks; a bar per fit would interleave in the workers' output.
+        return SLTD(**kw, progress=False) if discretizer is None else ContinuousSLTD(discretizer=discretizer, **kw)
 
     return build
 
