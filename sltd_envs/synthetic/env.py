@@ -28,6 +28,8 @@ class SyntheticTask(StampsEnvId):
 
     #: What the step reward depends on: ``"state"``, ``"state_action"`` or ``"next_state"``.
     reward_inputs = "state"
+    #: The pure model module the shells step (v1's task sets its own; the shells are shared).
+    _model = model
 
     def _init_task(self, params: SyntheticParams | None) -> tuple[spaces.Discrete, spaces.Discrete]:
         """Check and set ``params``, the horizon and the two policies; return the single-env spaces."""
@@ -134,8 +136,8 @@ class SyntheticEnv(SyntheticTask, gym.Env):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
         self.observation_space, self.action_space = self._init_task(params)
-        self._P, self._R = model.transition_model(self.params)
-        self._state = model.START_STATE
+        self._P, self._R = self._model.transition_model(self.params)
+        self._state = self._model.START_STATE
         self._t = 0
 
     def transition_model(self) -> tuple[np.ndarray, np.ndarray]:
@@ -150,7 +152,7 @@ class SyntheticEnv(SyntheticTask, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
         """Start an episode in state 0 at step 0; ``options`` is accepted and unused."""
         super().reset(seed=seed)
-        self._state = model.START_STATE
+        self._state = self._model.START_STATE
         self._t = 0
         return self._state, {"t": 0}
 
@@ -170,5 +172,5 @@ class SyntheticEnv(SyntheticTask, gym.Env):
         """Text frame for ``render_mode="ansi"``: the current step and state."""
         if self.render_mode != "ansi":
             return None
-        cells = ["[*]" if s == self._state else f" {s} " for s in range(model.N_STATES)]
+        cells = ["[*]" if s == self._state else f" {s} " for s in range(self._model.N_STATES)]
         return f"t={self._t:2d} " + "".join(cells) + "\n"

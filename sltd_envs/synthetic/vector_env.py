@@ -42,7 +42,7 @@ class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
         self._init_batch(num_envs, max_episode_steps, render_mode, self._init_task(params), autoreset_mode)
-        P, R = model.transition_model(self.params)
+        P, R = self._model.transition_model(self.params)
         self._P = P
         self._R = R
         self._state = np.zeros(self.num_envs, dtype=np.int64)
@@ -52,7 +52,7 @@ class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset every sub-env to state 0 at step 0."""
         super().reset(seed=seed)
-        self._state[:] = model.START_STATE
+        self._state[:] = self._model.START_STATE
         self._t[:] = 0
         self._needs_reset[:] = False
         return self._state.copy(), self._with_masks({"t": self._t.copy()})
@@ -64,7 +64,7 @@ class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
         s, t = self._state, np.minimum(self._t, self.horizon - 1)
         rewards = self._R[t, s, a]
         nxt = categorical(self._P[t, s, a], self.np_random.random(self.num_envs), check=False)  # P validated once
-        self._state = np.where(reset_now, model.START_STATE, nxt)
+        self._state = np.where(reset_now, self._model.START_STATE, nxt)
         self._t = np.where(reset_now, 0, self._t + 1)
         rewards = np.where(reset_now, 0.0, rewards)
         truncated = (~reset_now) & (self._t >= self.max_episode_steps)
@@ -76,7 +76,7 @@ class SyntheticVectorEnv(SyntheticTask, BatchVectorEnv):
             info["_final_obs"] = truncated.copy()
             info["final_info"] = self._with_masks({"t": self._t.copy()}, truncated)
             info["_final_info"] = truncated.copy()
-            self._state = np.where(truncated, model.START_STATE, self._state)
+            self._state = np.where(truncated, self._model.START_STATE, self._state)
             self._t = np.where(truncated, 0, self._t)
             obs = self._state.copy()
             info["t"] = self._t.copy()

@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-import gymnasium as gym
-import numpy as np
 from gymnasium import spaces
 
 from sltd_envs.core.policies import StampsEnvId, TabularPolicy
-from sltd_envs.core.sampling import categorical_one
+from sltd_envs.synthetic.env import SyntheticEnv
 from sltd_envs.synthetic.v1 import model
 from sltd_envs.synthetic.v1.model import SyntheticV1Params
 
@@ -25,6 +21,8 @@ class SyntheticV1Task(StampsEnvId):
 
     #: The step reward depends on the state the action is taken in, not on the action.
     reward_inputs = model.REWARD_INPUTS
+    #: The pure model module that v0's shells (:class:`SyntheticEnv`, its vector env) step.
+    _model = model
 
     def _init_task(self, params: SyntheticV1Params | None) -> tuple[spaces.Discrete, spaces.Discrete]:
         """Check and set ``params``, the horizon and the policies; return the single-env spaces."""
@@ -40,7 +38,7 @@ class SyntheticV1Task(StampsEnvId):
         return spaces.Discrete(model.N_STATES), spaces.Discrete(model.N_ACTIONS)
 
 
-class SyntheticV1Env(SyntheticV1Task, gym.Env):
+class SyntheticV1Env(SyntheticV1Task, SyntheticEnv):
     """
     ## Description
 
@@ -126,47 +124,4 @@ class SyntheticV1Env(SyntheticV1Task, gym.Env):
     """
 
     metadata = {"render_modes": ["ansi"], "render_fps": 4}
-
-    def __init__(self, render_mode: str | None = None, params: SyntheticV1Params | None = None):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.render_mode = render_mode
-        self.observation_space, self.action_space = self._init_task(params)
-        self._P, self._R = model.transition_model(self.params)
-        self._state = model.START_STATE
-        self._t = 0
-
-    def transition_model(self) -> tuple[np.ndarray, np.ndarray]:
-        """The true time-indexed model ``(P, R)`` (fresh copies).
-
-        Returns:
-            ``P`` of shape (T, S, A, S) with rows summing to one, and the expected
-            rewards ``R`` of shape (T, S, A).
-        """
-        return self._P.copy(), self._R.copy()
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
-        """Start an episode in state 0 at step 0; ``options`` is accepted and unused."""
-        super().reset(seed=seed)
-        self._state = model.START_STATE
-        self._t = 0
-        return self._state, {"t": 0}
-
-    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
-        """Collect ``r(s_t)`` and move to ``s_{t+1} ~ P[t, s_t, action]``."""
-        if not self.action_space.contains(action):
-            raise ValueError(f"action {action!r} is not in {self.action_space}")
-        if self._t >= self.horizon:
-            raise RuntimeError(f"the episode is over after {self.horizon} steps; call reset()")
-        s, t, a = self._state, self._t, int(action)
-        reward = float(self._R[t, s, a])
-        self._state = categorical_one(self._P[t, s, a], self.np_random.random(), check=False)  # P validated once
-        self._t = t + 1
-        return self._state, reward, False, False, {"t": self._t}
-
-    def render(self) -> str | None:
-        """Text frame for ``render_mode="ansi"``: the current step and state."""
-        if self.render_mode != "ansi":
-            return None
-        cells = ["[*]" if s == self._state else f" {s} " for s in range(model.N_STATES)]
-        return f"t={self._t:2d} " + "".join(cells) + "\n"
+    # reset, step, render and transition_model are v0's shell, stepping this task's model.

@@ -2,19 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-import numpy as np
-from gymnasium.vector import AutoresetMode
-
-from sltd_envs.core.sampling import categorical
-from sltd_envs.core.vector import BatchVectorEnv
-from sltd_envs.synthetic.v1 import model
 from sltd_envs.synthetic.v1.env import SyntheticV1Task
-from sltd_envs.synthetic.v1.model import SyntheticV1Params
+from sltd_envs.synthetic.vector_env import SyntheticVectorEnv
 
 
-class SyntheticV1VectorEnv(SyntheticV1Task, BatchVectorEnv):
+class SyntheticV1VectorEnv(SyntheticV1Task, SyntheticVectorEnv):
     """``num_envs`` independent copies of :class:`~sltd_envs.synthetic.v1.env.SyntheticV1Env`.
 
     ``gym.make_vec("sltd/Synthetic-v1", num_envs=N, vectorization_mode="vector_entry_point")``
@@ -31,56 +23,4 @@ class SyntheticV1VectorEnv(SyntheticV1Task, BatchVectorEnv):
         ([0, 0, 0], [0, 0, 0])
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
-
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = model.HORIZON,
-        render_mode: str | None = None,
-        params: SyntheticV1Params | None = None,
-        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-    ) -> None:
-        self._init_batch(num_envs, max_episode_steps, render_mode, self._init_task(params), autoreset_mode)
-        P, R = model.transition_model(self.params)
-        self._P = P
-        self._R = R
-        self._state = np.zeros(self.num_envs, dtype=np.int64)
-        self._t = np.zeros(self.num_envs, dtype=np.int64)
-        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset every sub-env to state 0 at step 0."""
-        super().reset(seed=seed)
-        self._state[:] = model.START_STATE
-        self._t[:] = 0
-        self._needs_reset[:] = False
-        return self._state.copy(), self._with_masks({"t": self._t.copy()})
-
-    def step(self, actions: np.ndarray):
-        """Step every sub-env with its action (ignored for sub-envs being auto-reset)."""
-        a = self._check_actions(actions)
-        reset_now = self._needs_reset.copy()
-        s, t = self._state, np.minimum(self._t, self.horizon - 1)
-        rewards = self._R[t, s, a]
-        nxt = categorical(self._P[t, s, a], self.np_random.random(self.num_envs), check=False)  # P validated once
-        self._state = np.where(reset_now, model.START_STATE, nxt)
-        self._t = np.where(reset_now, 0, self._t + 1)
-        rewards = np.where(reset_now, 0.0, rewards)
-        truncated = (~reset_now) & (self._t >= self.max_episode_steps)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        info = self._with_masks({"t": self._t.copy()})
-        obs = self._state.copy()
-        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and truncated.any():
-            info["final_obs"] = np.where(truncated, obs, 0)
-            info["_final_obs"] = truncated.copy()
-            info["final_info"] = self._with_masks({"t": self._t.copy()}, truncated)
-            info["_final_info"] = truncated.copy()
-            self._state = np.where(truncated, model.START_STATE, self._state)
-            self._t = np.where(truncated, 0, self._t)
-            obs = self._state.copy()
-            info["t"] = self._t.copy()
-            self._needs_reset[:] = False
-        else:
-            self._needs_reset = truncated
-        return obs, rewards.astype(np.float64), terminated, truncated, info
+    # The constructor, reset and step are v0's vector shell, stepping this task's model.
