@@ -95,28 +95,18 @@ class SyntheticParams:
             "expert_risky_safe",
             "expert_careless",
         ):
-            _check_probability(getattr(self, name), name)
+            check_probability(getattr(self, name), name)
         for name in ("window_safe_fall", "window_unsafe_fall", "trap_escape"):
             pair = getattr(self, name)
             if not isinstance(pair, tuple) or len(pair) != 2:
                 raise ValueError(f"SyntheticParams.{name} must be a pair of probabilities, got {pair!r}")
             for value in pair:
-                _check_probability(value, name)
+                check_probability(value, name)
         if self.stall + self.corridor_fall > 1:
             raise ValueError(
                 f"SyntheticParams.stall + corridor_fall must be <= 1, got {self.stall} + {self.corridor_fall}"
             )
-        window = self.window
-        if (
-            not isinstance(window, tuple)
-            or len(window) != 2
-            or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) for w in window)
-            or not 0 <= window[0] <= window[1] < HORIZON
-        ):
-            raise ValueError(
-                f"SyntheticParams.window must be integer steps (first, last) with 0 <= first <= last < {HORIZON}, "
-                f"got {window!r}"
-            )
+        check_window(self.window, "SyntheticParams")
 
     def in_window(self, t: np.ndarray | int) -> np.ndarray:
         """Boolean mask of the steps inside the flipped regime."""
@@ -125,11 +115,29 @@ class SyntheticParams:
         return (t >= lo) & (t <= hi)
 
 
-def _check_probability(value: object, name: str) -> None:
+def check_probability(value: object, name: str, owner: str = "SyntheticParams") -> None:
+    """Refuse a parameter that is not a probability in [0, 1], naming ``owner`` (the parameter class)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"SyntheticParams.{name} must be a real number, got {type(value).__name__}")
+        raise TypeError(f"{owner}.{name} must be a real number, got {type(value).__name__}")
     if not 0.0 <= value <= 1.0:  # NaN fails this too
-        raise ValueError(f"SyntheticParams.{name} must be a probability in [0, 1], got {value}")
+        raise ValueError(f"{owner}.{name} must be a probability in [0, 1], got {value}")
+
+
+def check_window(window: object, owner: str) -> None:
+    """Refuse a flip window that is not integer steps ``(first, last)`` inside the horizon.
+
+    Raises:
+        ValueError: naming ``owner`` (the parameter class) and the window.
+    """
+    if (
+        not isinstance(window, tuple)
+        or len(window) != 2
+        or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) for w in window)
+        or not 0 <= window[0] <= window[1] < HORIZON
+    ):
+        raise ValueError(
+            f"{owner}.window must be integer steps (first, last) with 0 <= first <= last < {HORIZON}, got {window!r}"
+        )
 
 
 def _window_ramp(params: SyntheticParams, bounds: tuple[float, float]) -> np.ndarray:

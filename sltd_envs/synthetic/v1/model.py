@@ -82,6 +82,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from sltd_envs.core.tabular import mixture_table, policy_q_values, state_occupancy
+from sltd_envs.synthetic.model import check_probability, check_window
 
 N_STATES = 9
 N_ACTIONS = 2
@@ -170,17 +171,7 @@ class SyntheticV1Params:
                 "SyntheticV1Params: lure * risky fall + harm must be <= 1 at every step, got "
                 f"{self.lure} * {worst_fall} + {worst_harm}"
             )
-        window = self.window
-        if (
-            not isinstance(window, tuple)
-            or len(window) != 2
-            or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) for w in window)
-            or not 0 <= window[0] <= window[1] < HORIZON
-        ):
-            raise ValueError(
-                f"SyntheticV1Params.window must be integer steps (first, last) with 0 <= first <= last < {HORIZON}, "
-                f"got {window!r}"
-            )
+        check_window(self.window, "SyntheticV1Params")  # v1 keeps v0's horizon
 
     def in_window(self, t: np.ndarray | int) -> np.ndarray:
         """Boolean mask of the steps inside the flipped regime."""
@@ -190,10 +181,7 @@ class SyntheticV1Params:
 
 
 def _check_probability(value: object, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"SyntheticV1Params.{name} must be a real number, got {type(value).__name__}")
-    if not 0.0 <= value <= 1.0:  # NaN fails this too
-        raise ValueError(f"SyntheticV1Params.{name} must be a probability in [0, 1], got {value}")
+    check_probability(value, name, "SyntheticV1Params")
 
 
 def _check_params(params: SyntheticV1Params | None) -> SyntheticV1Params:
