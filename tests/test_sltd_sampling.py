@@ -309,3 +309,45 @@ def test_log_space_dirichlet_refuses_bad_pseudo_counts():
 
     with pytest.raises(ValueError, match="Dirichlet pseudo-counts must be finite and > 0, got -0.5"):
         log_space_dirichlet(np.random.default_rng(0), np.array([[1.0, -0.5]]))
+
+
+@needs_numba
+def test_stationary_mixtures_are_reused_bitwise(monkeypatch):
+    """The stationary model's policy mixtures are drawn once while the policies repeat.
+
+    Oracle: the same fit with the cache disabled, which re-draws the mixtures from the same
+    streams at every step; a step whose policies change is drawn afresh.
+    """
+    import gymnasium as gym
+
+    from agents import SLTD, collect
+    from agents.sltd import posterior as post
+
+    env = gym.make("sltd/Synthetic-v0")
+    u = env.unwrapped
+    data = collect(env, u.expert_policy, n_episodes=40, seed=0)
+    T, S, A = u.target_policy.table.shape
+    stationary_target = np.broadcast_to(u.target_policy.table[0], (T, S, A)).copy()
+    calls = []
+    draw = K.dirichlet_policy_rows
+    monkeypatch.setattr(K, "dirichlet_policy_rows", lambda *a: (calls.append(1), draw(*a))[1])
+
+    def fit(target, cache):
+        monkeypatch.setattr(post, "STATIONARY_CACHE_BYTES", cache)
+        calls.clear()
+        agent = SLTD(variant="stationary", n_samples=30, n_bootstraps=2, seed=3)
+        grid = agent.fit_grid(data, target, u.expert_policy, [0.0, 1.0], [0.2, 0.6])
+        return np.stack([g.probabilities for g in grid.values()]), len(calls)
+
+    expert = u.expert_policy.table
+    default = post.STATIONARY_CACHE_BYTES
+    for target in (stationary_target, u.target_policy.table):
+        cached, n_cached = fit(target, default)
+        fresh, n_fresh = fit(target, 0)
+        assert np.array_equal(cached, fresh)
+        assert n_fresh == 2 * T  # a draw per bootstrap and step without the cache
+        draws = 1 + sum(  # the backward pass draws afresh where step t's policies differ from t + 1's
+            not (np.array_equal(target[t], target[t + 1]) and np.array_equal(expert[t], expert[t + 1]))
+            for t in range(T - 1)
+        )
+        assert n_cached == 2 * draws  # 3 of Synthetic-v0's 15 steps: the policies change twice

@@ -645,6 +645,10 @@ def policy_expected_next(sampler: Any, t: int, values: np.ndarray, policies: np.
     return np.einsum("gksa,psa->pgks", sampler.expected_next(t, values), policies)
 
 
+#: The largest policy-mixture array (bytes) the numba sampler keeps for the stationary model.
+STATIONARY_CACHE_BYTES = 512 * 2**20
+
+
 class NumbaSampler:
     """The same posterior draws as :class:`NumpySampler` in distribution, from fused kernels.
 
@@ -659,6 +663,8 @@ class NumbaSampler:
         self.n_samples = n_samples
         self._base = np.uint64(base_seed)
         self._b = bootstrap
+        # The stationary model's last policy mixtures: (model step, policies, mixed rows).
+        self._mixed: tuple[int, np.ndarray, np.ndarray] | None = None
 
     def _seeds(self, kind: int, m: int) -> np.ndarray:
         return _kernels.stream_seeds(self._base, self._b, 2 * m + kind, self.n_samples)
@@ -687,13 +693,24 @@ class NumbaSampler:
         (:func:`_kernels.dirichlet_policy_rows`), then one batched matrix product
         contracts the mixtures with all G value vectors: the work no longer scales with
         G·A, which is what makes a whole (c, tau) grid cheap.
+
+        The stationary model is one draw for every step, and its policies are usually the
+        same table at every step, so its mixtures are kept (up to
+        :data:`STATIONARY_CACHE_BYTES`) and reused while the policies are equal: the very
+        numbers a re-draw from the same streams gives, without the gamma variates (on the
+        HIV grid, 28 re-draws of 5·10⁷ variates per bootstrap).
         """
         m = self.posterior.model_step(t)
         alpha = self.posterior.alpha[m]
         S, _, J = alpha.shape
         pol = np.ascontiguousarray(policies, dtype=np.float64)
+        hit = self._mixed
+        if hit is not None and hit[0] == m and np.array_equal(hit[1], pol):
+            return contract_mixtures(hit[2], values)
         mixed = np.empty((self.n_samples, pol.shape[0], S, J))
         _kernels.dirichlet_policy_rows(alpha, pol, self._seeds(0, m), mixed, _kernels.KE, _kernels.WE, _kernels.FE)
+        if self.posterior.stationary and mixed.nbytes <= STATIONARY_CACHE_BYTES:
+            self._mixed = (m, pol.copy(), mixed)
         return contract_mixtures(mixed, values)
 
     def rewards(self, t: int) -> np.ndarray:
