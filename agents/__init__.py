@@ -4,7 +4,7 @@ from agents.base import DeferralAgent
 from agents.baselines import AugmentedMDP, DisagreementDefer, ExpertClone, MadrasDefer, MozannarDefer, OnlineDeferral
 from agents.data import DATASET_FORMAT_VERSION, Episode, EpisodeDataset, collect
 from agents.deferral import POLICY_FORMAT_VERSION, DeferralPolicy, acting_table
-from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
+from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value, exact_values
 from agents.identifiability import identifiability, identifiable_share
 from agents.ope import OPEResult
 from agents.selection import Selection, select
@@ -37,6 +37,7 @@ __all__ = [
     "evaluate_many",
     "exact_decomposition",
     "exact_value",
+    "exact_values",
     "identifiability",
     "identifiable_share",
     "select",

@@ -330,6 +330,43 @@ def exact_value(
             reward, or a start in the sink.
     """
     P, R = validate_model(P, R)
+    return _exact_value(P, R, target_policy, expert_policy, deferral_policy, initial_state, permanent, sink)
+
+
+def exact_values(
+    P: np.ndarray,
+    R: np.ndarray,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policies: Sequence[DeferralPolicy | np.ndarray],
+    initial_state: int | np.ndarray = 0,
+    *,
+    permanent: bool | None = None,
+    sink: int | None = None,
+) -> list[EvalResult]:
+    """:func:`exact_value` of every rule of a grid on one model, checked once.
+
+    The same numbers as ``[exact_value(P, R, ..., g, ...) for g in deferral_policies]``,
+    bit for bit: only the model's validation (a pass over all of ``P``, on the HIV grid
+    as long as a rule's evaluation) is shared.
+    """
+    P, R = validate_model(P, R)
+    return [
+        _exact_value(P, R, target_policy, expert_policy, g, initial_state, permanent, sink) for g in deferral_policies
+    ]
+
+
+def _exact_value(
+    P: np.ndarray,
+    R: np.ndarray,
+    target_policy: Any,
+    expert_policy: Any,
+    deferral_policy: DeferralPolicy | np.ndarray,
+    initial_state: int | np.ndarray,
+    permanent: bool | None,
+    sink: int | None,
+) -> EvalResult:
+    """:func:`exact_value` on a model :func:`validate_model` has checked."""
     T, S, _ = R.shape
     # (S, A) tables are tiled over the model's T steps; callables and SB3 models need
     # tabulating first (sltd_envs.core.policies.tabulate), for the model may add a sink.

@@ -288,3 +288,23 @@ def test_exact_value_sink_bad_input():
     Q[:, :, :, 0] += 1 - Q.sum(axis=-1)  # the sink's mass back to state 0: no sink any more
     with pytest.raises(ValueError, match=r"policy tables must have shape \(100, 16, 4\), got \(100, 15, 4\)"):
         exact_value(Q, Rq, tar.table[:, :15], exp.table[:, :15], g[:, :15])
+
+
+def test_exact_values_equal_exact_value_bit_for_bit():
+    """The grid form checks the model once and returns each rule's exact_value unchanged."""
+    import gymnasium as gym
+
+    from agents import exact_value, exact_values
+    from agents.deferral import DeferralPolicy
+
+    u = gym.make("sltd/Synthetic-v0").unwrapped
+    P, R = u.transition_model()
+    T, S = P.shape[:2]
+    rng = np.random.default_rng(0)
+    rules = [DeferralPolicy(rng.random((T, S)), threshold=0.5) for _ in range(4)] + [rng.random((T, S)) < 0.3]
+    many = exact_values(P, R, u.target_policy, u.expert_policy, rules)
+    one = [exact_value(P, R, u.target_policy, u.expert_policy, g) for g in rules]
+    key = ("value_mean", "defer_frequency", "first_deferral")
+    assert [[getattr(r, k) for k in key] for r in many] == [[getattr(r, k) for k in key] for r in one]
+    with pytest.raises(ValueError, match="must sum to 1"):
+        exact_values(P * 2, R, u.target_policy, u.expert_policy, rules)

@@ -29,7 +29,7 @@ import numpy as np
 
 from agents._rollout import rollout_blocks
 from agents.deferral import DeferralPolicy
-from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_value
+from agents.evaluation import EvalResult, evaluate, evaluate_many, exact_values
 
 HOW = ("exact", "mle", "mc")
 MODEL_BATCH = 1000  #: sub-envs per vector-env batch when fitting the MLE model
@@ -76,12 +76,12 @@ def score(
     """
     if how == "exact":
         P, R = env.unwrapped.transition_model()
-        return [exact_value(P, R, target_policy, expert_policy, g) for g in policies]
+        return exact_values(P, R, target_policy, expert_policy, policies)
     if how == "mle":
         if model is None:
             raise ValueError("the 'mle' ranking needs model=(P, R, d0), e.g. from mle_model")
         P, R, d0 = model
-        return [exact_value(P, R, target_policy, expert_policy, g, d0) for g in policies]
+        return exact_values(P, R, target_policy, expert_policy, policies, d0)
     if how == "mc":
         return evaluate_many(env, target_policy, expert_policy, list(policies), n_episodes=n_screen, seed=seed)
     raise ValueError(f"how must be one of {HOW}, got {how!r}")
