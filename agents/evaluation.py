@@ -347,13 +347,23 @@ def exact_values(
     """:func:`exact_value` of every rule of a grid on one model, checked once.
 
     The same numbers as ``[exact_value(P, R, ..., g, ...) for g in deferral_policies]``,
-    bit for bit: only the model's validation (a pass over all of ``P``, on the HIV grid
-    as long as a rule's evaluation) is shared.
+    bit for bit: the model's validation (a pass over all of ``P``, on the HIV grid as long
+    as a rule's evaluation) is shared, and rules that a grid repeats (the same decisions,
+    hand-over mode and acting policy: many (c, tau) points decide alike) are evaluated
+    once, by the very same computation.
     """
     P, R = validate_model(P, R)
-    return [
-        _exact_value(P, R, target_policy, expert_policy, g, initial_state, permanent, sink) for g in deferral_policies
-    ]
+    done: dict[tuple, EvalResult] = {}
+    out = []
+    for g in deferral_policies:
+        decisions = g.decisions if isinstance(g, DeferralPolicy) else np.asarray(g)
+        mode = is_permanent(g) if permanent is None else permanent
+        acting = getattr(g, "acting_policy", None)  # the objects outlive the loop, so ids are unique
+        key = (decisions.dtype.str, decisions.shape, decisions.tobytes(), mode, None if acting is None else id(acting))
+        if key not in done:
+            done[key] = _exact_value(P, R, target_policy, expert_policy, g, initial_state, permanent, sink)
+        out.append(done[key])
+    return out
 
 
 def _exact_value(

@@ -302,6 +302,7 @@ def test_exact_values_equal_exact_value_bit_for_bit():
     T, S = P.shape[:2]
     rng = np.random.default_rng(0)
     rules = [DeferralPolicy(rng.random((T, S)), threshold=0.5) for _ in range(4)] + [rng.random((T, S)) < 0.3]
+    rules += [DeferralPolicy(rules[0].probabilities, threshold=0.5, permanent=True), rules[1], rules[4].copy()]
     many = exact_values(P, R, u.target_policy, u.expert_policy, rules)
     one = [exact_value(P, R, u.target_policy, u.expert_policy, g) for g in rules]
     key = ("value_mean", "defer_frequency", "first_deferral")
