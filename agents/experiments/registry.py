@@ -115,6 +115,53 @@ def make_env(name: str, observation: str | None = None) -> gym.Env:
     return gym.make(resolve_env(name), **env_kwargs(name, observation))
 
 
+def is_sltd_env(name: str) -> bool:
+    """Whether ``name`` is a short name or an id of an sltd env registered in this install."""
+    try:
+        resolve_env(name)
+    except ValueError:
+        return False
+    return True
+
+
+def make_discrete_env(env_id: str, kwargs: dict[str, Any] | None = None) -> gym.Env:
+    """Any registered Gymnasium env with Discrete observation and action spaces (an env outside sltd).
+
+    Args:
+        env_id: A registered Gymnasium id, e.g. ``"FrozenLake-v1"`` or ``"Taxi-v3"``.
+        kwargs: Keywords of ``gym.make`` (the env's own, or ``max_episode_steps``).
+
+    Raises:
+        ValueError: for an id Gymnasium does not know, an env without a decision horizon
+            (no ``max_episode_steps``), or spaces that are not ``Discrete``.
+        TypeError: for keywords the env does not take (``gym.make``'s own error).
+    """
+    from gymnasium.envs.registration import registry
+
+    from sltd_envs.core.policies import env_horizon
+
+    if env_id not in registry:
+        raise ValueError(
+            f"unknown env {env_id!r}: neither an sltd env ({available_envs()}) nor a registered Gymnasium id"
+        )
+    env = gym.make(env_id, **(kwargs or {}))
+    for what in ("observation_space", "action_space"):
+        space = getattr(env, what)
+        if not isinstance(space, gym.spaces.Discrete):
+            env.close()
+            raise ValueError(
+                f"{env_id} has a {type(space).__name__} {what[:-6]} space; the sweep's tabular methods need "
+                "Discrete observation and action spaces"
+            )
+    if env_horizon(env) is None:
+        env.close()
+        raise ValueError(
+            f"{env_id} declares no decision horizon (no max_episode_steps): pass the env keyword "
+            "max_episode_steps=T (--env-kwargs '{\"max_episode_steps\": T}')"
+        )
+    return env
+
+
 @dataclass(frozen=True)
 class Requirement:
     """Something an env, a method or a backend needs beyond the base install."""

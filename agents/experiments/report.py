@@ -80,6 +80,18 @@ def summarize(rows: list[dict[str, Any]], stage: str = "final") -> dict[str, dic
     return dict(out)
 
 
+def screening_of(rows: list[dict[str, Any]], env: str) -> str:
+    """How the grids of ``env``'s rows were ranked (their configurations' ``screen``).
+
+    Raises:
+        ValueError: if the rows of ``env`` were ranked in several ways, or there are none.
+    """
+    hows = {r["config"]["screen"] for r in rows if r["env"] == env and r["stage"] == "final"}
+    if len(hows) != 1:
+        raise ValueError(f"the results of {env} were ranked {sorted(hows) or 'in no way (no rows)'}, not one way")
+    return hows.pop()
+
+
 def format_table(
     results: dict[str, MethodResult] | Iterable[MethodResult],
     paper_key: str,
