@@ -548,7 +548,7 @@ def ope_sweep(
     for role, pf in files.items():
         pol = as_policy(pf.read(), horizon=T, name=role)
         where = f"the {role} policy ({pf.path})"
-        check_policy_horizon(pol, T, where)
+        check_policy_horizon(pol, T, f"{role} policy ({pf.path})")  # it says "the ..."
         if pol.horizon != T or pol.table.shape[1:] != (S, A):
             raise ValueError(
                 f"{where} is a {pol.table.shape} table, but the data have horizon {T}, {S} states and {A} actions: "

@@ -218,7 +218,7 @@ class OutsideEnv:
         for pf in (self.target, self.expert):
             pol = as_policy(pf.read(), horizon=T, name=pf.role)
             where = f"the {pf.role} policy ({pf.path})"
-            check_policy_horizon(pol, T, where)
+            check_policy_horizon(pol, T, f"{pf.role} policy ({pf.path})")  # it says "the ..."
             if pol.horizon != T:
                 raise ValueError(
                     f"{where} covers {pol.horizon} steps but {self.env_id} runs {T} (its max_episode_steps): "
@@ -477,10 +477,10 @@ def logging_policy(env: Any, epsilon: float = 0.0, *, expert_policy: Any = None)
         ValueError: for ``epsilon`` outside [0, 1], or ``epsilon > 0`` with a policy without a table.
     """
     u = env.unwrapped
-    declared = getattr(u, "logging_policy", None) if expert_policy is None else None
     if expert_policy is not None:
         policy = expert_policy
     else:
+        declared = getattr(u, "logging_policy", None)
         policy = declared if declared is not None else getattr(u, f"{LOGGING_POLICY}_policy")
     if check_real(epsilon, "logging_epsilon", minimum=0.0) > 1:
         raise ValueError(f"logging_epsilon must lie in [0, 1], got {epsilon}")
