@@ -400,8 +400,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 "--data ranks every grid point by off-policy evaluation on the logged data alone, --env on a "
                 "simulator: pass one of them (for data collected on an env, sweep --env with --episodes)"
             )
-        if args.env_kwargs is not None:
-            raise ValueError("--env-kwargs needs --env: a --data sweep makes no env")
+        # What only a simulator (or the task machinery) uses is refused, not silently ignored.
+        sim = {"env_kwargs": "--env-kwargs", "episodes": "--episodes", "eval_episodes": "--eval-episodes",
+               "screen_episodes": "--screen-episodes"}  # fmt: skip
+        given = [flag for k, flag in sim.items() if getattr(args, k) is not None]
+        if args.backend != "local" or args.workers or args.address or args.rerun:
+            given.append("--backend/--workers/--address/--rerun")
+        if given:
+            raise ValueError(
+                f"{', '.join(given)} apply to sweeps on an env; a --data sweep makes no env, runs in-process and "
+                "rewrites its results file"
+            )
         return cmd_sweep_data(args)
     given = [f"--{k}" for k in DATA_OPTIONS if getattr(args, k) is not None]
     if given:
@@ -683,7 +692,8 @@ def read_ope_sweep(path: str) -> dict[str, Any]:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from agents.experiments import plots
-    from agents.experiments.report import format_table, summarize
+    from agents.experiments.registry import is_sltd_env
+    from agents.experiments.report import format_table, screening_of, summarize
     from agents.experiments.results import load_results
 
     if not Path(args.results).exists():
@@ -693,7 +703,10 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise ValueError(f"no complete results in {args.results}")
     summary = summarize(rows)
     for env in sorted(summary):
-        print(format_table(summary[env], env))
+        if is_sltd_env(env):
+            print(format_table(summary[env], env))
+        else:  # an env outside sltd: no paper numbers, the score column as it was ranked
+            print(format_table(summary[env], env, how=screening_of(rows, env)))
         if args.figures:
             print(f"wrote {plots.plot_tradeoff(rows, env, f'{args.figures}/{env}_tradeoff.png')}")
     return 0
@@ -745,7 +758,9 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=["local", "process", "ray"], default="local", help="where tasks run")
     p.add_argument("--workers", type=_positive(int), help="process-pool size or CPUs of a local Ray cluster")
     p.add_argument("--address", help="Ray cluster address ('auto' joins a running cluster)")
-    p.add_argument("--episodes", type=_positive(int), help="batch episodes (default: per env)")
+    p.add_argument(
+        "--episodes", type=_positive(int), help="batch episodes (default: per env; 100 for an env outside sltd)"
+    )
     p.add_argument("--samples", type=_positive(int), help="K posterior samples (default: 200)")
     p.add_argument("--bootstraps", type=_positive(int), help="bootstraps (default: 5)")
     p.add_argument(

@@ -102,6 +102,10 @@ def test_frozenlake_sweep_resumes_and_refuses_a_changed_policy_file(files, tmp_p
     assert _sweep(files, results, "--rerun") == 0  # recomputed under the new hash
     new = {r["config_hash"] for r in load_results(results)}
     assert new.isdisjoint({r["config_hash"] for r in rows})
+    capsys.readouterr()
+    assert main(["report", "--results", str(results)]) == 0
+    table = capsys.readouterr().out
+    assert "== FrozenLake-v1" in table and "exact" in table.splitlines()[1]
 
 
 def test_exact_ranked_best_point_against_exact_value_and_monte_carlo(files, tables, tmp_path):
@@ -253,14 +257,20 @@ def _table(tmp_path, name, shape):
             "a --data sweep has no env to take policies from: pass --expert",
         ),  # fmt: skip
         (
+            lambda f, p: ["--data", "d.npz", *_pol(f), "--backend", "process", "--episodes", "5"],
+            "--episodes, --backend/--workers/--address/--rerun apply to sweeps on an env; a --data sweep makes no env",
+        ),
+        (
             lambda f, p: ["--env", "FrozenLake-v1", *_pol(f), "--by", "wdr"],
             "--by rank by off-policy evaluation: they apply to --data sweeps only",
         ),  # fmt: skip
     ],
 )
 def test_sweep_errors(argv, match, files, tmp_path):
+    args = argv(files, tmp_path)
+    args += ["--results", str(tmp_path / "r.jsonl"), "--quiet", *([] if "--data" in args else BUDGET)]
     with pytest.raises(SystemExit, match=match):
-        main(["sweep", *argv(files, tmp_path), "--results", str(tmp_path / "r.jsonl"), "--quiet", *BUDGET])
+        main(["sweep", *args])
     assert not (tmp_path / "r.jsonl").exists()  # refused before anything ran
 
 

@@ -384,7 +384,7 @@ def make_tasks(
             )
     else:
         for e in outside:
-            if e not in gym_registry():
+            if e not in _gym_registry():
                 resolve_env(e)  # the sltd message: an unknown name, or an unavailable sltd env
         if len(envs) != 1:
             raise ValueError(
@@ -407,7 +407,7 @@ def make_tasks(
     return [Task(e, int(s), m, config, ext) for e in envs for s in seeds for m in methods]
 
 
-def gym_registry() -> Any:
+def _gym_registry() -> Any:
     """Gymnasium's registry of env ids."""
     from gymnasium.envs.registration import registry
 
