@@ -898,7 +898,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--env-kwargs", type=_env_kwargs_arg, help="gym.make keywords (JSON) of an env outside sltd")
     _policy_options(p)
-    p.add_argument("--data", help="logged episodes (an EpisodeDataset .npz): rank by OPE, no simulator")
+    p.add_argument(
+        "--data", help="logged episodes (an EpisodeDataset .npz): rank by OPE, no simulator (1 seed unless --seeds)"
+    )
     p.add_argument("--methods", nargs="+", help="default: every registered method")
     p.add_argument(
         "--results",
