@@ -64,6 +64,21 @@ episodes all have weight 0 at a step adds 0 for that step (0/0 read as "no evide
 which only happens when the full-data ESS is tiny. All resamples and policies are
 evaluated in vectorized chunks (a Python loop runs over the horizon, never over
 resamples).
+
+**When the weights are heavy-tailed, no resampling interval is calibrated.** The
+estimators stay unbiased (IS, PDIS, DR) or consistent (WIS, PDWIS, WDR), but the
+bootstrap can only show the weights that the sample holds. Where the episodes that carry
+the value are rarer than one in N, a typical dataset holds none of them: the
+self-normalised estimates and their intervals fall below the value, and DR is right on
+average only through rare huge corrections. Measured on FrozenLake (slippery 4x4, T = 100,
+an ε-soft expert logger with ε = 0.2, a target wrong in 6 states; the declared study of
+``tests/test_ope.py``): ``E_mu[W^2]`` is 4.9e75 for the never-defer rule; 96% of its value
+comes from episodes with ``W > 17``, which the expert logs with probability 4.4e-4; of
+1000-episode datasets PDWIS intervals cover 0.59 (every miss below the value), and normal,
+basic and bias-corrected intervals from the same replicates do no better (0.56, 0.49,
+0.58). DR and WDR intervals covered there (0.96), DR's errors being heavy-tailed. Read
+:attr:`OPEResult.ess`: an ESS of a few episodes out of N says the interval is not to be
+trusted.
 """
 
 from __future__ import annotations

@@ -627,8 +627,12 @@ def test_pdwis_calibrated_and_dr_beats_wis_on_synthetic(declared_study):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="measured: on FrozenLake (T = 100) PDWIS covers 0.586 and DR's RMSE 0.276 exceeds WIS's 0.086 "
-    "(the never and random rules' weights are heavy-tailed); WDR passes",
+    reason="measured, not a defect (tests/test_ope_heavy_tails.py): at T = 100 the expert-logged weights have "
+    "E_mu[W^2] = 4.9e75 (never), 5e44-5e51 (random rules), so the episodes carrying 96% of the never rule's value "
+    "are rarer than 1 in 1000; PDWIS covers 0.586 (never 0.05, random 0.20-0.45, every miss below the value; "
+    "normal / basic / bias-corrected intervals from the same replicates 0.564 / 0.486 / 0.579) and unbiased DR's "
+    "errors are heavy-tailed: RMSE 0.276 > WIS 0.086 (one dataset's never error 3.05). The point estimators match "
+    "a padded-array oracle and are unbiased where bias can be tested (T = 10); WDR passes",
 )
 def test_pdwis_calibrated_and_dr_beats_wis_on_frozenlake(declared_study):
     rows = declared_study("frozenlake")
