@@ -51,7 +51,9 @@ nothing). DR stays unbiased whatever the fallback, where ``mu`` covers the evalu
 policy; FQE inherits the fallback's bias (on Taxi, where an unlogged illegal pick-up
 costs 10 points and the logged moves 1, the action fallback is optimistic). Both report :attr:`OPEResult.coverage`, the
 share of the evaluated policy's action mass (its expected steps under the fitted model)
-that falls on (t, s, a) cells logged at least once, and refuse nothing.
+that falls on (t, s, a) cells logged at least once, and refuse nothing. With
+``model="stationary"`` the per-step level is skipped: every step uses (s, a) pooled over
+steps (the MLE of time-homogeneous dynamics), then the same fallback.
 
 **Intervals.** A percentile bootstrap over whole episodes (``n_boot`` resamples, 2000 by
 default): every resample refits the model (DR, WDR, FQE; an episode's copies stay in its
@@ -562,6 +564,7 @@ def _run(
     reward: tuple[np.ndarray, ...] | None = None,
     folds: np.ndarray | None = None,
     n_folds: int = 1,
+    stationary: bool = False,
 ) -> np.ndarray:
     """The (P, B) estimates of ``method`` for episode multiplicities ``C`` (N, B).
 
@@ -569,6 +572,7 @@ def _run(
 
     ``reward`` replaces the fitted rewards of the FQE pass by fixed (T, S, A) tables
     (one estimate per table, stacked on the first axis; for the coverage shares).
+    ``stationary`` pools the fitted model over steps (``model="stationary"``).
     """
     T, S, A = log.T, log.S, log.A
     P, B = len(ev.permanent), C.shape[1]
@@ -601,7 +605,7 @@ def _run(
             held = (folds == f)[:, None] if n_folds > 1 else np.ones((log.N, 1), dtype=bool)
             weights.set_eval(C * held)
             Cm = C * ~held if n_folds > 1 else C
-            for k, Q, Vk in _backward(log, ev, Cm, None):
+            for k, Q, Vk in _backward(log, ev, Cm, None, stationary):
                 num, den = weights.step(k)
                 q, v = weights.cell_sums(k, Q[..., 0, :], Vk[0])
                 if f > 0:
@@ -614,17 +618,20 @@ def _run(
                     total += np.divide(num - q, den, out=np.zeros_like(num), where=den > 0)
                     total += np.divide(v, den_before, out=np.zeros_like(v), where=den_before > 0)
         return total
-    for k, _, Vk in _backward(log, ev, C, reward):
+    for k, _, Vk in _backward(log, ev, C, reward, stationary):
         if k == 0:
             start = Vk[:, log.s0, 0]  # (R, N, P, B) at flag 0
     values = (C[None, :, None, :] * start).sum(axis=1) / n_total  # (R, P, B)
     return values if reward is not None else values[0]
 
 
-def _backward(log: _Logged, ev: _Evaluated, C: np.ndarray, reward: tuple[np.ndarray, ...] | None):
+def _backward(
+    log: _Logged, ev: _Evaluated, C: np.ndarray, reward: tuple[np.ndarray, ...] | None, stationary: bool = False
+):
     """The backward pass on the model fitted with multiplicities ``C`` (N, B): yields (k, Q, V_k) for k = T-1..0.
 
     ``Q`` is (S, M, P, A, R, B) and ``V_k`` (R, S, M, P, B), R reward tables (1: the fitted rewards).
+    ``stationary`` skips the per-step level of the fallback: every step uses (s, a) pooled over steps.
     """
     T, S, A = log.T, log.S, log.A
     P, B = len(ev.permanent), C.shape[1]
@@ -646,15 +653,18 @@ def _backward(log: _Logged, ev: _Evaluated, C: np.ndarray, reward: tuple[np.ndar
         return (inc @ X.reshape(len(s2), n_rewards * M * P * B)).reshape(n_keys, n_rewards, M, P, B)
 
     for k in range(T - 1, -1, -1):
-        cells1 = log.cells1[k]
-        E1 = expect(cells1, cells1[0] @ C, V, S * A).reshape(S, A, n_rewards, M, P, B)
         E2 = expect(log.cells2, cnt2, V, S * A).reshape(S, A, n_rewards, M, P, B)
         E3 = expect(log.cells3, cnt3, V, S)[:, None]
+        if stationary:
+            E1, n1k = E2, np.zeros_like(n1[k])  # no per-step level: (s, a) pooled over steps wins
+        else:
+            cells1 = log.cells1[k]
+            E1, n1k = expect(cells1, cells1[0] @ C, V, S * A).reshape(S, A, n_rewards, M, P, B), n1[k]
         shape = (S, A, 1, 1, 1, B)
-        nn1, nn2, nn3 = n1[k].reshape(shape), n2.reshape(shape), n3[:, None].reshape(S, 1, 1, 1, 1, B)
+        nn1, nn2, nn3 = n1k.reshape(shape), n2.reshape(shape), n3[:, None].reshape(S, 1, 1, 1, 1, B)
         E = _select(nn1, nn2, nn3, E1, E2, E3)  # (S, A, R, M', P, B)
         if reward is None:
-            Rk = _select(n1[k], n2, n3[:, None], rs1[k], rs2, rs3[:, None])[:, :, None]  # (S, A, 1, B)
+            Rk = _select(n1k, n2, n3[:, None], rs1[k], rs2, rs3[:, None])[:, :, None]  # (S, A, 1, B)
         else:
             Rk = np.stack([rw[k] for rw in reward], axis=-1)[:, :, :, None]  # (S, A, R, 1)
         # Q[s, m, p, a, r, b]: the next flag depends on (p, t, s, m).
@@ -724,7 +734,9 @@ def crossfit_folds(n_episodes: int, n_folds: int, seed: int) -> np.ndarray:
     return np.random.default_rng([seed, 0x5EED]).permutation(n_episodes) % n_folds
 
 
-def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float, n_folds: int) -> list[OPEResult]:
+def _results(
+    prep: _Prepared, method: str, seed: int, n_boot: int, level: float, n_folds: int, stationary: bool = False
+) -> list[OPEResult]:
     """The :class:`OPEResult` of every evaluated policy (common resamples)."""
     log, ev, m, mu = prep.log, prep.ev, prep.m, prep.mu
     P, N = len(ev.permanent), log.N
@@ -746,14 +758,15 @@ def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float,
     if n_folds > N:
         raise ValueError(f"folds must be <= the number of episodes {N}, got {n_folds}")
     folds = crossfit_folds(N, n_folds, seed)
-    point = _run(log, ev, m, weights, method, ones, folds=folds, n_folds=n_folds)[:, 0]
+    point = _run(log, ev, m, weights, method, ones, folds=folds, n_folds=n_folds, stationary=stationary)[:, 0]
     if not np.all(np.isfinite(point)):
         raise ValueError(f"method {method!r} gave a non-finite estimate (importance weights overflow)")
     ess = np.where(np.any(W > 0, axis=0), W.sum(axis=0) ** 2 / np.maximum((W**2).sum(axis=0), 1e-300), 0.0)
     # Coverage: expected covered steps / expected steps under the fitted model.
     logged1 = (np.asarray(log.key_counts.sum(axis=1)).reshape(log.T, log.S, log.A) > 0).astype(np.float64)
     logged2 = np.broadcast_to(logged1.any(axis=0), logged1.shape).astype(np.float64)
-    steps, cov1, cov2 = _run(log, ev, m, None, "fqe", ones, reward=(np.ones_like(logged1), logged1, logged2))[..., 0]
+    cov_rewards = (np.ones_like(logged1), logged1, logged2)
+    steps, cov1, cov2 = _run(log, ev, m, None, "fqe", ones, reward=cov_rewards, stationary=stationary)[..., 0]
     coverage = np.divide(cov1, steps, out=np.ones(P), where=steps > 0)
     coverage_pooled = np.divide(cov2, steps, out=np.ones(P), where=steps > 0)
     reps = np.empty((P, n_boot))
@@ -761,7 +774,9 @@ def _results(prep: _Prepared, method: str, seed: int, n_boot: int, level: float,
     for b0 in range(0, n_boot, chunk):
         size = min(chunk, n_boot - b0)
         counts = _resample_counts(seed, b0, size, N)
-        reps[:, b0 : b0 + size] = _run(log, ev, m, weights, method, counts, folds=folds, n_folds=n_folds)
+        reps[:, b0 : b0 + size] = _run(
+            log, ev, m, weights, method, counts, folds=folds, n_folds=n_folds, stationary=stationary
+        )
     if not np.all(np.isfinite(reps)):
         raise ValueError(f"method {method!r} gave non-finite bootstrap estimates (importance weights overflow)")
     alpha = (1 - level) / 2
@@ -801,6 +816,17 @@ def _trajectory_weights(log: _Logged, ev: _Evaluated, m: np.ndarray, mu: np.ndar
     return W
 
 
+#: The fitted models of DR, WDR and FQE (the ``model`` argument of :func:`estimate`).
+MODELS = ("per_step", "stationary")
+
+
+def _check_model(model: Any) -> bool:
+    """``True`` for the stationary model; a ValueError for an unknown one."""
+    if not isinstance(model, str) or model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    return model == "stationary"
+
+
 def _check_run_args(n_boot: Any, level: Any, seed: Any) -> tuple[int, float, int]:
     level = check_real(level, "level")
     if not 0 < level < 1:
@@ -825,6 +851,7 @@ def estimate(
     *,
     level: float = 0.95,
     folds: int = 2,
+    model: str = "per_step",
 ) -> OPEResult:
     """Estimate a deferral policy's value from logged episodes, with a bootstrap interval.
 
@@ -855,6 +882,14 @@ def estimate(
             tabular DR equals FQE exactly). Episodes are assigned by a permutation seeded
             with ``seed``; on a resample an episode's copies share its fold. ``folds=1``
             fits and corrects on the same episodes.
+        model: The fitted model of DR, WDR and FQE (and of the coverage shares):
+            ``"per_step"`` (default) fits every (t, s, a) on its own, with the fallback of
+            the module docstring; ``"stationary"`` pools (s, a) over all steps, the maximum
+            likelihood model where the dynamics do not depend on t. DR stays unbiased under
+            a known ``mu`` with either (its cross-fitted model is independent of the episodes
+            it corrects); the stationary model has far fewer cells to estimate, so its
+            Bellman residuals, which the importance weights multiply, are smaller where the
+            env is time-homogeneous (FrozenLake, Taxi), and biased where it is not.
 
     Returns:
         An :class:`OPEResult`.
@@ -869,8 +904,9 @@ def estimate(
     """
     n_boot, level, seed = _check_run_args(n_boot, level, seed)
     folds = check_count(folds, "folds")
+    stationary = _check_model(model)
     prep = _prepare(dataset, target_policy, expert_policy, [deferral_policy], behavior_policy, method)
-    return _results(prep, method, seed, n_boot, level, folds)[0]
+    return _results(prep, method, seed, n_boot, level, folds, stationary)[0]
 
 
 def estimate_many(
@@ -885,6 +921,7 @@ def estimate_many(
     *,
     level: float = 0.95,
     folds: int = 2,
+    model: str = "per_step",
 ) -> list[OPEResult]:
     """:func:`estimate` for several rules at once, on common resamples (one vectorized pass).
 
@@ -894,8 +931,9 @@ def estimate_many(
     """
     n_boot, level, seed = _check_run_args(n_boot, level, seed)
     folds = check_count(folds, "folds")
+    stationary = _check_model(model)
     rules = list(deferral_policies)
     if not rules:
         raise ValueError("deferral_policies must hold at least one rule")
     prep = _prepare(dataset, target_policy, expert_policy, rules, behavior_policy, method)
-    return _results(prep, method, seed, n_boot, level, folds)
+    return _results(prep, method, seed, n_boot, level, folds, stationary)

@@ -48,7 +48,7 @@ def augmented(rule, tar, exp):
     return pi, nxt
 
 
-def padded_estimates(data, tar, exp, rule, mu, folds, models):
+def padded_estimates(data, tar, exp, rule, mu, folds, models, full_model):
     """IS, WIS, PDIS, PDWIS (Precup 2000), cross-fitted DR (Jiang & Li 2016) and WDR on padded arrays."""
     T, S, A = tar.table.shape
     st, ac, rw, nx = padded(data, S)
@@ -84,14 +84,17 @@ def padded_estimates(data, tar, exp, rule, mu, folds, models):
                 x = (t, st[i, t], m[i, t])
                 wdr += w[i, t] / w[:, t].sum() * (rw[i, t] - Q[x][ac[i, t]]) + wprev[i, t] / wprev[:, t].sum() * V[x]
     out["dr"], out["wdr"] = dr.mean(), wdr
+    _, V = fitted_qv(full_model, pi, nxt)  # FQE: the value in the model fitted on every episode
+    out["fqe"] = np.mean(V[0, st[:, 0], 0])
     return out
 
 
-def fitted_model(st, ac, rw, nx, T, S, A):
+def fitted_model(st, ac, rw, nx, T, S, A, stationary=False):
     """Dense ML model (T, S, A, S + 1) and rewards (T, S, A), with the documented fallback.
 
     (t, s, a) where logged, else (s, a) pooled over steps, else s pooled over steps and
-    actions; a state never logged ends the episode with reward 0.
+    actions; a state never logged ends the episode with reward 0. ``stationary`` skips the
+    (t, s, a) level (``model="stationary"``).
     """
     c1, r1 = np.zeros((T, S, A, S + 1)), np.zeros((T, S, A))
     live = st < S
@@ -104,7 +107,8 @@ def fitted_model(st, ac, rw, nx, T, S, A):
     for t in range(T):
         for s in range(S):
             for a in range(A):
-                for cnt, rew in ((c1[t, s, a], r1[t, s, a]), (c2[s, a], r2[s, a]), (c3[s], r3[s])):
+                levels = ((c1[t, s, a], r1[t, s, a]), (c2[s, a], r2[s, a]), (c3[s], r3[s]))
+                for cnt, rew in levels[1:] if stationary else levels:
                     if cnt.sum() > 0:
                         Ph[t, s, a], Rh[t, s, a] = cnt / cnt.sum(), rew / cnt.sum()
                         break
@@ -126,22 +130,28 @@ def fitted_qv(model, pi, nxt):
     return Q, V
 
 
-def test_padded_oracle_matches_every_estimator_at_the_declared_horizon():
-    """FrozenLake T = 100 (episodes end early in holes and at the goal), all seven declared rules."""
+@pytest.mark.parametrize("model", ope.MODELS)
+def test_padded_oracle_matches_every_estimator_at_the_declared_horizon(model):
+    """FrozenLake T = 100 (episodes end early in holes and at the goal), all seven declared rules, both models."""
     env, _, _, _, tar, exp = frozenlake_problem()
     data = collect(env, exp, 120, seed=1000)
     assert np.any(np.asarray(data.episode_lengths) < data.horizon)  # the padding is exercised
     rules = list(rule_set(tar, exp).values())
     folds = ope.crossfit_folds(data.n_episodes, 2, seed=0)
     got = {
-        m: [r.value for r in ope.estimate_many(data, tar, exp, rules, method=m, n_boot=40, seed=0)]
-        for m in ("is", "wis", "pdis", "pdwis", "dr", "wdr")
+        m: [r.value for r in ope.estimate_many(data, tar, exp, rules, method=m, n_boot=40, seed=0, model=model)]
+        for m in ("is", "wis", "pdis", "pdwis", "dr", "wdr", "fqe")
     }
     T, S, A = tar.table.shape
     st, ac, rw, nx = padded(data, S)
-    models = [fitted_model(st[folds != f], ac[folds != f], rw[folds != f], nx[folds != f], T, S, A) for f in (0, 1)]
+    stationary = model == "stationary"
+    models = [
+        fitted_model(st[folds != f], ac[folds != f], rw[folds != f], nx[folds != f], T, S, A, stationary)
+        for f in (0, 1)
+    ]
+    full = fitted_model(st, ac, rw, nx, T, S, A, stationary)
     for j, rule in enumerate(rules):
-        want = padded_estimates(data, tar, exp, rule, exp.table, folds, models)
+        want = padded_estimates(data, tar, exp, rule, exp.table, folds, models, full)
         for m, value in want.items():
             assert got[m][j] == pytest.approx(value, rel=1e-9, abs=1e-12), (m, j)
 
@@ -249,3 +259,14 @@ def test_unbiasedness_at_t10_over_100_datasets(tame):
     """The slow version: 100 datasets of 500 episodes, the self-normalised estimators too (consistent: |z| <= 4)."""
     for m, z in unbiasedness_z(tame, 100, 500, methods=("is", "pdis", "dr", "wis", "pdwis", "wdr")).items():
         assert np.all(np.abs(z) <= 4), (m, z.round(2))
+
+
+def test_model_option_is_checked():
+    env, _, _, _, tar, exp = frozenlake_problem()
+    data = collect(env, exp, 5, seed=0)
+    rule = rule_set(tar, exp)["never"]
+    for bad in ("pooled", 1, None):
+        with pytest.raises(ValueError, match="model must be one of"):
+            ope.estimate(data, tar, exp, rule, n_boot=40, model=bad)
+        with pytest.raises(ValueError, match="model must be one of"):
+            ope.estimate_many(data, tar, exp, [rule], n_boot=40, model=bad)
