@@ -270,3 +270,22 @@ def test_model_option_is_checked():
             ope.estimate(data, tar, exp, rule, n_boot=40, model=bad)
         with pytest.raises(ValueError, match="model must be one of"):
             ope.estimate_many(data, tar, exp, [rule], n_boot=40, model=bad)
+
+
+@pytest.mark.slow
+def test_declared_frozenlake_pdwis_misses_lie_beyond_every_replicate():
+    """On the declared FrozenLake datasets the exact value often exceeds all 400 PDWIS replicates.
+
+    Percentile, BC and BCa intervals take their endpoints among the replicates, so their
+    coverage is at most the share of (dataset, rule) pairs where it does not (measured 0.664):
+    below the 0.90 the issue asks for, whatever the construction.
+    """
+    env, P, R, p0, tar, exp = frozenlake_problem()
+    rules = list(rule_set(tar, exp).values())
+    exact = np.array([exact_value(P, R, tar, exp, r, p0).value_mean for r in rules])
+    beyond = []
+    for k in range(20):  # the declared study: dataset k, bootstrap seed k, 1000 episodes, 400 resamples
+        data = collect(env, exp, 1000, seed=1000 + k)
+        res = ope.estimate_many(data, tar, exp, rules, method="pdwis", seed=k, n_boot=400)
+        beyond.append([e > r.replicates.max() for r, e in zip(res, exact, strict=True)])
+    assert 1 - np.mean(beyond) < 0.90, np.mean(beyond, axis=0)  # measured: 1 - 0.336 = 0.664
