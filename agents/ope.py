@@ -889,14 +889,16 @@ def estimate(
             a known ``mu`` with either (its cross-fitted model is independent of the episodes
             it corrects); the stationary model has far fewer cells to estimate, so its
             Bellman residuals, which the importance weights multiply, are smaller where the
-            env is time-homogeneous (FrozenLake, Taxi), and biased where it is not.
+            env is time-homogeneous, and biased where it is not (measured on the declared
+            studies of ``tests/test_ope.py``: FrozenLake DR RMSE 0.130 against 0.276 per step;
+            on the time-dependent Synthetic-v0 FQE's intervals cover 0.37 against 0.93).
 
     Returns:
         An :class:`OPEResult`.
 
     Raises:
         TypeError: for a dataset, policy or rule of an unknown kind.
-        ValueError: for an unknown method or behaviour, a policy or rule whose horizon,
+        ValueError: for an unknown method, model or behaviour, a policy or rule whose horizon,
             states or actions differ from the dataset's, behaviour probabilities of 0 on a
             logged action, (IS methods) evaluated-policy mass on actions the behaviour
             policy never takes at a logged state (the cells are named), a censored
