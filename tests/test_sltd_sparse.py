@@ -99,10 +99,18 @@ def test_full_support_makes_the_sparse_posterior_the_dense_one():
         np.testing.assert_array_equal(sp.dense_alpha(m), dn.alpha[m])
     seed = np.random.SeedSequence(9)
     from agents.sltd import NumpySampler
+    from agents.sltd.posterior import dirichlet_from_gammas
 
     a, b = SparseNumpySampler(sp, 5, seed), NumpySampler(dn, 5, seed)
     for t in range(dn.horizon):
-        np.testing.assert_allclose(a.transitions(t), b.transitions(t), rtol=1e-14, atol=0)
+        # each row is the dense sampler's Dirichlet construction from that row's own generator
+        P = a.transitions(t)
+        for s in range(3):
+            for act in range(2):
+                rng = a._row_rng(t, s * 2 + act)
+                alpha = np.broadcast_to(dn.alpha[t, s, act], (5, 3))
+                expect = dirichlet_from_gammas(rng.standard_gamma(alpha), alpha, rng)
+                np.testing.assert_allclose(P[:, s, act], expect, rtol=1e-14, atol=0)
         np.testing.assert_array_equal(a.rewards(t), b.rewards(t))
 
 
@@ -171,8 +179,8 @@ def test_dp_on_sparse_draws_matches_algorithm1_loops(kind, variant, terminate):
         np.testing.assert_array_equal(res.decisions[i], d)
 
 
-@needs_numba
-def test_skipping_unused_actions_is_bitwise_exact(monkeypatch):
+@pytest.mark.parametrize("kind", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_skipping_unused_actions_is_bitwise_exact(monkeypatch, kind):
     data, tar, exp = random_problem(9, S=6, A=4, terminate=True)
     tar, exp = tar.copy(), exp.copy()
     tar[..., 3] = exp[..., 3] = 0.0  # action 3 unused everywhere
@@ -183,10 +191,38 @@ def test_skipping_unused_actions_is_bitwise_exact(monkeypatch):
     out = {}
     for skip in (False, True):
         monkeypatch.setattr(sparse, "SKIP_UNUSED_ACTIONS", skip)
-        res = plan(sparse_samplers(data, "numba", "full"), tar, exp, costs, taus)
+        res = plan(sparse_samplers(data, kind, "full"), tar, exp, costs, taus)
         out[skip] = res
     for field in ("probabilities", "decisions", "value_mean", "value_std"):
         np.testing.assert_array_equal(getattr(out[True], field), getattr(out[False], field))
+
+
+@pytest.mark.parametrize("stationary", [False, True])
+def test_numpy_sampler_draws_only_the_rows_some_policy_uses(monkeypatch, stationary):
+    """The rows of unused actions are never drawn, the others once (cached when stationary)."""
+    data, tar, exp = random_problem(16, S=5, A=3, terminate=True)
+    tar, exp = tar.copy(), exp.copy()
+    tar[..., 2] = exp[..., 2] = 0.0  # action 2 unused everywhere
+    tar[:, 1, 0] = exp[:, 1, 0] = 0.0  # action 0 unused in state 1
+    tar /= tar.sum(-1, keepdims=True)
+    exp /= exp.sum(-1, keepdims=True)
+    sampler = sparse_samplers(data, "numpy", "stationary" if stationary else "full")[0]
+    drawn = []
+    original = SparseNumpySampler._row_rng
+
+    def spy(self, m, r):
+        drawn.append((m, r))
+        return original(self, m, r)
+
+    monkeypatch.setattr(SparseNumpySampler, "_row_rng", spy)
+    plan([sampler], tar, exp, np.array([0.0]), np.array([0.5]))
+    rows = {r for _, r in drawn}
+    A = 3
+    assert all(r % A != 2 for r in rows) and 1 * A + 0 not in rows
+    assert rows == {s * A + a for s in range(5) for a in range(2) if (s, a) != (1, 0)}
+    assert len(drawn) == len(set(drawn))  # no row drawn twice (the stationary cache)
+    steps = {m for m, _ in drawn}
+    assert steps == ({0} if stationary else set(range(data.horizon)))
 
 
 @pytest.mark.parametrize("sampler", ["numpy", pytest.param("numba", marks=needs_numba)])
@@ -250,3 +286,65 @@ def test_progress_bar_is_opt_in_below_the_threshold_and_changes_nothing(capsys):
 def test_bad_progress_is_a_type_error(bad):
     with pytest.raises(TypeError, match="progress must be None, True or False"):
         SLTD(progress=bad)
+
+
+@needs_numba
+@pytest.mark.parametrize("variant", ["full", "stationary", "one_step"])
+def test_fused_planner_step_is_bitwise_the_two_kernel_step(monkeypatch, variant):
+    """The fused draw-mix-contract kernel against the materialized mixtures and product, bitwise.
+
+    A grid with duplicate columns (the deduplicated path) and one of distinct ones; a zero
+    policy column (skipped rows) too.
+    """
+    data, tar, exp = random_problem(15, S=7, A=4, terminate=True)
+    tar, exp = tar.copy(), exp.copy()
+    tar[..., 3] = exp[..., 3] = 0.0
+    tar /= tar.sum(-1, keepdims=True)
+    exp /= exp.sum(-1, keepdims=True)
+    costs = np.array([0.0, 0.0, 0.05, 0.05, 0.3, 0.3])  # equal costs: duplicate value columns
+    taus = np.array([0.1, 0.1, 0.2, 0.6, 0.1, 0.5])
+    sampler = sparse_samplers(data, "numba", variant, prior=0.05, n_samples=5)[0]
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(4, 5, sampler.posterior.n_next))
+    values[2] = values[0]  # a duplicate row
+    pols = np.stack([tar[1], exp[1]])
+    out = {}
+    for fused in (False, True):
+        monkeypatch.setattr(sparse, "FUSED_STEP", fused)
+        out[fused] = (
+            sampler.policy_expected_next(1, values, pols),
+            sampler.policy_expected_next(1, values[:1], pols),
+            plan(sparse_samplers(data, "numba", variant), tar, exp, costs, taus, variant=variant),
+        )
+    for a, b in zip(out[True][:2], out[False][:2], strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    # and against a plain numpy contraction of the materialized draws (rounding aside)
+    P = sampler.transitions(1)
+    ref = np.einsum("ksaj,psa,gkj->pgks", P, pols, values)
+    np.testing.assert_allclose(out[True][0], ref, rtol=1e-12, atol=1e-12)
+    for field in ("probabilities", "decisions", "value_mean", "value_std"):
+        np.testing.assert_array_equal(getattr(out[True][2], field), getattr(out[False][2], field))
+
+
+@needs_numba
+def test_numba_unique_rows_match_unique_value_rows():
+    """The kernel's (first, inverse) against posterior.unique_value_rows: duplicates, -0.0 and NaN bits."""
+    from agents.sltd.posterior import unique_value_rows
+
+    rng = np.random.default_rng(4)
+    values = rng.normal(size=(9, 3, 5))
+    values[[2, 5, 8]] = values[1]
+    values[4] = values[0]
+    values[6] = values[0]
+    values[7] = values[3]
+    values[7, 0, 0] = np.nextafter(values[3, 0, 0], 1.0)  # one ulp apart: distinct
+    values[3, 2, 4] = values[7, 2, 4] = np.nan
+    first, inverse = sparse._unique_rows(values)
+    f2, i2 = unique_value_rows(values)
+    np.testing.assert_array_equal(first, f2)
+    np.testing.assert_array_equal(inverse, i2)
+    assert len(first) == 4
+    zero = np.zeros((3, 2))
+    zero[1] = -0.0  # equal floats, different bits: distinct
+    np.testing.assert_array_equal(sparse._unique_rows(zero)[1], [0, 1, 0])

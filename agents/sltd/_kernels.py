@@ -574,6 +574,198 @@ if HAVE_NUMBA:
                             for g in range(n_g):
                                 out[k, p, s, g] += x * b[k, j, g]
 
+    @njit(parallel=True, cache=True)
+    def sparse_policy_step(indptr, indices, alpha, n_a, policies, seeds, b, inverse, out, skip, ke, we, fe):
+        """The sparse planner step in one pass: :func:`sparse_policy_rows`, then :func:`sparse_contract`.
+
+        ``out[p, g, k, s] = sum_i m_k(p, i) * b[k, indices[i], inverse[g]]`` over the support of
+        ``s``, where ``m_k(p, i) = sum_a policies[p, s, a] * theta_k(i | s, a)`` is state ``s``'s
+        slice of the policy mixtures. Each state's mixture is built in a thread-local (P, n)
+        buffer, contracted with the (deduplicated) value columns ``b`` (K, J, G_unique) at
+        once and written straight into the planner's (P, G, K, S) layout, column ``inverse[g]``
+        as column ``g``: the (K, P, nnz) mixtures and the (K, P, S, G_unique) product are never
+        materialized. The rows come from the same per-row streams, every sum is accumulated in
+        the same order and with the same skips as the two kernels (``0.0`` plus ``w * x`` for
+        the first term), so the result is bitwise theirs (tests/test_sltd_sparse.py checks it).
+        """
+        n_k = seeds.shape[0]
+        n_p = policies.shape[0]
+        n_s = len(indptr) - 1
+        n_u = b.shape[2]
+        n_grid = inverse.shape[0]
+        width = _max_len(indptr)
+        for k in prange(n_k):
+            buf = np.empty(width)
+            mix = np.empty((n_p, width))
+            acc = np.empty(n_u)
+            for s in range(n_s):
+                lo = indptr[s]
+                n = indptr[s + 1] - lo
+                for p in range(n_p):
+                    for i in range(n):
+                        mix[p, i] = 0.0
+                for a in range(n_a):
+                    if skip:
+                        used = False
+                        for p in range(n_p):
+                            if policies[p, s, a] != 0.0:
+                                used = True
+                        if not used:
+                            continue
+                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    for p in range(n_p):
+                        w = policies[p, s, a]
+                        if w != 0.0:
+                            for i in range(n):
+                                mix[p, i] += w * buf[i]
+                for p in range(n_p):
+                    for g in range(n_u):
+                        acc[g] = 0.0
+                    for i in range(n):
+                        x = mix[p, i]
+                        if x != 0.0:
+                            j = indices[lo + i]
+                            for g in range(n_u):
+                                acc[g] += x * b[k, j, g]
+                    for g in range(n_grid):
+                        out[p, g, k, s] = acc[inverse[g]]
+
+    @njit(parallel=True, cache=True)
+    def sparse_plan_step(
+        indptr,
+        indices,
+        alpha,
+        n_a,
+        policies,
+        seeds,
+        values,
+        first,
+        inverse,
+        rewards,
+        costs,
+        tie_tol,
+        one_step,
+        skip,
+        v_exp,
+        below,
+        ke,
+        we,
+        fe,
+    ):
+        """One bootstrap's share of a planner step, fused (see ``agents.sltd.planner.plan``).
+
+        With ``e_p = sum_i m_k(p, i) * values[g, k, indices[i]]`` (the policy mixtures of
+        :func:`sparse_policy_step`, contracted with the distinct value rows ``values[first]``,
+        column ``inverse[g]`` as column ``g``), for the target (p = 0) and the expert (p = 1):
+        ``V_tar = rewards[0, k, s] + e_0`` is written over ``values[g, k, s]`` (s < S: the
+        planner keeps V_tar there until the step's decisions are known), ``V_0 = rewards[1, k,
+        s] + e_1`` into ``v_exp[g, k, s]``, and ``below[g, k, s] = d_tar < rhs - tie_tol * (1 +
+        |rhs|)`` with ``rhs = d_0 - costs[g]`` (``d`` the values, or the rewards alone with
+        ``one_step``): the planner's deferral test. The same floating-point operations in the
+        same order as the planner's numpy code, so the same bits. Sample ``k``'s value rows
+        are copied into a thread-local (J, G_unique) block before any of them is overwritten.
+        """
+        n_k = seeds.shape[0]
+        n_p = policies.shape[0]
+        n_s = len(indptr) - 1
+        n_j = values.shape[2]
+        n_u = first.shape[0]
+        n_grid = inverse.shape[0]
+        width = _max_len(indptr)
+        for k in prange(n_k):
+            buf = np.empty(width)
+            mix = np.empty((n_p, width))
+            acc = np.empty((n_p, n_u))
+            bk = np.empty((n_j, n_u))
+            for u in range(n_u):
+                for j in range(n_j):
+                    bk[j, u] = values[first[u], k, j]
+            for s in range(n_s):
+                lo = indptr[s]
+                n = indptr[s + 1] - lo
+                for p in range(n_p):
+                    for i in range(n):
+                        mix[p, i] = 0.0
+                for a in range(n_a):
+                    if skip:
+                        used = False
+                        for p in range(n_p):
+                            if policies[p, s, a] != 0.0:
+                                used = True
+                        if not used:
+                            continue
+                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    for p in range(n_p):
+                        w = policies[p, s, a]
+                        if w != 0.0:
+                            for i in range(n):
+                                mix[p, i] += w * buf[i]
+                for p in range(n_p):
+                    for u in range(n_u):
+                        acc[p, u] = 0.0
+                    for i in range(n):
+                        x = mix[p, i]
+                        if x != 0.0:
+                            j = indices[lo + i]
+                            for u in range(n_u):
+                                acc[p, u] += x * bk[j, u]
+                r_t = rewards[0, k, s]
+                r_0 = rewards[1, k, s]
+                for g in range(n_grid):
+                    vt = r_t + acc[0, inverse[g]]
+                    v0 = r_0 + acc[1, inverse[g]]
+                    if one_step:
+                        dt, d0 = r_t, r_0
+                    else:
+                        dt, d0 = vt, v0
+                    rhs = d0 - costs[g]
+                    tol = (abs(rhs) + 1.0) * tie_tol
+                    below[g, k, s] = dt < rhs - tol
+                    values[g, k, s] = vt
+                    v_exp[g, k, s] = v0
+
+    _HASH = np.uint64(0x9E3779B97F4A7C15)
+
+    @njit(parallel=True, cache=True)
+    def sparse_unique_rows(bits):
+        """``(first, inverse)`` of the distinct rows of ``bits`` (G, L) uint64, as ``unique_value_rows``.
+
+        The same contract as :func:`agents.sltd.posterior.unique_value_rows` (rows equal bit
+        for bit, ``first`` in order of first appearance, ``bits[first[inverse[g]]] ==
+        bits[g]``), without Python's per-row loop: a wrapping multiply-add hash per row (in
+        parallel), then a bit-for-bit comparison with each earlier distinct row of equal hash.
+        """
+        n_g, n_l = bits.shape
+        keys = np.empty(n_g, dtype=np.uint64)
+        for g in prange(n_g):
+            h = np.uint64(0)
+            for i in range(n_l):
+                h = h * _HASH + bits[g, i]
+            keys[g] = h
+        first = np.empty(n_g, dtype=np.intp)
+        inverse = np.empty(n_g, dtype=np.intp)
+        n_u = 0
+        for g in range(n_g):
+            found = -1
+            for u in range(n_u):
+                f = first[u]
+                if keys[f] == keys[g]:
+                    same = True
+                    for i in range(n_l):
+                        if bits[g, i] != bits[f, i]:
+                            same = False
+                            break
+                    if same:
+                        found = u
+                        break
+            if found < 0:
+                first[n_u] = g
+                inverse[g] = n_u
+                n_u += 1
+            else:
+                inverse[g] = found
+        return first[:n_u].copy(), inverse
+
 
 def set_threads(n: int | None) -> None:
     """Use ``n`` numba threads (all cores when ``None``); a no-op without numba."""

@@ -122,6 +122,20 @@ def plan(
             r_pi = (
                 fast_r(t, pols) if fast_r is not None else np.einsum("ksa,psa->pks", sp.rewards(t), pols)
             )  # (2, K, S)
+            # A sampler may fuse the rest of this step into one kernel (the sparse numba sampler,
+            # bitwise this code's result): it overwrites v_next[b][:, :, :S] with V_tar itself.
+            fused_step = getattr(sp, "fused_plan_step", None)
+            fused = (
+                None
+                if fused_step is None
+                else fused_step(t, v_next[b], pols, r_pi, costs, TIE_TOL, variant == "one_step")
+            )
+            if fused is not None:
+                v0, below = fused
+                defer_counts += np.sum(below, axis=1)
+                q_exp.append(v0)
+                del v0, below, fused
+                continue
             ev = policy_expected_next(sp, t, v_next[b], pols)  # (2, G, K, S)
             vt = r_pi[0][None] + ev[0]
             v0 = r_pi[1][None] + ev[1]

@@ -24,12 +24,13 @@ the dense (s, a, j) order restricted to the support. Nothing of shape (S, S) per
 is ever formed, and gamma variates are drawn on the support only: ``A * nnz`` per step and
 sample instead of ``A * S * (S + 1)``.
 
-Sampling. :class:`SparseNumpySampler` draws every support gamma of a step with numpy in
-that flat order, so for a fixed generator its gammas are exactly the dense sampler's
+Sampling. :func:`sparse_dirichlet_rows` draws the support gammas of a set of rows with numpy
+in that flat order, so for a fixed generator its gammas are exactly the dense sampler's
 gammas of a dense prior that is 0 off the support (numpy's ``standard_gamma(0)`` is 0 and
-consumes nothing). :class:`SparseNumbaSampler` uses the fused kernels of
+consumes nothing). :class:`SparseNumpySampler` calls it row by row, each (model step, s, a)
+row with a generator of its own, and :class:`SparseNumbaSampler` uses the fused kernels of
 :mod:`agents.sltd._kernels` with one counter-based stream per (sample, state, action)
-row, so a row that neither policy uses (probability 0 under the target and the expert)
+row; in both, a row that neither policy uses (probability 0 under the target and the expert)
 can be skipped without changing any other row's draws (:data:`SKIP_UNUSED_ACTIONS`): its
 transition never enters the DP, so skipping it is exact, bit for bit. Per-action
 categorical rewards are drawn from per-row streams too, only in the cells some policy
@@ -66,8 +67,10 @@ from agents.sltd.posterior import (
     unique_value_rows,
 )
 
-#: Skip the transition rows of actions that neither policy uses (numba sampler only; exact).
+#: Skip the transition rows of actions that neither policy uses (both sparse samplers; exact).
 SKIP_UNUSED_ACTIONS = True
+#: Fuse the sparse planner step (draw, mix by the policies, contract) into one kernel (numba; bitwise the same).
+FUSED_STEP = True
 #: The values of ``SLTD(support=...)``.
 SUPPORTS = ("dense", "observed")
 
@@ -288,20 +291,46 @@ def sparse_dirichlet_rows(
 
 
 class SparseNumpySampler(NumpySampler):
-    """Exact draws from a :class:`SparsePosterior` with numpy (the fallback and the oracle's source)."""
+    """Exact draws from a :class:`SparsePosterior` with numpy (the fallback and the oracle's source).
+
+    Every (model step, s, a) row has a generator of its own, spawned from the sampler's
+    seed with the key ``(5, m, s * A + a)``, which draws that row's ``K`` samples (gammas on
+    the support, then any log-space redraw, :func:`sparse_dirichlet_rows`). A row's draws
+    thus do not depend on which other rows are drawn, so :meth:`policy_expected_next` skips
+    the rows of actions that neither policy uses (:data:`SKIP_UNUSED_ACTIONS`) exactly, as the
+    numba sampler does: the result is bit for bit the result without skipping. Drawn rows of
+    the stationary model are cached (the one model serves every step, each step drawing
+    only the rows its policies use and not yet drawn).
+    """
 
     posterior: SparsePosterior
 
-    def _flat_rows(self, t: int) -> np.ndarray:
-        """(K, A * nnz) drawn rows of step ``t`` (cached for the stationary model)."""
-        m = self.posterior.model_step(t)
+    def _row_rng(self, m: int, r: int) -> np.random.Generator:
+        """The generator of flat row ``r = s * A + a`` of model step ``m``."""
+        return np.random.default_rng(
+            np.random.SeedSequence(self._seed.entropy, spawn_key=(*self._seed.spawn_key, 5, m, r))
+        )
+
+    def _flat_rows(self, t: int, used: np.ndarray | None = None) -> np.ndarray:
+        """(K, A * nnz) drawn rows of step ``t``: those with ``used[s * A + a]`` (all if None), 0 elsewhere."""
+        post = self.posterior
+        m = post.model_step(t)
+        offsets = post.row_offsets()
+        n_rows = len(offsets) - 1
         key = ("Psparse", m)
         if key in self._cache:
-            return self._cache[key]
-        post = self.posterior
-        p = sparse_dirichlet_rows(self._rng(0, m), self._rng(2, m), post.alpha[m], post.row_offsets(), self.n_samples)
-        if post.stationary:
-            self._cache[key] = p
+            p, drawn = self._cache[key]
+        else:
+            p, drawn = np.zeros((self.n_samples, post.alpha.shape[1])), np.zeros(n_rows, dtype=bool)
+            if post.stationary:
+                self._cache[key] = (p, drawn)
+        want = np.ones(n_rows, dtype=bool) if used is None else np.asarray(used, dtype=bool)
+        alpha = post.alpha[m]
+        for r in np.flatnonzero(want & ~drawn):
+            lo, hi = offsets[r], offsets[r + 1]
+            rng = self._row_rng(m, int(r))
+            p[:, lo:hi] = sparse_dirichlet_rows(rng, rng, alpha[lo:hi], np.array([0, hi - lo]), self.n_samples)
+        drawn |= want
         return p
 
     def transitions(self, t: int) -> np.ndarray:
@@ -335,9 +364,13 @@ class SparseNumpySampler(NumpySampler):
         return out
 
     def policy_expected_next(self, t: int, values: np.ndarray, policies: np.ndarray) -> np.ndarray:
-        """``(P, G, K, S)`` policy-averaged expected next values, on the support only."""
+        """``(P, G, K, S)`` policy-averaged expected next values, on the support only.
+
+        Only the rows that some policy uses are drawn (with :data:`SKIP_UNUSED_ACTIONS`).
+        """
         post = self.posterior
-        rows = self._flat_rows(t)
+        used = np.any(policies != 0.0, axis=0).reshape(-1) if SKIP_UNUSED_ACTIONS else None
+        rows = self._flat_rows(t, used)  # unused rows are 0 and weigh 0: the same products
         S, sup = post.n_states, post.support
         row_of = self._entry_rows()  # (A * nnz,) flat (s, a) row of each entry
         pos = _flat_positions(post)  # support position (in [0, nnz)) of each entry
@@ -448,28 +481,121 @@ class SparseNumbaSampler(NumbaSampler):
         """``(P, G, K, S)``: each drawn row folded into the P mixtures, then one sparse contraction.
 
         Distinct value vectors of the grid are contracted once (every output column is a
-        loop of its own, so copying a column back is bitwise the full contraction).
+        loop of its own, so copying a column back is bitwise the full contraction). With
+        :data:`FUSED_STEP` (the default) both happen in one kernel,
+        :func:`agents.sltd._kernels.sparse_policy_step`, state by state, writing the
+        planner's layout directly; else the mixtures (K, P, nnz) and the product are
+        materialized by two kernels (the reference the fused one is tested against, bitwise).
         """
         post = self.posterior
         indptr, alpha, A, seeds = self._args(t)
         pol = np.ascontiguousarray(policies, dtype=np.float64)
-        mixed = np.empty((self.n_samples, pol.shape[0], post.support.nnz))
-        _kernels.sparse_policy_rows(
-            indptr, alpha, A, pol, seeds, mixed, bool(SKIP_UNUSED_ACTIONS), _kernels.KE, _kernels.WE, _kernels.FE
-        )
+        G = values.shape[0]
         inverse = None
-        if values.shape[0] > 1:
-            first, inverse = unique_value_rows(values)
-            if len(first) < values.shape[0]:
+        if G > 1:
+            first, inverse = _unique_rows(values) if FUSED_STEP else unique_value_rows(values)
+            if len(first) < G:
                 values = values[first]
             else:
                 inverse = None
-        b = np.ascontiguousarray(np.transpose(values, (1, 2, 0)), dtype=np.float64)  # (K, J, G)
+        b = np.ascontiguousarray(np.transpose(values, (1, 2, 0)), dtype=np.float64)  # (K, J, G_unique)
+        skip = bool(SKIP_UNUSED_ACTIONS)
+        if FUSED_STEP:
+            inv = np.arange(G, dtype=np.intp) if inverse is None else np.ascontiguousarray(inverse, dtype=np.intp)
+            out = np.empty((pol.shape[0], G, self.n_samples, post.n_states))
+            _kernels.sparse_policy_step(
+                indptr,
+                post.support.indices,
+                alpha,
+                A,
+                pol,
+                seeds,
+                b,
+                inv,
+                out,
+                skip,
+                _kernels.KE,
+                _kernels.WE,
+                _kernels.FE,
+            )
+            return out
+        mixed = np.empty((self.n_samples, pol.shape[0], post.support.nnz))
+        _kernels.sparse_policy_rows(indptr, alpha, A, pol, seeds, mixed, skip, _kernels.KE, _kernels.WE, _kernels.FE)
         prod = np.empty((self.n_samples, pol.shape[0], post.n_states, b.shape[2]))
         _kernels.sparse_contract(indptr, post.support.indices, mixed, b, prod)
         if inverse is not None:
             prod = np.take(prod, inverse, axis=3)
         return np.transpose(prod, (1, 3, 0, 2))
+
+    def fused_plan_step(
+        self,
+        t: int,
+        values: np.ndarray,
+        policies: np.ndarray,
+        rewards: np.ndarray,
+        costs: np.ndarray,
+        tie_tol: float,
+        one_step: bool,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The planner's per-bootstrap work of step ``t`` in one kernel (the hook of :func:`plan`).
+
+        :func:`agents.sltd._kernels.sparse_plan_step`: draw, mix by the two policies, contract
+        with the distinct rows of ``values`` and apply the deferral test, without the
+        (P, G, K, S) expectations or any (G, K, S) temporary of the numpy step. ``values``
+        (G, K, n_next), C-contiguous, is overwritten in place: its first S columns become
+        ``V_tar`` (what the planner stores there). Bitwise the planner's numpy step on
+        :meth:`policy_expected_next` (tests/test_sltd_sparse.py).
+
+        Args:
+            t: Step.
+            values: V_mix(t + 1), (G, K, n_next) float64, C-contiguous; overwritten.
+            policies: (2, S, A) target and expert at ``t``.
+            rewards: (2, K, S) their expected rewards (:meth:`policy_rewards`).
+            costs: (G,) deferral costs.
+            tie_tol: The planner's relative tie tolerance.
+            one_step: Decide on the rewards alone (``variant="one_step"``).
+
+        Returns:
+            ``(V_0, below)``, each (G, K, S): the expert's values and the deferral test; or
+            None where the fused step does not apply (:data:`FUSED_STEP` off, another layout),
+            and the planner takes its numpy step.
+        """
+        post = self.posterior
+        if not FUSED_STEP or policies.shape[0] != 2 or not values.flags.c_contiguous or values.dtype != np.float64:
+            return None
+        indptr, alpha, A, seeds = self._args(t)
+        G, S = values.shape[0], post.n_states
+        first, inverse = _unique_rows(values)
+        v_exp = np.empty((G, self.n_samples, S))
+        below = np.empty((G, self.n_samples, S), dtype=bool)
+        _kernels.sparse_plan_step(
+            indptr,
+            post.support.indices,
+            alpha,
+            A,
+            np.ascontiguousarray(policies, dtype=np.float64),
+            seeds,
+            values,
+            first,
+            inverse,
+            np.ascontiguousarray(rewards, dtype=np.float64),
+            np.ascontiguousarray(costs, dtype=np.float64),
+            float(tie_tol),
+            bool(one_step),
+            bool(SKIP_UNUSED_ACTIONS),
+            v_exp,
+            below,
+            _kernels.KE,
+            _kernels.WE,
+            _kernels.FE,
+        )
+        return v_exp, below
+
+
+def _unique_rows(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`agents.sltd.posterior.unique_value_rows` of ``values`` (G, ...), by a numba kernel."""
+    bits = np.ascontiguousarray(values, dtype=np.float64).reshape(values.shape[0], -1).view(np.uint64)
+    return _kernels.sparse_unique_rows(bits)
 
 
 def gamma_variates(posterior: Any, n_samples: int, n_bootstraps: int) -> int:
