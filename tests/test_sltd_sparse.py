@@ -289,12 +289,17 @@ def test_bad_progress_is_a_type_error(bad):
 
 
 @needs_numba
-@pytest.mark.parametrize("variant", ["full", "stationary", "one_step"])
-def test_fused_planner_step_is_bitwise_the_two_kernel_step(monkeypatch, variant):
+@pytest.mark.parametrize(
+    ("variant", "prior"),
+    [("full", 0.05), ("stationary", 0.05), ("one_step", 0.05), ("full", 1e-4), ("full", 1.0), ("full", 17.0)],
+)
+def test_fused_planner_step_is_bitwise_the_two_kernel_step(monkeypatch, variant, prior):
     """The fused draw-mix-contract kernel against the materialized mixtures and product, bitwise.
 
     A grid with duplicate columns (the deduplicated path) and one of distinct ones; a zero
-    policy column (skipped rows) too.
+    policy column (skipped rows) too. The priors reach every gamma branch of the fused
+    kernels' row drawer (boosted below 1, Marsaglia-Tsang above, sums of exponentials for
+    integers up to 16, Marsaglia-Tsang for integers above, tiny rows in log space).
     """
     data, tar, exp = random_problem(15, S=7, A=4, terminate=True)
     tar, exp = tar.copy(), exp.copy()
@@ -303,7 +308,7 @@ def test_fused_planner_step_is_bitwise_the_two_kernel_step(monkeypatch, variant)
     exp /= exp.sum(-1, keepdims=True)
     costs = np.array([0.0, 0.0, 0.05, 0.05, 0.3, 0.3])  # equal costs: duplicate value columns
     taus = np.array([0.1, 0.1, 0.2, 0.6, 0.1, 0.5])
-    sampler = sparse_samplers(data, "numba", variant, prior=0.05, n_samples=5)[0]
+    sampler = sparse_samplers(data, "numba", variant, prior=prior, n_samples=5)[0]
     rng = np.random.default_rng(3)
     values = rng.normal(size=(4, 5, sampler.posterior.n_next))
     values[2] = values[0]  # a duplicate row
@@ -314,7 +319,7 @@ def test_fused_planner_step_is_bitwise_the_two_kernel_step(monkeypatch, variant)
         out[fused] = (
             sampler.policy_expected_next(1, values, pols),
             sampler.policy_expected_next(1, values[:1], pols),
-            plan(sparse_samplers(data, "numba", variant), tar, exp, costs, taus, variant=variant),
+            plan(sparse_samplers(data, "numba", variant, prior=prior), tar, exp, costs, taus, variant=variant),
         )
     for a, b in zip(out[True][:2], out[False][:2], strict=True):
         assert a.shape == b.shape

@@ -574,6 +574,92 @@ if HAVE_NUMBA:
                             for g in range(n_g):
                                 out[k, p, s, g] += x * b[k, j, g]
 
+    @njit(inline="always", cache=True)
+    def _gamma_mt_dc(state, d, c, ke, we, fe):
+        # _gamma_mt with its constants d = a - 1/3 and c = 1 / sqrt(9 d) given: the same loop.
+        while True:
+            state, x = _normal(state, ke, we, fe)
+            v = 1.0 + c * x
+            if v <= 0.0:
+                continue
+            v = v * v * v
+            state, u = _uniform(state)
+            if u < 1.0 - 0.0331 * x * x * x * x:
+                return state, d * v
+            if math.log(u) < 0.5 * x * x + d * (1.0 - v + math.log(v)):
+                return state, d * v
+
+    @njit(cache=True)
+    def _sparse_row_fast(state, alpha, off, n, buf, ke, we, fe):
+        # _sparse_row, bit for bit, with the constants of Marsaglia & Tsang's method (a square
+        # root and two divisions a variate) computed once per run of equal pseudo-counts: a
+        # row is mostly the bare prior, so they are computed about once a row.
+        tot = 0.0
+        a_prev = -1.0
+        d = 0.0
+        c = 0.0
+        inv_a = 0.0
+        for i in range(n):
+            a = alpha[off + i]
+            if a == 1.0:
+                state, g = _exponential(state, ke, we, fe)
+            else:
+                m = int(a)
+                if m == a and m <= 16:
+                    g = 0.0
+                    for _ in range(m):
+                        state, e = _exponential(state, ke, we, fe)
+                        g += e
+                else:
+                    if a != a_prev:
+                        d = (a if a >= 1.0 else a + 1.0) - 1.0 / 3.0
+                        c = 1.0 / math.sqrt(9.0 * d)
+                        inv_a = 1.0 / a
+                        a_prev = a
+                    state, g = _gamma_mt_dc(state, d, c, ke, we, fe)
+                    if a < 1.0:
+                        state, u = _uniform(state)
+                        g = g * (1.0 - u) ** inv_a
+            buf[i] = g
+            tot += g
+        if tot > SPARSE_TINY_TOTAL:
+            inv = 1.0 / tot
+            for i in range(n):
+                buf[i] *= inv
+            return state
+        # the rare log-space redraw: _sparse_row's, from the state after the ordinary gammas
+        return _sparse_log_row(state, alpha, off, n, buf, ke, we, fe)
+
+    @njit(cache=True)
+    def _sparse_log_row(state, alpha, off, n, buf, ke, we, fe):
+        # The log-space branch of _sparse_row, verbatim.
+        zmax = -math.inf
+        best = 0
+        best_key = math.inf
+        for i in range(n):
+            x = alpha[off + i]
+            state, g = _gamma(state, 1.0 + x, ke, we, fe)
+            state, u = _uniform(state)
+            e = -math.log1p(-u)
+            z = math.log(g) - e / x
+            buf[i] = z
+            zmax = max(zmax, z)
+            key = math.log(e) - math.log(x)
+            if key < best_key:
+                best_key = key
+                best = i
+        if zmax == -math.inf:
+            for i in range(n):
+                buf[i] = 1.0 if i == best else 0.0
+            return state
+        tot = 0.0
+        for i in range(n):
+            buf[i] = math.exp(buf[i] - zmax)
+            tot += buf[i]
+        for i in range(n):
+            buf[i] /= tot
+        return state
+
     @njit(parallel=True, cache=True)
     def sparse_policy_step(indptr, indices, alpha, n_a, policies, seeds, b, inverse, out, skip, ke, we, fe):
         """The sparse planner step in one pass: :func:`sparse_policy_rows`, then :func:`sparse_contract`.
@@ -612,7 +698,7 @@ if HAVE_NUMBA:
                                 used = True
                         if not used:
                             continue
-                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    _sparse_row_fast(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
                     for p in range(n_p):
                         w = policies[p, s, a]
                         if w != 0.0:
@@ -677,6 +763,7 @@ if HAVE_NUMBA:
             mix = np.empty((n_p, width))
             acc = np.empty((n_p, n_u))
             bk = np.empty((n_j, n_u))
+            e = np.empty((n_p, n_u, n_s))  # sample k's expectations, written out grid point by grid point
             for u in range(n_u):
                 for j in range(n_j):
                     bk[j, u] = values[first[u], k, j]
@@ -694,7 +781,7 @@ if HAVE_NUMBA:
                                 used = True
                         if not used:
                             continue
-                    _sparse_row(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
+                    _sparse_row_fast(_row_stream(seeds[k], s * n_a + a), alpha, n_a * lo + a * n, n, buf, ke, we, fe)
                     for p in range(n_p):
                         w = policies[p, s, a]
                         if w != 0.0:
@@ -709,18 +796,23 @@ if HAVE_NUMBA:
                             j = indices[lo + i]
                             for u in range(n_u):
                                 acc[p, u] += x * bk[j, u]
-                r_t = rewards[0, k, s]
-                r_0 = rewards[1, k, s]
-                for g in range(n_grid):
-                    vt = r_t + acc[0, inverse[g]]
-                    v0 = r_0 + acc[1, inverse[g]]
+                    for u in range(n_u):
+                        e[p, u, s] = acc[p, u]
+            # contiguous over s: the writes stream through (G, K, S) instead of striding by K * S
+            for g in range(n_grid):
+                u = inverse[g]
+                c = costs[g]
+                for s in range(n_s):
+                    r_t = rewards[0, k, s]
+                    r_0 = rewards[1, k, s]
+                    vt = r_t + e[0, u, s]
+                    v0 = r_0 + e[1, u, s]
                     if one_step:
-                        dt, d0 = r_t, r_0
+                        rhs = r_0 - c
+                        below[g, k, s] = r_t < rhs - (abs(rhs) + 1.0) * tie_tol
                     else:
-                        dt, d0 = vt, v0
-                    rhs = d0 - costs[g]
-                    tol = (abs(rhs) + 1.0) * tie_tol
-                    below[g, k, s] = dt < rhs - tol
+                        rhs = v0 - c
+                        below[g, k, s] = vt < rhs - (abs(rhs) + 1.0) * tie_tol
                     values[g, k, s] = vt
                     v_exp[g, k, s] = v0
 
