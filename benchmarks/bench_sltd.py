@@ -34,9 +34,17 @@ exact dense sampler):
   studies of learned treatment policies; so most of the 25 actions of a state are used
   by neither policy and their rows are skipped.
 
+With numba, each bootstrap's share of a planner step is one fused kernel
+(:func:`agents.sltd._kernels.sparse_plan_step`, :data:`agents.sltd.sparse.FUSED_STEP`):
+draw the support rows, mix them by the two policies, contract with the distinct value
+columns and apply the deferral test, bitwise the unfused numpy step. ``--unfused`` runs
+the same fits on the two-kernel path (``FUSED_STEP = False``) for comparison. Both fits of a
+problem print the same deferral rate (the results are the same bits).
+
 Run:
     python benchmarks/bench_sltd.py            # everything
     python benchmarks/bench_sltd.py --scale    # only the two support="observed" problems
+    python benchmarks/bench_sltd.py --scale --unfused   # the same on the unfused sparse step
     python benchmarks/bench_sltd.py --quick    # skip the large problem
     python benchmarks/bench_sltd.py --grid     # only the HIV grid fit, K = 200, B = 5
     python benchmarks/bench_sltd.py --grid --samples 50   # the same with K = 50
@@ -286,12 +294,16 @@ def icu_dataset(n_episodes: int = 3000, S: int = 716, A: int = 25, T: int = 20, 
 SCALE_PROBLEMS = {"taxi": dict(prior=1.0), "icu": dict(prior=0.01)}
 
 
-def bench_scale_one(name: str, n_samples: int = 200, n_bootstraps: int = 5) -> None:
+def bench_scale_one(name: str, n_samples: int = 200, n_bootstraps: int = 5, fused: bool = True) -> None:
     """Fit the (c, tau) grid of problem ``name`` with support="observed" in this process and print the figures."""
+    import os
     import resource
 
     from agents.experiments.registry import COSTS, THRESHOLDS
+    from agents.sltd import sparse
     from agents.sltd.sparse import Support
+
+    sparse.FUSED_STEP = fused
 
     data, tar, exp = taxi_problem() if name == "taxi" else icu_dataset()
     T, S, A, K, B = data.horizon, data.n_states, data.n_actions, n_samples, n_bootstraps
@@ -307,7 +319,8 @@ def bench_scale_one(name: str, n_samples: int = 200, n_bootstraps: int = 5) -> N
     dense = T * S * S * A * K * B
     deferral = np.mean([g.decisions.mean() for g in grid.values()])
     print(
-        f"== {name}: T={T}, S={S}, A={A}, K={K}, B={B}, prior={SCALE_PROBLEMS[name]['prior']}, "
+        f"== {name} ({'fused' if fused else 'unfused'} step, load average {os.getloadavg()[0]:.1f}): "
+        f"T={T}, S={S}, A={A}, K={K}, B={B}, prior={SCALE_PROBLEMS[name]['prior']}, "
         f"{data.n_episodes} episodes, {len(grid)} grid points\n"
         f"   fit_grid {seconds:6.1f} s, peak RSS {peak:5.2f} GiB; support {sup.nnz} entries "
         f"({sup.nnz / S:.1f} per state), gamma variates drawn {drawn:.2e}, dense form {dense:.2e} "
@@ -316,13 +329,14 @@ def bench_scale_one(name: str, n_samples: int = 200, n_bootstraps: int = 5) -> N
     )
 
 
-def bench_scale(n_samples: int = 200) -> None:
+def bench_scale(n_samples: int = 200, fused: bool = True) -> None:
     """Both --scale problems, each in a fresh process (so that ru_maxrss is its own)."""
     import subprocess
     import sys
 
+    extra = [] if fused else ["--unfused"]
     for name in SCALE_PROBLEMS:
-        subprocess.run([sys.executable, __file__, "--scale-one", name, "--samples", str(n_samples)], check=True)
+        subprocess.run([sys.executable, __file__, "--scale-one", name, "--samples", str(n_samples), *extra], check=True)
 
 
 def main() -> None:
@@ -332,13 +346,14 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=200, help="K of the --grid and --scale benchmarks")
     parser.add_argument("--scale", action="store_true", help="only the two support='observed' problems")
     parser.add_argument("--scale-one", choices=sorted(SCALE_PROBLEMS), help=argparse.SUPPRESS)
+    parser.add_argument("--unfused", action="store_true", help="--scale on the two-kernel sparse step")
     args = parser.parse_args()
     if args.scale_one:
-        bench_scale_one(args.scale_one, n_samples=args.samples)
+        bench_scale_one(args.scale_one, n_samples=args.samples, fused=not args.unfused)
         return
     print(f"numba available: {_kernels.HAVE_NUMBA}")
     if args.scale:
-        bench_scale(n_samples=args.samples)
+        bench_scale(n_samples=args.samples, fused=not args.unfused)
         return
     if args.grid:
         bench_grid(n_samples=args.samples)
