@@ -353,3 +353,36 @@ def test_numba_unique_rows_match_unique_value_rows():
     zero = np.zeros((3, 2))
     zero[1] = -0.0  # equal floats, different bits: distinct
     np.testing.assert_array_equal(sparse._unique_rows(zero)[1], [0, 1, 0])
+
+
+@needs_numba
+def test_fast_row_drawer_is_bitwise_the_plain_one():
+    """``_sparse_row_fast`` (constants once per run of equal pseudo-counts) against ``_sparse_row``.
+
+    Rows that reach every branch: 1.0 (one exponential), integers up to 16 and above,
+    non-integers above and below 1 (boosted), runs of equal and alternating values, and
+    rows of 1e-5 whose gammas underflow (the log-space redraw).
+    """
+    rng = np.random.default_rng(8)
+    pools = [[1.0], [2.0, 3.0, 16.0], [17.0, 40.0], [1.01, 2.5, 7.25], [0.01, 0.3, 0.999], [1e-5], [1e-300]]
+    rows = []
+    for _ in range(300):
+        pool = np.concatenate([pools[i] for i in rng.choice(len(pools), size=rng.integers(1, 3), replace=False)])
+        n = int(rng.integers(1, 9))
+        row = rng.choice(pool, size=n)
+        if rng.random() < 0.5:
+            row = np.sort(row)  # runs of equal pseudo-counts
+        rows.append(row)
+    alpha = np.concatenate(rows)
+    offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+    out = {}
+    for fast in (False, True):
+        o = np.full((len(rows), 8), np.nan)
+        K.sparse_row_draws(alpha, offsets, np.uint64(99), fast, o, K.KE, K.WE, K.FE)
+        out[fast] = o
+    np.testing.assert_array_equal(out[True], out[False])
+    lengths = np.diff(offsets)
+    for r in range(len(rows)):
+        np.testing.assert_allclose(out[True][r, : lengths[r]].sum(), 1.0, rtol=1e-12)  # rows are distributions
+    tiny = np.array([np.all(r < 1e-3) and len(r) > 1 for r in rows])
+    assert tiny.any()  # rows whose gammas underflow (Gamma(1e-5) ~ U^1e5): they take the log-space branch

@@ -549,7 +549,9 @@ if HAVE_NUMBA:
                             used = True
                     if not used:
                         continue
-                    _sparse_row(_row_stream(seeds[k], s * n_a + a), flat, (s * n_a + a) * n_v, n_v, buf, ke, we, fe)
+                    _sparse_row_fast(
+                        _row_stream(seeds[k], s * n_a + a), flat, (s * n_a + a) * n_v, n_v, buf, ke, we, fe
+                    )
                     r = 0.0
                     for v in range(n_v):
                         r += buf[v] * values[v]
@@ -857,6 +859,23 @@ if HAVE_NUMBA:
             else:
                 inverse[g] = found
         return first[:n_u].copy(), inverse
+
+    @njit(cache=True)
+    def sparse_row_draws(alpha, offsets, seed, fast, out, ke, we, fe):
+        """``out[r, :n_r]`` <- row ``r`` (``alpha[offsets[r]:offsets[r + 1]]``) from row ``r``'s stream of
+        ``seed``, by ``_sparse_row_fast`` (``fast``) or ``_sparse_row``: tests check they are the same bits.
+        """
+        buf = np.empty(out.shape[1])
+        for r in range(len(offsets) - 1):
+            lo = offsets[r]
+            n = offsets[r + 1] - lo
+            st = _row_stream(seed, r)
+            if fast:
+                _sparse_row_fast(st, alpha, lo, n, buf, ke, we, fe)
+            else:
+                _sparse_row(st, alpha, lo, n, buf, ke, we, fe)
+            for i in range(n):
+                out[r, i] = buf[i]
 
 
 def set_threads(n: int | None) -> None:

@@ -69,7 +69,7 @@ from agents.sltd.posterior import (
 
 #: Skip the transition rows of actions that neither policy uses (both sparse samplers; exact).
 SKIP_UNUSED_ACTIONS = True
-#: Fuse the sparse planner step (draw, mix by the policies, contract) into one kernel (numba; bitwise the same).
+#: Fuse the sparse planner step (draw, mix by the policies, contract, deferral test) into one numba kernel (bitwise).
 FUSED_STEP = True
 #: The values of ``SLTD(support=...)``.
 SUPPORTS = ("dense", "observed")
