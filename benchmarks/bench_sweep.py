@@ -14,6 +14,8 @@ Run:
     python benchmarks/bench_sweep.py --backend process --workers 2
     python benchmarks/bench_sweep.py --env synthetic --seeds 1   # a quick look
     python benchmarks/bench_sweep.py --sensitivity
+    python benchmarks/bench_sweep.py --results out/results.jsonl   # keep them: then
+    sltd reproduce --env all --full --no-figures --out out             # prints the tables
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ def main() -> None:
     parser.add_argument("--backend", choices=["local", "process", "ray"], default="process")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--sensitivity", action="store_true", help="time the declared sensitivity study instead")
+    parser.add_argument("--results", help="keep the results here (a fresh file: an existing one is refused)")
     args = parser.parse_args()
     envs = args.env or available_envs()
     if args.sensitivity:
@@ -46,11 +49,15 @@ def main() -> None:
     methods = list(DEFAULT_METHODS)
     print(f"envs {envs}; methods {methods}; {args.seeds} seeds; backend {args.backend} x {args.workers}")
     tasks = make_tasks(envs, range(args.seeds), methods, STUDY)
+    if args.results and Path(args.results).exists():
+        raise SystemExit(f"bench_sweep: {args.results} exists; a timing needs a fresh results file")
     with tempfile.TemporaryDirectory() as tmp:
         # One sweep for everything, as `sltd reproduce --env all --full` runs it: one pool,
         # longest tasks first.
+        path = Path(args.results) if args.results else Path(tmp) / "all.jsonl"
+        path.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        rows = run_sweep(tasks, Path(tmp) / "all.jsonl", backend=args.backend, workers=args.workers, progress=False)
+        rows = run_sweep(tasks, path, backend=args.backend, workers=args.workers, progress=False)
         total = time.perf_counter() - t0
     for env in envs:
         n_tasks = sum(t.env == env for t in tasks)
