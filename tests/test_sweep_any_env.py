@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from agents import EpisodeDataset, collect, exact_value
-from agents.cli import main, read_ope_sweep
+from agents.cli import main
 from agents.experiments.backends import run_sweep
+from agents.experiments.ope_sweep import read_ope_sweep
 from agents.experiments.registry import DEFAULT_METHODS, fit_method_grid, make_agent
 from agents.experiments.results import load_results
 from agents.experiments.tasks import (

@@ -6,6 +6,7 @@
 * :mod:`~agents.experiments.study`: the pipeline of the reproductions
   (:func:`reproduce_synthetic`, ``diabetes.reproduce_diabetes``, ``hiv.reproduce_hiv``);
 * :mod:`~agents.experiments.report`: :class:`MethodResult` and the one table;
+* :mod:`~agents.experiments.ope_sweep`: a sweep ranked by OPE on logged records alone;
 * :mod:`~agents.experiments.tasks`, :mod:`~agents.experiments.results`,
   :mod:`~agents.experiments.backends`: resumable sweeps (``sltd sweep``, ``sltd reproduce``).
 """
