@@ -77,6 +77,8 @@ def test_frozenlake_sweep_resumes_and_refuses_a_changed_policy_file(files, tmp_p
     assert _sweep(files, results) == 0
     out = capsys.readouterr().out
     assert "== FrozenLake-v1" in out and "grid ranked exact" in out
+    header = next(line for line in out.splitlines() if line.startswith("method"))
+    assert "paper" not in header  # no paper to compare with off sltd
     rows = load_results(results)
     assert {r["method"] for r in rows} == set(METHODS)
     assert {r["stage"] for r in rows} == {"screen", "final"}  # no "paper" rows off sltd

@@ -12,7 +12,7 @@ import numpy as np
 from agents.deferral import DeferralPolicy
 from agents.evaluation import EvalResult
 from agents.experiments.paper import PAPER
-from agents.experiments.registry import METHODS
+from agents.experiments.registry import ENVS, METHODS
 
 #: Column heading of a ranking's score in the table.
 SCORE_LABELS = {"exact": "exact", "mle": "MLE", "mc": "screen"}
@@ -106,12 +106,17 @@ def format_table(
         paper_key: The env's key in :data:`agents.experiments.paper.PAPER`.
         title: First line (default ``"== paper_key"``).
         how: The ranking, which names the score column.
+
+    An env outside sltd (a Gymnasium id, not a short name of ``ENVS``) has no paper to
+    compare with, so its table has no paper columns.
     """
     rows = results if isinstance(results, dict) else {r.method: r for r in results}
     paper = PAPER.get(paper_key, {})
+    with_paper = paper_key in ENVS or paper_key in PAPER
+    paper_head = f"   {'paper':>16}{'defer':>7}" if with_paper else ""
     head = (
-        f"{'method':<30}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}{'ident.':>8}   {'paper':>16}"
-        f"{'defer':>7}  seeds  best params"
+        f"{'method':<30}{'value ± 2 s.e.':>19}{SCORE_LABELS[how]:>9}{'defer':>8}{'ident.':>8}{paper_head}"
+        "  seeds  best params"
     )
     lines = [title or f"== {paper_key}", head, "-" * len(head)]
     for name in [m for m in METHODS if m in rows] + [m for m in rows if m not in METHODS]:
@@ -123,9 +128,10 @@ def format_table(
         score = f"{r.score.value_mean:.3f}" if r.score is not None else "—"
         params = ", ".join(f"{k}={v:g}" for k, v in r.params.items()) or "—"
         ident = "—" if r.identifiable is None else f"{r.identifiable:.2f}"
+        paper_cells = f"   {paper_s:>16}{pdef:>7}" if with_paper else ""
         lines.append(
-            f"{name:<30}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}{ident:>8}   "
-            f"{paper_s:>16}{pdef:>7}  {r.n_seeds:>5}  {params}"
+            f"{name:<30}{r.mc.value_mean:>9.3f} ± {r.mc.value_se2:<7.3f}{score:>9}{ours_def:>8}{ident:>8}"
+            f"{paper_cells}  {r.n_seeds:>5}  {params}"
         )
     lines.append(
         "ident.: share of the composed policy's visits in cells where the batch data identify the target "
