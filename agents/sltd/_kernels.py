@@ -422,32 +422,7 @@ if HAVE_NUMBA:
             for i in range(n):
                 buf[i] *= inv
             return state
-        zmax = -math.inf
-        best = 0
-        best_key = math.inf
-        for i in range(n):
-            x = alpha[off + i]
-            state, g = _gamma(state, 1.0 + x, ke, we, fe)
-            state, u = _uniform(state)
-            e = -math.log1p(-u)
-            z = math.log(g) - e / x
-            buf[i] = z
-            zmax = max(zmax, z)
-            key = math.log(e) - math.log(x)
-            if key < best_key:
-                best_key = key
-                best = i
-        if zmax == -math.inf:
-            for i in range(n):
-                buf[i] = 1.0 if i == best else 0.0
-            return state
-        tot = 0.0
-        for i in range(n):
-            buf[i] = math.exp(buf[i] - zmax)
-            tot += buf[i]
-        for i in range(n):
-            buf[i] /= tot
-        return state
+        return _sparse_log_row(state, alpha, off, n, buf, ke, we, fe)
 
     @njit(cache=True)
     def _max_len(indptr):
@@ -634,7 +609,7 @@ if HAVE_NUMBA:
 
     @njit(cache=True)
     def _sparse_log_row(state, alpha, off, n, buf, ke, we, fe):
-        # The log-space branch of _sparse_row, verbatim.
+        # The log-space redraw of _sparse_row and _sparse_row_fast (see SPARSE_TINY_TOTAL).
         zmax = -math.inf
         best = 0
         best_key = math.inf
